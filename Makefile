@@ -1,0 +1,18 @@
+# The two commands of the README's quick start; both set up .venv on their own.
+.PHONY: demo test lint bench clean-cache venv
+OUT ?= out/demo
+
+venv:
+	@bash scripts/bootstrap.sh
+
+demo: venv
+	.venv/bin/lpguide demo --out $(OUT)
+
+test: venv
+	.venv/bin/python -m pytest -q
+
+lint: venv
+	.venv/bin/ruff check lpguide sim lpguide_cli tests benchmarks
+
+bench: venv
+	.venv/bin/python benchmarks/foundation.py

@@ -1,0 +1,78 @@
+"""The phantom data model: what every phantom (procedural, real meshes, any mesh file) provides.
+
+Frame: ``mri`` = DICOM patient coordinates LPS, mm: +x toward the patient's left, +y posterior
+(the spinous processes and the skin of the back are at large y), +z superior (head).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from lpguide.landmarks import Landmarks, level_sort_key
+
+
+@dataclass
+class Phantom:
+    """A lumbar phantom in the ``mri`` frame (mm).
+
+    Attributes
+    ----------
+    name : phantom name, e.g. ``"kyoto-lp2a"``.
+    bones : vertebra label (``"L1"`` .. ``"L5"``, ``"S1"``) -> watertight triangle mesh.
+    tissue : watertight soft-tissue block enclosing all bones; its posterior face is the skin.
+    skin : the posterior skin surface (open mesh, a part of ``tissue``'s boundary).
+    dural_sac : watertight dural sac (CSF) inside the spinal canal.
+    landmarks : landmarks in the ``mri`` frame.
+    params : the parameters that built it (JSON-serialisable), recorded with every output.
+    """
+
+    name: str
+    bones: dict[str, trimesh.Trimesh]
+    tissue: trimesh.Trimesh
+    skin: trimesh.Trimesh
+    dural_sac: trimesh.Trimesh
+    landmarks: Landmarks
+    params: dict = field(default_factory=dict)
+
+    @property
+    def levels(self) -> list[str]:
+        """Vertebra labels, cranial to caudal."""
+        return sorted(self.bones, key=level_sort_key)
+
+    def bone_mesh(self) -> trimesh.Trimesh:
+        """All vertebrae as one mesh (parts stay separate components)."""
+        return trimesh.util.concatenate([self.bones[k] for k in self.levels])
+
+    def bone_labels_per_face(self) -> np.ndarray:
+        """For :meth:`bone_mesh`: index into :attr:`levels` of every face."""
+        return np.concatenate(
+            [np.full(len(self.bones[k].faces), i) for i, k in enumerate(self.levels)]
+        )
+
+    def save(self, out_dir: str | Path) -> None:
+        """Write meshes (STL, mm, mri frame), landmarks.json and phantom.json into ``out_dir``."""
+        out = Path(out_dir)
+        (out / "bones").mkdir(parents=True, exist_ok=True)
+        for k in self.levels:
+            self.bones[k].export(out / "bones" / f"{k}.stl")
+        self.bone_mesh().export(out / "bone.stl")
+        self.tissue.export(out / "tissue.stl")
+        self.skin.export(out / "skin.stl")
+        self.dural_sac.export(out / "dural_sac.stl")
+        self.landmarks.save(out / "landmarks.json")
+        meta = {"name": self.name, "frame": "mri (DICOM LPS)", "units": "mm",
+                "levels": self.levels, "params": self.params}
+        (out / "phantom.json").write_text(json.dumps(meta, indent=2, default=_jsonable) + "\n")
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x))
