@@ -1,0 +1,168 @@
+"""The ``lpguide`` command: one entry point for the twin (:mod:`sim`) and the pipeline (:mod:`lpguide`).
+
+This package is the only place where the two meet; :mod:`lpguide` itself never imports :mod:`sim`.
+Every subcommand prints a one-line error and exits non-zero on bad input, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from lpguide import __version__
+from lpguide.errors import LpguideError, UsageError
+
+
+def _voxel(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"voxel size '{text}': expected three numbers in mm, e.g. 0.293,0.293,1.0") from None
+    if len(v) != 3 or min(v) <= 0:
+        raise argparse.ArgumentTypeError(f"voxel size '{text}': expected three positive numbers in mm")
+    return v  # type: ignore[return-value]
+
+
+def _levels(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand (``lpguide SUBCOMMAND --help``)."""
+    p = argparse.ArgumentParser(prog="lpguide", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"lpguide {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    ph = sub.add_parser("phantom", help="build and list phantoms (bone meshes, landmarks, MRI)")
+    phs = ph.add_subparsers(dest="phantom_command", metavar="SUBCOMMAND", required=True)
+    phs.add_parser("list", help="list the named phantoms", description="List the named phantoms.")
+    b = phs.add_parser("build", help="build a phantom: meshes (STL), landmarks JSON, DICOM MR series",
+                       description="Build a phantom into DIR: bones/*.stl, bone.stl, skin.stl, tissue.stl, "
+                                   "dural_sac.stl, landmarks.json, phantom.json and mri/ (DICOM MR series).")
+    b.add_argument("name", help="kyoto-lp2a | visible-human | ssm-mean | totalseg-ct | a mesh file (STL/OBJ/PLY)")
+    b.add_argument("--out", required=True, type=Path, help="output folder (replaced only on success)")
+    b.add_argument("--seed", type=int, default=None, help="seeded anatomical variation (kyoto-lp2a); none = nominal")
+    b.add_argument("--skin-depth", type=float, default=None, metavar="MM", help="skin to spinous tips, mm (default from the phantom file)")
+    b.add_argument("--levels", type=_levels, default=None, help="level names of a mesh file's parts, cranial first, e.g. L2,L3,L4,L5")
+    b.add_argument("--voxel", type=_voxel, default=(0.293, 0.293, 1.0), metavar="I,J,K", help="MRI voxel size in mm (default 0.293,0.293,1.0)")
+    b.add_argument("--no-mri", action="store_true", help="skip the synthetic MRI")
+    b.add_argument("--mri-seed", type=int, default=0, help="seed of the MRI noise")
+
+    mri = sub.add_parser("mri", help="MRI ground-truth path: DICOM -> bone mesh -> point cloud")
+    mris = mri.add_subparsers(dest="mri_command", metavar="SUBCOMMAND", required=True)
+    s = mris.add_parser("segment", help="segment bone in a DICOM series into bone.stl and bone.pcd",
+                        description="Load a DICOM series, threshold bone (automatic unless --threshold), remove "
+                                    "islands, marching cubes -> bone.stl (LPS mm), point cloud with normals -> bone.pcd.")
+    s.add_argument("dicom_dir", type=Path, help="folder holding one DICOM series")
+    s.add_argument("--out", required=True, type=Path, help="output folder (replaced only on success)")
+    s.add_argument("--threshold", type=float, default=None, help="bone intensity threshold (default: automatic)")
+
+    d = sub.add_parser("demo", help="the main job: run what exists end to end and print a summary",
+                       description="Build the default phantom (kyoto-lp2a), write its MRI, segment it back and "
+                                   "print the surface error against the true bone mesh.")
+    d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    d.add_argument("--phantom", default="kyoto-lp2a", help="phantom name (default kyoto-lp2a)")
+    return p
+
+
+def cmd_phantom_list(args: argparse.Namespace) -> int:
+    from sim.phantom.library import NAMED, load_params
+
+    for name in NAMED:
+        first = (load_params(name).get("description") or "").strip().splitlines()
+        print(f"{name:15s} {first[0] if first else ''}")
+    return 0
+
+
+def build_phantom_dir(name: str, out: Path, *, seed=None, skin_depth=None, levels=None,
+                      voxel=(0.293, 0.293, 1.0), with_mri=True, mri_seed=0) -> dict:
+    """Build a phantom into ``out`` atomically; returns a summary (timings in s)."""
+    from lpguide.io_utils import atomic_output_dir
+    from lpguide.paths import cache_dir
+    from sim.phantom.library import build_phantom
+
+    overrides = {"tissue": {"skin_depth_mm": skin_depth}} if skin_depth is not None else None
+    t0 = time.perf_counter()
+    _say(f"building phantom {name} ...")
+    phantom = build_phantom(name, seed=seed, overrides=overrides, levels=levels)
+    t_build = time.perf_counter() - t0
+    summary = {"phantom": phantom.name, "levels": phantom.levels, "build_s": round(t_build, 2),
+               "target_cone_half_angle_deg": phantom.params.get("target_cone_half_angle_deg")}
+    with atomic_output_dir(out) as tmp:
+        phantom.save(tmp)
+        if with_mri:
+            from sim.mri import mri_series_cached
+
+            t1 = time.perf_counter()
+            _say(f"writing synthetic MRI (voxel {voxel[0]} x {voxel[1]} x {voxel[2]} mm) ...")
+            series = mri_series_cached(phantom, cache_dir() / "mri", spacing=voxel, seed=mri_seed)
+            shutil.copytree(series, tmp / "mri")
+            summary["mri_s"] = round(time.perf_counter() - t1, 2)
+        (tmp / "build.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def cmd_phantom_build(args: argparse.Namespace) -> int:
+    summary = build_phantom_dir(args.name, args.out, seed=args.seed, skin_depth=args.skin_depth,
+                                levels=args.levels, voxel=args.voxel, with_mri=not args.no_mri,
+                                mri_seed=args.mri_seed)
+    print(f"phantom {summary['phantom']} ({', '.join(summary['levels'])}) written to {args.out}")
+    for k, v in (summary.get("target_cone_half_angle_deg") or {}).items():
+        print(f"  target {k:6s} bone-free cone half-angle {v:5.1f} deg")
+    return 0
+
+
+def cmd_mri_segment(args: argparse.Namespace) -> int:
+    from lpguide.mri.segment import segment_dicom_to_files
+
+    info = segment_dicom_to_files(args.dicom_dir, args.out, threshold=args.threshold, progress=True)
+    print(f"bone surface written to {args.out}/bone.stl and {args.out}/bone.pcd "
+          f"(threshold {info['threshold']:.1f}, {info.get('threshold_source', '')})")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from lpguide_cli.demo import run_demo
+
+    return run_demo(args.out, args.phantom)
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+COMMANDS = {
+    ("phantom", "list"): cmd_phantom_list,
+    ("phantom", "build"): cmd_phantom_build,
+    ("mri", "segment"): cmd_mri_segment,
+    ("demo", None): cmd_demo,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    key = (args.command, getattr(args, f"{args.command}_command", None))
+    try:
+        return COMMANDS[key](args)
+    except LpguideError as err:
+        print(f"lpguide: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("lpguide: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        print("lpguide: error: out of memory (try a coarser --voxel)", file=sys.stderr)
+        return 1
+
+
+def _entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    _entry()
