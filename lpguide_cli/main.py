@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
 from lpguide import __version__
-from lpguide.errors import LpguideError, UsageError
+from lpguide.errors import LpguideError
 
 
 def _voxel(text: str) -> tuple[float, float, float]:
@@ -42,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     phs.add_parser("list", help="list the named phantoms", description="List the named phantoms.")
     b = phs.add_parser("build", help="build a phantom: meshes (STL), landmarks JSON, DICOM MR series",
                        description="Build a phantom into DIR: bones/*.stl, bone.stl, skin.stl, tissue.stl, "
-                                   "dural_sac.stl, landmarks.json, phantom.json and mri/ (DICOM MR series).")
+                                   "dural_sac.stl, landmarks.json, phantom.json, mri/ (DICOM MR series) and mri.json.")
     b.add_argument("name", help="kyoto-lp2a | visible-human | ssm-mean | totalseg-ct | a mesh file (STL/OBJ/PLY)")
     b.add_argument("--out", required=True, type=Path, help="output folder (replaced only on success)")
     b.add_argument("--seed", type=int, default=None, help="seeded anatomical variation (kyoto-lp2a); none = nominal")
@@ -100,10 +101,23 @@ def build_phantom_dir(name: str, out: Path, *, seed=None, skin_depth=None, level
             t1 = time.perf_counter()
             _say(f"writing synthetic MRI (voxel {voxel[0]} x {voxel[1]} x {voxel[2]} mm) ...")
             series = mri_series_cached(phantom, cache_dir() / "mri", spacing=voxel, seed=mri_seed)
-            shutil.copytree(series, tmp / "mri")
+            _link_or_copy_tree(series, tmp / "mri")
+            shutil.copy2(series.parent / "mri.json", tmp / "mri.json")
             summary["mri_s"] = round(time.perf_counter() - t1, 2)
         (tmp / "build.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _link_or_copy_tree(src: Path, dst: Path) -> None:
+    """Copy a folder of cached files, hard-linking them where the file system allows."""
+
+    def link(a, b):
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
+    shutil.copytree(src, dst, copy_function=link)
 
 
 def cmd_phantom_build(args: argparse.Namespace) -> int:

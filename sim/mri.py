@@ -1,0 +1,563 @@
+"""The twin's synthetic T1-weighted MRI of a :class:`~sim.phantom.model.Phantom`, written as DICOM.
+
+Intensity model (physical units = stored DICOM values, Rescale Slope 1, Intercept 0)
+------------------------------------------------------------------------------------
+Every structure ``s`` (the tissue block, the dural sac, the union of the bones: the minimum of the
+per-vertebra signed distances, so vertebrae may touch) contributes a
+partial-volume fraction ``f_s = clip(1/2 - d_s / w, 0, 1)``, a linear ramp of the exact signed
+distance ``d_s`` (mm, negative inside) to its watertight mesh, ``w = ramp_mm`` wide (default
+2.0 mm). The noiseless signal is::
+
+    g      = clip((d_bone - w/2) / (w/2), 0, 1)        # a thin soft-tissue sleeve (dura,
+                                                       # epidural fat) around bone: no CSF there
+    I_in   = soft + g * f_csf * (csf - soft)
+    I_in   = I_in + f_bone * (bone - I_in)
+    I      = air + f_tissue * (I_in - air)
+
+so that across every bone surface ``I = soft + (bone - soft) * f_bone`` is exactly linear in
+``d_bone`` over ``|d_bone| <= w/2`` and its level ``(soft + bone) / 2`` is the bone surface.
+Marching cubes interpolates linearly along voxel edges (at most 1 mm long, so both samples of a
+crossing edge are within 1 mm of the surface, i.e. on the linear part when ``w >= 2 mm``): the
+iso-surface then reproduces the mesh to sub-voxel accuracy. T1-like default classes:
+air 0, CSF 200, soft tissue 600, bone (fatty marrow) 1200.
+
+The signal is multiplied by a smooth bias field ``1 + bias_field * p(u, v, w)`` (``p`` a random
+quadratic polynomial of the normalised grid coordinates, scaled to ``max |p| = 1`` over the field of
+view; default ``bias_field = 0.10``, i.e. +-10 %), then Rician noise is added: the magnitude of the
+complex signal ``(I + n1) + i n2`` with ``n1, n2 ~ N(0, noise_sigma^2)`` (default 20, SNR 30 in soft
+tissue). Air therefore reads about ``noise_sigma * sqrt(pi / 2)`` (Rayleigh). Under a local bias
+factor ``b`` a global threshold at ``(soft + bone) / 2`` finds the bone surface displaced outward by
+``w * (1/2 - ((soft + bone) / (2 b) - soft) / (bone - soft))``: about 0.14 mm at b = 1.05 and
+0.27 mm at b = 1.10 with the defaults (mean over the bones of the test phantoms: < 0.1 mm).
+
+Exact signed distances come from Open3D's ``RaycastingScene`` (distance to the triangles, inside
+from ray-parity occupancy with 3 rays), but only in a narrow band: each slice is evaluated on a
+coarse-to-fine pyramid (strides ~4.7 mm, ~1.2 mm, 1 voxel in-plane); since a distance function is
+1-Lipschitz, a coarse node with ``|d| = D`` proves that every point closer than ``D - w/2`` to it
+lies on the saturated part of the ramp (and on the same side), so exact queries are only made for
+the voxels within ``w/2`` of a surface. Slices are computed one at a time and streamed into
+:func:`lpguide.mri.dicom_io.write_dicom_series`, so memory stays at a few slices.
+
+Outputs: ``out_dir/dicom/IM00001.dcm ...`` (the series) and ``out_dir/mri.json`` (every parameter,
+the true intensity classes, the noise and bias models, geometry, timings). The pipeline must not
+read ``mri.json``; it is truth for scoring.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from lpguide.errors import InputError, UsageError
+from lpguide.io_utils import atomic_output_dir
+from lpguide.mri.dicom_io import write_dicom_series
+from sim.phantom.model import Phantom
+
+__all__ = [
+    "MRI_CODE_VERSION",
+    "DEFAULT_INTENSITIES",
+    "synthesize_mri",
+    "mri_series_cached",
+    "mri_geometry",
+]
+
+#: Bump when the synthesis changes its output, so cached series are rebuilt.
+MRI_CODE_VERSION = "mri-1"
+
+#: T1-like class intensities (stored units).
+DEFAULT_INTENSITIES: dict[str, float] = {
+    "air": 0.0,
+    "csf": 200.0,
+    "soft_tissue": 600.0,
+    "bone": 1200.0,
+}
+
+_ORIENTATIONS = {
+    # columns: LPS directions of increasing i (row direction), j (column direction), k (normal)
+    "axial": np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]),
+    "coronal": np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]),  # i +x, j -z, k +y
+    "sagittal": np.array([[0, 0, -1.0], [1.0, 0, 0], [0, -1.0, 0]]),  # i +y, j -z, k -x
+}
+
+
+def _rotation(orientation: str | np.ndarray | None) -> np.ndarray:
+    """(3, 3) orthonormal right-handed direction matrix (columns = LPS directions of i, j, k)."""
+    if orientation is None:
+        return _ORIENTATIONS["axial"].copy()
+    if isinstance(orientation, str):
+        try:
+            return _ORIENTATIONS[orientation.lower()].copy()
+        except KeyError:
+            raise UsageError(f"orientation must be one of {sorted(_ORIENTATIONS)} or a 3x3 matrix, "
+                             f"got {orientation!r}") from None
+    r = np.asarray(orientation, float)
+    if r.shape != (3, 3) or not np.allclose(r.T @ r, np.eye(3), atol=1e-6):
+        raise UsageError("orientation: expected a 3x3 orthonormal matrix whose columns are the LPS "
+                         "directions of the i, j and k axes")
+    if np.linalg.det(r) < 0:
+        raise UsageError("orientation: the matrix must be right-handed (k = i x j)")
+    return r
+
+
+def mri_geometry(
+    phantom: Phantom,
+    *,
+    spacing: tuple[float, float, float] = (0.293, 0.293, 1.0),
+    margin_mm: float = 5.0,
+    orientation: str | np.ndarray | None = None,
+    fov_box: np.ndarray | None = None,
+) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """Grid of the synthetic MRI: ``(mri_T_voxel (4, 4), (ni, nj, nk))``.
+
+    The field of view is the box, aligned with the image axes, holding the tissue mesh plus
+    ``margin_mm`` on every side; or, if ``fov_box`` ((2, 3) LPS mm min/max corners) is given, the
+    image-aligned box holding that box (no margin).
+    """
+    h = np.asarray(spacing, float).reshape(3)
+    if np.any(h <= 0):
+        raise UsageError(f"spacing must be positive, got {spacing}")
+    r = _rotation(orientation)
+    if fov_box is not None:
+        box = np.asarray(fov_box, float).reshape(2, 3)
+        corners = np.array([[box[a, 0], box[b, 1], box[c, 2]]
+                            for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+        local = corners @ r
+        lo, hi = local.min(0), local.max(0)
+    else:
+        local = np.asarray(phantom.tissue.vertices, float) @ r
+        lo, hi = local.min(0) - margin_mm, local.max(0) + margin_mm
+    n = np.ceil((hi - lo) / h - 1e-9).astype(int) + 1
+    m = np.eye(4)
+    m[:3, :3] = r * h
+    m[:3, 3] = r @ lo
+    return m, (int(n[0]), int(n[1]), int(n[2]))
+
+
+def _check_watertight(name: str, part: str, mesh: trimesh.Trimesh) -> None:
+    if len(mesh.faces) == 0 or not mesh.is_watertight:
+        raise InputError(f"phantom {name}: {part}", "mesh is not watertight (needed for signed distances)")
+
+
+def _strides(h_inplane: float) -> list[int]:
+    """In-plane pyramid strides (voxels), coarse to fine, each dividing the previous."""
+    mid = max(1, int(round(1.2 / h_inplane)))
+    top = mid * max(1, int(round(4.7 / (mid * h_inplane))))
+    return [s for s in dict.fromkeys([top, mid, 1])]
+
+
+def _propagate(v: np.ndarray, r: int, step_j: float, step_i: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lower bounds of |d| and their signs on a grid r times finer than the nodes ``v``.
+
+    ``v`` (nJ, nI) holds signed distances or signed lower bounds (|true d| >= |v|). For a child
+    point p and a parent corner c at distance e, |d(p)| >= |v(c)| - e (1-Lipschitz); the best of
+    the 4 surrounding corners is kept. Where the bound is > 0, p lies on the same side as c.
+    ``step_j``, ``step_i`` are the child spacings (mm).
+    """
+    nj, ni = v.shape
+    a = np.abs(v).astype(np.float32)
+    s = np.sign(v).astype(np.float32)
+    pa = np.full((nj + 1, ni + 1), -np.inf, np.float32)
+    ps = np.zeros((nj + 1, ni + 1), np.float32)
+    pa[:nj, :ni], ps[:nj, :ni] = a, s
+    off = np.arange(r, dtype=np.float32)
+    best = np.full((nj, r, ni, r), -np.inf, np.float32)
+    bsign = np.zeros((nj, r, ni, r), np.float32)
+    for cj in (0, 1):
+        for ci in (0, 1):
+            e = np.sqrt(((off - cj * r) * step_j)[:, None] ** 2 + ((off - ci * r) * step_i)[None, :] ** 2)
+            cand = pa[cj:cj + nj, ci:ci + ni][:, None, :, None] - e[None, :, None, :]
+            upd = cand > best
+            best = np.where(upd, cand, best)
+            bsign = np.where(upd, ps[cj:cj + nj, ci:ci + ni][:, None, :, None], bsign)
+    nj_c, ni_c = (nj - 1) * r + 1, (ni - 1) * r + 1
+    return (best.reshape(nj * r, ni * r)[:nj_c, :ni_c],
+            bsign.reshape(nj * r, ni * r)[:nj_c, :ni_c])
+
+
+def _upsample_bilinear(v: np.ndarray, r: int) -> np.ndarray:
+    """Bilinear interpolation of node values ``v`` (nJ, nI) onto a grid r times finer."""
+    nj, ni = v.shape
+    p = np.empty((nj + 1, ni + 1), np.float32)
+    p[:nj, :ni] = v
+    p[nj, :ni] = v[-1]
+    p[:, ni] = p[:, ni - 1]
+    t = (np.arange(r, dtype=np.float32) / r)
+    tj, ti = t[None, :, None, None], t[None, None, None, :]
+    out = ((1 - tj) * (1 - ti) * p[:nj, :ni][:, None, :, None]
+           + (1 - tj) * ti * p[:nj, 1:][:, None, :, None]
+           + tj * (1 - ti) * p[1:, :ni][:, None, :, None]
+           + tj * ti * p[1:, 1:][:, None, :, None])
+    return out.reshape(nj * r, ni * r)[:(nj - 1) * r + 1, :(ni - 1) * r + 1]
+
+
+class _NarrowBandSDF:
+    """Exact signed distance to one watertight mesh, evaluated only in a narrow band per slice.
+
+    Works in the *grid* frame: voxel (i, j, k) sits at (i*hi, j*hj, k*hk) mm (a rigid transform
+    of the ``mri`` frame), so an image slice is a plane z = const.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, mri_T_voxel: np.ndarray, *, nsamples: int = 3):
+        h = np.linalg.norm(mri_T_voxel[:3, :3], axis=0)
+        r = mri_T_voxel[:3, :3] / h
+        verts = (np.asarray(mesh.vertices, float) - mri_T_voxel[:3, 3]) @ r
+        self.lo, self.hi = verts.min(0), verts.max(0)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)),
+                                 o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+        self.h = h
+        self.nsamples = nsamples
+        self.n_exact = 0
+
+    def _exact(self, pts: np.ndarray, need_sign: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        t = o3d.core.Tensor(np.ascontiguousarray(pts, np.float32))
+        d = self.scene.compute_distance(t).numpy()
+        self.n_exact += len(pts)
+        if need_sign is None:
+            occ = self.scene.compute_occupancy(t, nsamples=self.nsamples).numpy()
+            return d, np.where(occ > 0.5, -1.0, 1.0).astype(np.float32)
+        sign = np.ones(len(pts), np.float32)
+        if need_sign.any():
+            t2 = o3d.core.Tensor(np.ascontiguousarray(pts[need_sign], np.float32))
+            occ = self.scene.compute_occupancy(t2, nsamples=self.nsamples).numpy()
+            sign[need_sign] = np.where(occ > 0.5, -1.0, 1.0)
+        return d, sign
+
+    def slice_values(self, k: int, shape_ji: tuple[int, int], band: float | np.ndarray,
+                     strides: list[int], *, interpolate_last: bool = False):
+        """Signed distances (mm) on slice k where within ``band`` of the surface.
+
+        Returns None if the slice is entirely farther than ``band`` outside, else
+        ``(j0, i0, values)``: a (nj', ni') float32 block starting at voxel (i0, j0) holding exact
+        signed distances where ``|d| < band`` and signed lower bounds (``|v| >= band``, same sign
+        as d) elsewhere. Outside the block every voxel is farther than ``band`` outside.
+
+        With ``interpolate_last`` the voxel level is bilinearly interpolated from the exact values
+        of the next coarser lattice instead of queried (error ~ h^2 * curvature / 8, h ~ 1.2 mm);
+        the saturated region is still exact (all four corners of such a cell are >= band away).
+        """
+        nj, ni = shape_ji
+        hi_, hj, hk = self.h
+        band_max = float(np.max(band))
+        z = k * hk
+        if z < self.lo[2] - band_max or z > self.hi[2] + band_max:
+            return None
+        i_lo = max(0, math.floor((self.lo[0] - band_max) / hi_))
+        i_hi = min(ni - 1, math.ceil((self.hi[0] + band_max) / hi_))
+        j_lo = max(0, math.floor((self.lo[1] - band_max) / hj))
+        j_hi = min(nj - 1, math.ceil((self.hi[1] + band_max) / hj))
+        if i_lo > i_hi or j_lo > j_hi:
+            return None
+        s0 = strides[0]
+        ia, ja = (i_lo // s0) * s0, (j_lo // s0) * s0
+        n_i = -(-(i_hi - ia) // s0) + 1
+        n_j = -(-(j_hi - ja) // s0) + 1
+
+        def points(jj: np.ndarray, ii: np.ndarray) -> np.ndarray:
+            return np.stack([ii * hi_, jj * hj, np.full(ii.shape, z)], axis=-1)
+
+        jj, ii = np.meshgrid(ja + s0 * np.arange(n_j), ia + s0 * np.arange(n_i), indexing="ij")
+        d, sgn = self._exact(points(jj, ii).reshape(-1, 3), None)
+        v = (d * sgn).reshape(n_j, n_i)
+        for lev in range(1, len(strides)):
+            r = strides[lev - 1] // strides[lev]
+            s = strides[lev]
+            if s == 1 and interpolate_last:
+                oj, oi = j_lo - ja, i_lo - ia
+                v = _upsample_bilinear(v, r)[oj:oj + j_hi - j_lo + 1, oi:oi + i_hi - i_lo + 1]
+                return j_lo, i_lo, v.astype(np.float32, copy=False)
+            lb, sgn = _propagate(v, r, s * hj, s * hi_)
+            n_j, n_i = lb.shape
+            if s == 1:
+                # crop to the block and use the per-voxel band
+                oj, oi = j_lo - ja, i_lo - ia
+                lb = lb[oj:oj + j_hi - j_lo + 1, oi:oi + i_hi - i_lo + 1]
+                sgn = sgn[oj:oj + j_hi - j_lo + 1, oi:oi + i_hi - i_lo + 1]
+                if np.ndim(band):
+                    thr = np.asarray(band, np.float32)[j_lo:j_hi + 1, i_lo:i_hi + 1]
+                else:
+                    thr = np.float32(band)
+                need = lb < thr
+                j0, i0 = j_lo, i_lo
+            else:
+                need = lb < band_max + s * math.hypot(hi_, hj)
+                j0, i0 = ja, ia
+            v = sgn * lb
+            if need.any():
+                jn, in_ = np.nonzero(need)
+                pts = points((j0 + jn * s).astype(float), (i0 + in_ * s).astype(float))
+                d, sg = self._exact(pts, lb[need] <= 0)
+                known = lb[need] > 0
+                sg = np.where(known, sgn[need], sg)
+                v[need] = d * sg
+        return j_lo, i_lo, v.astype(np.float32, copy=False)
+
+
+def _ramp(v: np.ndarray, w: float) -> np.ndarray:
+    """Partial-volume fraction of a structure: 1 inside, 0 outside, linear over |d| < w/2."""
+    return np.clip(0.5 - v / np.float32(w), 0.0, 1.0)
+
+
+def _bias_coefficients(seed: int) -> np.ndarray:
+    """Random quadratic polynomial coefficients (9 terms) normalised to max |p| = 1 on [-1, 1]^3."""
+    rng = np.random.default_rng([seed, 1])
+    c = rng.uniform(-1.0, 1.0, 9)
+    g = np.linspace(-1, 1, 17)
+    u, v, w = np.meshgrid(g, g, g, indexing="ij")
+    pmax = np.abs(_poly(c, u, v, w)).max()
+    return c / pmax
+
+
+def _poly(c: np.ndarray, u, v, w):
+    return (c[0] * u + c[1] * v + c[2] * w + c[3] * u * u + c[4] * v * v + c[5] * w * w
+            + c[6] * u * v + c[7] * u * w + c[8] * v * w)
+
+
+def _normalise_params(
+    spacing=(0.293, 0.293, 1.0),
+    noise_sigma: float = 20.0,
+    bias_field: float = 0.10,
+    seed: int = 0,
+    margin_mm: float = 5.0,
+    orientation: str | np.ndarray | None = None,
+    fov_box=None,
+    ramp_mm: float = 2.0,
+    intensities: dict | None = None,
+    exact_skin: bool = True,
+) -> dict:
+    ints = dict(DEFAULT_INTENSITIES)
+    ints.update(intensities or {})
+    if isinstance(orientation, str) or orientation is None:
+        orient = orientation
+    else:
+        orient = np.asarray(orientation, float).round(12).tolist()
+    return {
+        "spacing": [float(x) for x in spacing],
+        "noise_sigma": float(noise_sigma),
+        "bias_field": float(bias_field),
+        "seed": int(seed),
+        "margin_mm": float(margin_mm),
+        "orientation": orient,
+        "fov_box": None if fov_box is None else np.asarray(fov_box, float).round(9).tolist(),
+        "ramp_mm": float(ramp_mm),
+        "intensities": {k: float(v) for k, v in sorted(ints.items())},
+        "exact_skin": bool(exact_skin),
+    }
+
+
+def synthesize_mri(
+    phantom: Phantom,
+    out_dir: str | Path,
+    *,
+    spacing: tuple[float, float, float] = (0.293, 0.293, 1.0),
+    noise_sigma: float = 20.0,
+    bias_field: float = 0.10,
+    seed: int = 0,
+    margin_mm: float = 5.0,
+    orientation: str | np.ndarray | None = None,
+    fov_box: np.ndarray | None = None,
+    ramp_mm: float = 2.0,
+    intensities: dict | None = None,
+    exact_skin: bool = True,
+    progress: bool = True,
+) -> Path:
+    """Write a synthetic T1-weighted MRI of ``phantom`` as a DICOM series (see the module doc).
+
+    Parameters
+    ----------
+    phantom : phantom with watertight ``tissue``, ``dural_sac`` and ``bones`` meshes (mri frame, mm).
+    out_dir : output folder; receives ``dicom/`` (the series) and ``mri.json``. Written atomically:
+        a failed or killed run leaves no (partial) ``out_dir``.
+    spacing : voxel size (mm) along i, j (in-plane) and k (slice direction).
+    noise_sigma : standard deviation of each Gaussian component of the Rician noise (stored units).
+    bias_field : amplitude of the multiplicative bias field (0.1 = +-10 %); 0 disables it.
+    seed : seeds the bias polynomial and the noise.
+    margin_mm : margin around the tissue block's bounding box (ignored with ``fov_box``).
+    orientation : None or ``"axial"`` (i = +x L, j = +y P, slices stacked along +z S),
+        ``"coronal"``, ``"sagittal"``, or a right-handed orthonormal 3x3 matrix whose columns are
+        the LPS directions of i, j, k (oblique).
+    fov_box : optional (2, 3) LPS box (mm) to image instead of the whole tissue block.
+    ramp_mm : width w of the partial-volume ramp (mm); keep >= 2 x the largest voxel size.
+    intensities : overrides of :data:`DEFAULT_INTENSITIES` (keys air, csf, soft_tissue, bone).
+    exact_skin : if False, the tissue/air (skin) distances are exact only on the ~1.2 mm in-plane
+        lattice and bilinearly interpolated to the voxels: about 1/3 faster on large phantoms,
+        error ~0.01 mm mean, up to ~0.4 mm at sharp edges of the block. Bones and the dural sac
+        are always exact.
+    progress : show a progress bar.
+
+    Returns
+    -------
+    Path of the DICOM series folder (``out_dir / "dicom"``); ``mri.json`` is its sibling.
+    """
+    params = _normalise_params(spacing, noise_sigma, bias_field, seed, margin_mm, orientation,
+                               fov_box, ramp_mm, intensities, exact_skin)
+    ints = params["intensities"]
+    w = params["ramp_mm"]
+    if w <= 0:
+        raise UsageError(f"ramp_mm must be positive, got {ramp_mm}")
+    if noise_sigma < 0:
+        raise UsageError(f"noise_sigma must be >= 0, got {noise_sigma}")
+    _check_watertight(phantom.name, "tissue", phantom.tissue)
+    _check_watertight(phantom.name, "dural_sac", phantom.dural_sac)
+    if not phantom.bones:
+        raise InputError(f"phantom {phantom.name}", "has no bones")
+    for lab in phantom.levels:
+        _check_watertight(phantom.name, f"bones/{lab}", phantom.bones[lab])
+
+    t0 = time.perf_counter()
+    mri_T_voxel, (ni, nj, nk) = mri_geometry(phantom, spacing=spacing, margin_mm=margin_mm,
+                                             orientation=orientation, fov_box=fov_box)
+    strides = _strides(float(min(spacing[0], spacing[1])))
+    tissue = _NarrowBandSDF(phantom.tissue, mri_T_voxel)
+    sac = _NarrowBandSDF(phantom.dural_sac, mri_T_voxel)
+    bones = [_NarrowBandSDF(phantom.bones[lab], mri_T_voxel) for lab in phantom.levels]
+    coef = _bias_coefficients(seed)
+    coef32 = coef.astype(np.float32)
+    rng = np.random.default_rng([seed, 2])
+    air, csf, soft, bone = (np.float32(ints[k]) for k in ("air", "csf", "soft_tissue", "bone"))
+    sigma = np.float32(noise_sigma)
+    half = w / 2.0
+    big = np.float32(1e6)
+    uu = (2.0 * np.arange(ni) / max(ni - 1, 1) - 1.0).astype(np.float32)[None, :]
+    vv = (2.0 * np.arange(nj) / max(nj - 1, 1) - 1.0).astype(np.float32)[:, None]
+    timing = {"distance_s": 0.0, "compose_s": 0.0}
+
+    def paste(dst: np.ndarray, got, reduce_min: bool) -> None:
+        if got is None:
+            return
+        j0, i0, vals = got
+        sub = dst[j0:j0 + vals.shape[0], i0:i0 + vals.shape[1]]
+        if reduce_min:
+            np.minimum(sub, vals, out=sub)
+        else:
+            sub[...] = vals
+
+    def slices() -> Iterator[np.ndarray]:
+        for k in range(nk):
+            ta = time.perf_counter()
+            vt = np.full((nj, ni), big, np.float32)
+            paste(vt, tissue.slice_values(k, (nj, ni), half, strides,
+                                                 interpolate_last=not exact_skin), False)
+            vc = np.full((nj, ni), big, np.float32)
+            paste(vc, sac.slice_values(k, (nj, ni), half, strides), False)
+            fc = _ramp(vc, w)
+            # bones: exact out to w (not w/2) where CSF is present, for the soft-tissue sleeve
+            band_b = np.where(fc > 0, np.float32(w), np.float32(half))
+            vb = np.full((nj, ni), big, np.float32)
+            for b in bones:
+                paste(vb, b.slice_values(k, (nj, ni), band_b, strides), True)
+            tb = time.perf_counter()
+            ft = _ramp(vt, w)
+            fb = _ramp(vb, w)
+            g = np.clip((vb - np.float32(half)) / np.float32(half), 0.0, 1.0)
+            sig = soft + g * fc * (csf - soft)
+            sig += fb * (bone - sig)
+            sig = air + ft * (sig - air)
+            if bias_field:
+                wk = np.float32(2.0 * k / max(nk - 1, 1) - 1.0)
+                sig *= np.float32(1.0) + np.float32(bias_field) * _poly(coef32, uu, vv, wk)
+            if sigma > 0:
+                n1 = rng.standard_normal((nj, ni), dtype=np.float32)
+                n2 = rng.standard_normal((nj, ni), dtype=np.float32)
+                sig = np.sqrt((sig + sigma * n1) ** 2 + (sigma * n2) ** 2)
+            tc = time.perf_counter()
+            timing["distance_s"] += tb - ta
+            timing["compose_s"] += tc - tb
+            yield sig
+
+    out_dir = Path(out_dir)
+    levels = list(phantom.levels)
+    window_lo, window_hi = ints["air"], ints["bone"] * (1 + abs(bias_field))
+    with atomic_output_dir(out_dir) as tmp:
+        files = write_dicom_series(
+            tmp / "dicom", slices(), mri_T_voxel,
+            series_description=f"T1 synthetic MRI ({phantom.name})",
+            n_slices=nk, uid_seed=f"lpguide-mri:{phantom.name}:{seed}:{_key(phantom, params)}",
+            window=((window_lo + window_hi) / 2.0, window_hi - window_lo),
+            patient_name=f"Twin^{phantom.name}", patient_id=f"TWIN-{phantom.name}"[:64],
+            progress=progress,
+        )
+        elapsed = time.perf_counter() - t0
+        info = {
+            "what": "synthetic T1-weighted MRI of a phantom (truth for scoring; the pipeline must not read this)",
+            "frame": "mri (DICOM LPS)",
+            "units": "mm",
+            "code_version": MRI_CODE_VERSION,
+            "phantom": {"name": phantom.name, "params": phantom.params, "levels": levels},
+            "params": params,
+            "series_dir": "dicom",
+            "n_files": len(files),
+            "mri_T_voxel": mri_T_voxel.tolist(),
+            "shape_ijk": [ni, nj, nk],
+            "intensity_model": {
+                "classes": ints,
+                "bone_surface_level": (ints["soft_tissue"] + ints["bone"]) / 2.0,
+                "partial_volume": "linear ramp of exact signed distance, f = clip(1/2 - d/w, 0, 1)",
+                "ramp_mm": w,
+                "soft_tissue_sleeve_mm": half,
+                "composition": "I = air + f_tissue*(I_in - air); I_in = soft + g*f_csf*(csf - soft); "
+                               "I_in += f_bone*(bone - I_in); g = clip((d_bone - w/2)/(w/2), 0, 1)",
+            },
+            "bias_field": {
+                "model": "1 + amplitude * p(u, v, w), p quadratic in normalised grid coords "
+                         "u = 2i/(ni-1)-1, v = 2j/(nj-1)-1, w = 2k/(nk-1)-1; max |p| = 1 on the cube",
+                "amplitude": float(bias_field),
+                "terms": ["u", "v", "w", "u^2", "v^2", "w^2", "uv", "uw", "vw"],
+                "coefficients": coef.tolist(),
+            },
+            "noise": {"model": "rician: |I + n1 + i*n2|, n1, n2 ~ N(0, sigma^2)",
+                      "sigma": float(noise_sigma)},
+            "timings_s": {"total": round(elapsed, 3),
+                          "distance": round(timing["distance_s"], 3),
+                          "compose_noise": round(timing["compose_s"], 3)},
+            "exact_distance_queries": int(sum(s.n_exact for s in [tissue, sac, *bones])),
+        }
+        (tmp / "mri.json").write_text(json.dumps(info, indent=2, default=_jsonable) + "\n")
+    return out_dir / "dicom"
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x))
+
+
+def _geometry_digest(phantom: Phantom) -> str:
+    h = hashlib.sha256()
+    for mesh in [phantom.tissue, phantom.dural_sac, *(phantom.bones[k] for k in phantom.levels)]:
+        h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+        h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _key(phantom: Phantom, params: dict) -> str:
+    blob = json.dumps({"name": phantom.name, "params": phantom.params, "mri": params,
+                       "code": MRI_CODE_VERSION, "geometry": _geometry_digest(phantom)},
+                      sort_keys=True, default=_jsonable)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def mri_series_cached(phantom: Phantom, cache_root: str | Path, **mri_params) -> Path:
+    """The DICOM series folder of ``synthesize_mri(phantom, ..., **mri_params)``, built once.
+
+    The cache entry ``cache_root / f"{phantom.name}-{key}"`` is keyed by a hash of the phantom's
+    name, params and mesh geometry, the (defaulted) MRI parameters and :data:`MRI_CODE_VERSION`.
+    Entries are written atomically (temporary folder, then rename), so an interrupted run never
+    leaves an entry that looks complete. ``progress`` is passed through and not part of the key.
+    """
+    progress = mri_params.pop("progress", True)
+    params = _normalise_params(**mri_params)
+    entry = Path(cache_root) / f"{phantom.name}-{_key(phantom, params)}"
+    if (entry / "mri.json").is_file() and (entry / "dicom").is_dir():
+        return entry / "dicom"
+    return synthesize_mri(phantom, entry, progress=progress, **mri_params)

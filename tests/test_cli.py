@@ -1,0 +1,82 @@
+"""The lpguide command as a user meets it: help, one-line errors, complete-or-absent outputs."""
+
+import json
+
+import pytest
+
+from tests.conftest import run_cli
+
+
+def assert_one_line_error(res, *needles):
+    """Non-zero exit, no traceback, a single stderr line naming the problem."""
+    assert res.returncode != 0
+    assert "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) >= 1 and lines[-1].startswith("lpguide: error:"), res.stderr
+    for n in needles:
+        assert n in lines[-1], (n, lines[-1])
+
+
+@pytest.mark.parametrize("args", [[], ["phantom"], ["phantom", "build"], ["phantom", "list"],
+                                  ["mri"], ["mri", "segment"], ["demo"]])
+def test_help_on_every_subcommand(args):
+    """Every subcommand answers --help with exit code 0."""
+    res = run_cli(*args, "--help")
+    assert res.returncode == 0, res.stderr
+    assert "usage: lpguide" in res.stdout
+
+
+def test_unknown_phantom_is_a_usage_error(tmp_path):
+    """An unknown phantom name exits 2 with the name, and writes nothing."""
+    out = tmp_path / "out"
+    res = run_cli("phantom", "build", "no-such-phantom", "--out", str(out))
+    assert res.returncode == 2
+    assert_one_line_error(res, "no-such-phantom")
+    assert not out.exists()
+
+
+def test_unreadable_mesh(tmp_path):
+    """A corrupt mesh file is named in a one-line error; no output folder appears."""
+    bad = tmp_path / "broken.stl"
+    bad.write_bytes(b"\x00\x01 not a mesh")
+    out = tmp_path / "out"
+    res = run_cli("phantom", "build", str(bad), "--out", str(out), "--no-mri")
+    assert_one_line_error(res, "broken.stl")
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["broken.stl"]
+
+
+def test_segment_bad_folders(tmp_path):
+    """Missing, empty and non-DICOM folders give one-line errors naming them; nothing is written."""
+    out = tmp_path / "seg"
+    res = run_cli("mri", "segment", str(tmp_path / "nope"), "--out", str(out))
+    assert_one_line_error(res, "nope")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    res = run_cli("mri", "segment", str(empty), "--out", str(out))
+    assert_one_line_error(res, "empty")
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("hello")
+    res = run_cli("mri", "segment", str(junk), "--out", str(out))
+    assert_one_line_error(res, "notes.txt")
+    assert not out.exists()
+
+
+@pytest.mark.shared_data
+def test_build_then_segment(tmp_path):
+    """phantom build writes meshes, landmarks and a DICOM series that mri segment turns into STL+PCD."""
+    ph = tmp_path / "ph"
+    res = run_cli("phantom", "build", "ssm-mean", "--voxel", "0.8,0.8,1.5", "--out", str(ph))
+    assert res.returncode == 0, res.stderr
+    for name in ["bone.stl", "skin.stl", "tissue.stl", "dural_sac.stl", "landmarks.json", "phantom.json",
+                 "bones/L2.stl", "bones/L5.stl", "mri"]:
+        assert (ph / name).exists(), name
+    assert len(list((ph / "mri").glob("*.dcm"))) > 50
+    lm = json.loads((ph / "landmarks.json").read_text())
+    assert set(lm["interspinous_targets"]) == {"L2/L3", "L3/L4", "L4/L5"}
+    seg = tmp_path / "seg"
+    res = run_cli("mri", "segment", str(ph / "mri"), "--out", str(seg))
+    assert res.returncode == 0, res.stderr
+    assert (seg / "bone.stl").stat().st_size > 1000 and (seg / "bone.pcd").stat().st_size > 1000
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folders left
