@@ -26,7 +26,9 @@ disc_height_mm: [10.5, 11.0, 11.0, 11.0, 11.0]   # at the disc centre (target 9-
 lordosis:                        # sagittal curve, concave toward posterior (+y)
   total_deg: 40.0                # L1 upper endplate to S1 upper endplate (Cobb-like, target 40-50)
   # share of the total taken by each segment L1/L2..L5/S1 (normalised); the lumbosacral
-  # junction takes the most (~18 deg), which keeps the lower interspinous windows open
+  # junction takes the most (~18 deg; ~5.7 deg per lumbar segment). Lordosis closes the gaps
+  # between the spinous tips (they converge posteriorly), so more lumbar lordosis or wider
+  # interspinous gaps make the derived spinous tip heights smaller (see spinous.min_height_mm)
   segment_weights: [0.14, 0.14, 0.14, 0.14, 0.44]
   tilt_deg: 0.0                  # extra rotation of the whole spine about x after the L1-L5
                                  # chord is made vertical (+ = caudal end moves posterior)
@@ -67,6 +69,8 @@ spinous:                         # lateral profile: quadrilateral from the lamin
   # distance between the adjacent spinous processes posterior of their laminae, in the
   # mid-sagittal plane, mm) is exactly this; L5/S1 is to the S1 median crest
 interspinous_gap_mm: [12.0, 14.0, 16.0, 18.0, 21.0]   # widens caudally, 10-30 mm
+  # with these the derived tip heights are ~17.8, 17.1, 16.1, 15.2, 15.3 mm (L1..L5); e.g.
+  # [12, 15, 18, 21, 24] gives ~17.8, 16.1, 14.1, 12.1, 11.0 mm
 
 facet:                           # articular processes and the facet (zygapophyseal) joints
   # per joint T12/L1 (superior processes of L1 only), L1/L2, L2/L3, L3/L4, L4/L5, L5/S1
@@ -106,7 +110,7 @@ sacrum:                          # S1: top of the sacrum, local frame at its bod
   ala_depth_mm: [-10.0, 22.0]    # y range of the alae
   lamina_top_z_mm: 5.0           # upper edge of the fused laminae (lower border of L5/S1 window)
   crest_tip_y_mm: 52.0           # median crest (S1 spinous tubercle) tip, local y
-  crest_top_z_mm: [-6.0, -16.0]   # crest upper edge at the lamina and at the tip, local z
+  crest_top_z_mm: [-6.0, -16.0]  # crest upper edge at the lamina and at the tip, local z
   crest_thickness_mm: 7.0
 
 mesh:
@@ -116,7 +120,8 @@ mesh:
   threads: 1                     # parts meshed in parallel threads (same result for any number)
 
 variation:                       # used only when a seed is given (numpy default_rng(seed))
-  scale_pct: 8.0                 # global size scale, uniform in [1 - 8 %, 1 + 8 %]
+  scale_pct: 8.0                 # global size scale, uniform in [1 - 8 %, 1 + 8 %] (all lengths,
+                                 # gaps and joint gaps included; about the L3 body centre)
   lordosis_pct: 25.0             # total lordosis times uniform [1 - 25 %, 1 + 25 %]
   scoliosis_cobb_deg: 10.0       # added Cobb angle, uniform in [-10, 10] deg
   disc_height_jitter_mm: 1.0     # each disc height + uniform [-1, 1] mm

@@ -80,3 +80,20 @@ def test_build_then_segment(tmp_path):
     assert res.returncode == 0, res.stderr
     assert (seg / "bone.stl").stat().st_size > 1000 and (seg / "bone.pcd").stat().st_size > 1000
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folders left
+
+
+def test_segment_corrupt_dicom(tmp_path):
+    """A truncated DICOM file in the series is named in a one-line error; no output is left."""
+    import numpy as np
+
+    from lpguide.mri.dicom_io import write_dicom_series
+
+    series = tmp_path / "series"
+    T = np.diag([0.5, 0.5, 1.0, 1.0])
+    write_dicom_series(series, np.full((4, 16, 16), 300.0, np.float32), T, series_description="t")
+    victim = sorted(series.glob("*.dcm"))[2]
+    victim.write_bytes(victim.read_bytes()[:400])
+    out = tmp_path / "seg"
+    res = run_cli("mri", "segment", str(series), "--out", str(out))
+    assert_one_line_error(res, victim.name)
+    assert not out.exists()

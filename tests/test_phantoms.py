@@ -86,3 +86,26 @@ def test_mesh_file_errors(tmp_path):
     opened.export(path)
     with pytest.raises(InputError, match="open.stl"):
         build_phantom(str(path))
+
+
+def test_kyoto_default_targets(kyoto):
+    """Default phantom: every interspinous target lies in the dural sac with a bone-free path to the skin."""
+    check_phantom(kyoto, ["L1", "L2", "L3", "L4", "L5", "S1"])
+    assert set(kyoto.landmarks.interspinous_targets) == {"L1/L2", "L2/L3", "L3/L4", "L4/L5", "L5/S1"}
+    assert set(kyoto.landmarks.alignment_centres) == {"L1", "L2", "L3", "L4"}
+
+
+def test_totalseg_ct():
+    """A real patient's CT label map becomes a phantom with valid targets where its canal closes."""
+    p = build_phantom("totalseg-ct")
+    assert p.levels == ["L1", "L2", "L3", "L4", "L5", "S1"]
+    assert len(p.landmarks.interspinous_targets) >= 3
+    check_phantom(p, p.levels)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_kyoto_seeded_variations_stay_valid(seed):
+    """Seeded variation (size, curvature, scoliosis, spacing) still gives reachable targets in the sac."""
+    p = build_phantom("kyoto-lp2a", seed=seed, overrides={"mesh": {"voxel_mm": 1.0}})
+    check_phantom(p, ["L1", "L2", "L3", "L4", "L5", "S1"])
+    assert len(p.landmarks.interspinous_targets) == 5

@@ -82,7 +82,7 @@ def _label_mesh(mask: np.ndarray, mri_T_voxel: np.ndarray, upsample: int,
     # resample on a grid ``upsample`` times finer (trilinear), coordinates in box index space
     axes = [np.arange(0, n - 1 + 1e-9, 1.0 / upsample) for n in box.shape]
     grid = np.meshgrid(*axes, indexing="ij")
-    fine = ndimage.map_coordinates(box, grid, order=1, mode="nearest").astype(np.float32)
+    fine = ndimage.map_coordinates(box, grid, order=3, mode="nearest").astype(np.float32)
     del grid
     fine[0], fine[-1], fine[:, 0], fine[:, -1], fine[:, :, 0], fine[:, :, -1] = 0, 0, 0, 0, 0, 0
     if fine.max() <= 0.5:
@@ -104,7 +104,7 @@ def labelmap_to_meshes(
     labels: dict[int, str] | list[str] | None = None,
     *,
     upsample: int = 3,
-    sigma_mm: float = 1.5,
+    sigma_mm: float = 2.5,
 ) -> dict[str, trimesh.Trimesh]:
     """Watertight surface meshes (``mri`` frame, LPS mm) of the labels of a NIfTI label map.
 
