@@ -33,11 +33,11 @@ STAGE = textwrap.dedent("""
         from sim.mri import synthesize_mri
         p = build_phantom(name)
         t0 = time.perf_counter()  # the phantom build is timed by its own stage
-        synthesize_mri(p, work / "mri", spacing=voxel, seed=0, progress=False)
-        info["slices"] = len(list((work / "mri").glob("*.dcm")))
+        series = synthesize_mri(p, work / "mri", spacing=voxel, seed=0, progress=False)
+        info["slices"] = len(list(series.glob("*.dcm")))
     elif stage == "segment":
         from lpguide.mri.segment import segment_dicom_to_files
-        r = segment_dicom_to_files(work / "mri", work / "seg", progress=False)
+        r = segment_dicom_to_files(work / "mri" / "dicom", work / "seg", progress=False)
         info["threshold"] = r["threshold"]
     elif stage == "score":
         import trimesh
