@@ -75,11 +75,12 @@ DEFAULT_MARKERS_PROBETIP = np.array(
     ]
 )
 
-#: Default size (width, height) in pixels of the cropped B-mode image (about 8 px/mm).
-DEFAULT_IMAGE_SIZE_PX = (424, 813)
+#: Default size (width, height) in pixels of the cropped B-mode image: 0.125 mm square pixels
+#: over the 53 mm field and the default 5 in depth. Set it from the real crop for the rig.
+DEFAULT_IMAGE_SIZE_PX = (424, 1016)
 
-#: Default imaging depth, mm (4 in on the console).
-DEFAULT_DEPTH_MM = 4 * MM_PER_INCH
+#: Default imaging depth, mm: 5 in on the console, the thesis' choice.
+DEFAULT_DEPTH_MM = 5 * MM_PER_INCH
 
 _METADATA_KEYS = frozenset({"units", "description", "comment", "version"})
 

@@ -57,7 +57,7 @@ import open3d as o3d
 import trimesh
 
 from lpguide.errors import InputError, UsageError
-from lpguide.io_utils import atomic_output_dir
+from lpguide.io_utils import atomic_output_dir, to_jsonable
 from lpguide.mri.dicom_io import write_dicom_series
 from sim.phantom.model import Phantom
 
@@ -520,16 +520,8 @@ def synthesize_mri(
                           "compose_noise": round(timing["compose_s"], 3)},
             "exact_distance_queries": int(sum(s.n_exact for s in [tissue, sac, *bones])),
         }
-        (tmp / "mri.json").write_text(json.dumps(info, indent=2, default=_jsonable) + "\n")
+        (tmp / "mri.json").write_text(json.dumps(info, indent=2, default=to_jsonable) + "\n")
     return out_dir / "dicom"
-
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(type(x))
 
 
 def _geometry_digest(phantom: Phantom) -> str:
@@ -543,7 +535,7 @@ def _geometry_digest(phantom: Phantom) -> str:
 def _key(phantom: Phantom, params: dict) -> str:
     blob = json.dumps({"name": phantom.name, "params": phantom.params, "mri": params,
                        "code": MRI_CODE_VERSION, "geometry": _geometry_digest(phantom)},
-                      sort_keys=True, default=_jsonable)
+                      sort_keys=True, default=to_jsonable)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -23,8 +23,9 @@ import numpy as np
 import trimesh
 import yaml
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_PARAMS_PATH = REPO_ROOT / "phantoms" / "kyoto-lp2a.yaml"
+from lpguide.paths import PHANTOMS_DIR, REPO_ROOT
+
+DEFAULT_PARAMS_PATH = PHANTOMS_DIR / "kyoto-lp2a.yaml"
 LUMBAR = ("L1", "L2", "L3", "L4", "L5")
 LEVELS = (*LUMBAR, "S1")
 _BLOCK = 4  # fine voxels per coarse block edge (narrow-band evaluation)

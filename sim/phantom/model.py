@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from lpguide.io_utils import to_jsonable
 from lpguide.landmarks import Landmarks, level_sort_key
 
 
@@ -67,12 +68,4 @@ class Phantom:
         self.landmarks.save(out / "landmarks.json")
         meta = {"name": self.name, "frame": "mri (DICOM LPS)", "units": "mm",
                 "levels": self.levels, "params": self.params}
-        (out / "phantom.json").write_text(json.dumps(meta, indent=2, default=_jsonable) + "\n")
-
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(type(x))
+        (out / "phantom.json").write_text(json.dumps(meta, indent=2, default=to_jsonable) + "\n")
