@@ -324,7 +324,7 @@ def compute_landmarks(
         m = bones[k]
         if k != "S1":
             lm.spinous_tips[k] = spinous_tip(m)
-        if k in ("L1", "L2", "L3", "L4"):
+        if k != "S1":  # the thesis captures L1-L4; every lumbar level gets one
             lm.alignment_centres[k] = alignment_centre(scene, i, m, midline_x(m))
     cones: dict[str, float] = {}
     cen = dict(zip(canal.levels, canal.centres))

@@ -31,7 +31,7 @@ class Landmarks:
     spinous_tips : dict label -> (3,) the most posterior point of each spinous process.
     alignment_centres : dict label -> (3,) centroid of the posterior, ultrasound-visible bone
         surface of the vertebra within the probe's 53 mm footprint (the thesis' initial-alignment
-        points, L1-L4).
+        points; the thesis captures L1-L4, every lumbar level present gets one).
     interspinous_targets : dict "L3/L4" -> (3,) midline points inside the dural sac between
         adjacent spinous processes, each with a bone-free straight path to the skin.
     midline_points : (N, 3) canal centre points, cranial to caudal (the midline axis).

@@ -44,7 +44,7 @@ def test_visible_human(visible_human):
     ext = visible_human.bone_mesh().extents
     assert 150 < ext[2] < 350  # mm, not metres
     assert set(visible_human.landmarks.interspinous_targets) == {"L1/L2", "L2/L3", "L3/L4", "L4/L5", "L5/S1"}
-    assert set(visible_human.landmarks.alignment_centres) == {"L1", "L2", "L3", "L4"}
+    assert set(visible_human.landmarks.alignment_centres) == {"L1", "L2", "L3", "L4", "L5"}
 
 
 def test_ssm_mean(ssm_mean):
@@ -92,7 +92,7 @@ def test_kyoto_default_targets(kyoto):
     """Default phantom: every interspinous target lies in the dural sac with a bone-free path to the skin."""
     check_phantom(kyoto, ["L1", "L2", "L3", "L4", "L5", "S1"])
     assert set(kyoto.landmarks.interspinous_targets) == {"L1/L2", "L2/L3", "L3/L4", "L4/L5", "L5/S1"}
-    assert set(kyoto.landmarks.alignment_centres) == {"L1", "L2", "L3", "L4"}
+    assert set(kyoto.landmarks.alignment_centres) == {"L1", "L2", "L3", "L4", "L5"}
 
 
 def test_totalseg_ct():

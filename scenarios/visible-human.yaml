@@ -1,0 +1,3 @@
+# visible-human: differs from scenarios/default.yaml only in these keys; the rest take their defaults.
+phantom:
+  name: visible-human

@@ -1,0 +1,225 @@
+"""Scenario files: one YAML file describes one simulated experiment; validated on load.
+
+Every key, its type, its allowed values and its default live in :data:`SPEC`, the one place where
+defaults are documented (``lpguide scenario defaults`` prints them). Unknown keys are errors, not
+silently ignored; every error names the key, its value and what is allowed, and exits with code 2.
+
+Sections: ``seed``, ``phantom``, ``placement``, ``mri``, ``ultrasound``, ``tracking``, ``protocol``,
+``motion``, ``pipeline`` (key names shared with the sweeps: ``ultrasound.depth_in``, ``.gain``,
+``.frequency_mhz``, ``.lines``, ``tracking.marker_noise_mm``, ``.rate_hz``, ``.latency_ms``,
+``.occlusion_rate``, ``protocol.dynamic_frames``, ...).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from lpguide.errors import InputError, UsageError
+
+
+@dataclass(frozen=True)
+class Key:
+    """One scenario key: default, type, and the allowed range or choices; ``doc`` says what it is."""
+
+    default: Any
+    type: type | tuple[type, ...]
+    doc: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple | None = None
+    length: int | None = None  # for lists: required length
+    nullable: bool = False
+
+
+NUM = (int, float)
+SPEC: dict[str, Key] = {
+    "seed": Key(0, int, "master seed; every random draw of the run is derived from it", lo=0),
+    # phantom
+    "phantom.name": Key("kyoto-lp2a", str, "kyoto-lp2a | visible-human | ssm-mean | totalseg-ct | a mesh file path"),
+    "phantom.seed": Key(None, int, "anatomical variation seed (kyoto-lp2a); null = nominal", lo=0, nullable=True),
+    "phantom.skin_depth_mm": Key(20.0, NUM, "skin to spinous tips (15-30 normal habitus, 50-80 obese)", lo=3, hi=120),
+    "phantom.scoliosis_cobb_deg": Key(0.0, NUM, "lateral curve of the kyoto-lp2a spine, deg", lo=-40, hi=40),
+    "phantom.levels": Key(None, list, "level names of a mesh file's parts, cranial first", nullable=True),
+    # placement: world_T_mri at t = 0
+    # default: the phantom lies prone on a table, its back (mri +y) up (Vicon world +z), 900 mm up
+    "placement.translation_mm": Key([0.0, 0.0, 900.0], list, "world position of the mri origin, mm", length=3),
+    "placement.rotation_deg": Key([90.0, 0.0, 0.0], list, "world_R_mri as extrinsic xyz Euler angles, deg", length=3),
+    "placement.random_translation_mm": Key(0.0, NUM, "extra seeded random translation up to this, mm", lo=0, hi=500),
+    "placement.random_rotation_deg": Key(0.0, NUM, "extra seeded random rotation up to this, deg", lo=0, hi=180),
+    # mri
+    "mri.voxel_mm": Key([0.293, 0.293, 1.0], list, "MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)", length=3),
+    "mri.noise_sigma": Key(20.0, NUM, "Rician noise sigma (soft tissue reads 600, bone 1200)", lo=0, hi=400),
+    "mri.bias_field": Key(0.10, NUM, "bias field amplitude (fraction, +-)", lo=0, hi=0.5),
+    # ultrasound (GE Logiq E9 with the 9L probe)
+    "ultrasound.depth_in": Key(5, int, "console depth setting, inches (thesis: 5)", choices=(4, 5, 6)),
+    "ultrasound.gain": Key(60, NUM, "console gain 0-100 (thesis: 60)", lo=0, hi=100),
+    "ultrasound.frequency_mhz": Key(6.0, NUM, "centre frequency, MHz (9L: 3-8)", lo=3, hi=8),
+    "ultrasound.lines": Key(256, int, "scan lines across the 53 mm field", lo=16, hi=1024),
+    "ultrasound.samples": Key(1000, int, "axial samples per line", lo=64, hi=4096),
+    "ultrasound.dynamic_range_db": Key(60.0, NUM, "log-compression dynamic range, dB", lo=20, hi=120),
+    "ultrasound.tgc_db": Key([0.0] * 8, list, "time-gain compensation sliders, dB, shallow to deep", length=8),
+    "ultrasound.speckle": Key(1.0, NUM, "scatterer strength relative to the default", lo=0, hi=10),
+    "ultrasound.noise_floor": Key(1.0, NUM, "electronic noise relative to the default", lo=0, hi=100),
+    "ultrasound.reverberation": Key(0.0, NUM, "reverberation strength (0 = off)", lo=0, hi=1),
+    # tracking (Vicon, three markers on the probe cuff)
+    "tracking.marker_noise_mm": Key(0.15, NUM, "Gaussian noise per marker per axis, mm (Vicon static accuracy)", lo=0, hi=20),
+    "tracking.rate_hz": Key(100.0, NUM, "tracker rate, Hz", lo=1, hi=2000),
+    "tracking.latency_ms": Key(0.0, NUM, "tracker clock offset against the video, ms", lo=-1000, hi=1000),
+    "tracking.occlusion_rate": Key(0.0, NUM, "fraction of marker samples occluded", lo=0, hi=0.9),
+    # protocol
+    "protocol.frame_rate_hz": Key(0.5, NUM, "screen capture rate, frames/s (thesis: 0.5)", lo=0.01, hi=120),
+    "protocol.registration_sweep": Key(True, bool, "run the horizontal registration sweep L1 -> L5"),
+    "protocol.landmark_captures": Key(["L1", "L2", "L3", "L4"], list, "levels with a landmark capture (thesis: L1-L4); [] = none"),
+    "protocol.dynamic_frames": Key(44, int, "frames of the vertical dynamic sweep (thesis: 44)", lo=0, hi=10000),
+    "protocol.pairing": Key("latest", str, "pose for each frame: the thesis' latest sample, or interpolated", choices=("latest", "interpolate")),
+    # motion: the true world_T_mri(t)
+    "motion.drift_mm_per_min": Key(0.0, NUM, "slow patient drift, mm/min", lo=0, hi=100),
+    "motion.drift_deg_per_min": Key(0.0, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
+    "motion.breathing_amplitude_mm": Key(0.0, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
+    "motion.breathing_period_s": Key(4.0, NUM, "breathing period, s", lo=0.5, hi=30),
+    # pipeline
+    "pipeline.edge_method": Key("auto", str, "bone edge method", choices=("auto", "thesis", "dp", "phase", "canny", "threshold")),
+    "pipeline.registration": Key("thesis", str, "registration variant", choices=("thesis", "robust", "landmark-free")),
+    "pipeline.local_optimisation": Key("in-plane", str, "per-frame refinement", choices=("off", "in-plane", "6dof")),
+}
+SECTIONS = sorted({k.split(".")[0] for k in SPEC if "." in k})
+
+
+def defaults() -> dict:
+    """The default scenario as a nested dict."""
+    out: dict = {}
+    for path, key in SPEC.items():
+        _set(out, path, copy.deepcopy(key.default))
+    return out
+
+
+def _set(d: dict, path: str, value: Any) -> None:
+    *head, last = path.split(".")
+    for h in head:
+        d = d.setdefault(h, {})
+    d[last] = value
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, dict) and path in SECTIONS:
+            out.update(_flatten(v, path + "."))
+        else:
+            out[path] = v
+    return out
+
+
+def _allowed(key: Key) -> str:
+    if key.choices:
+        return "one of " + ", ".join(map(str, key.choices))
+    t = key.type if isinstance(key.type, tuple) else (key.type,)
+    names = "number" if set(t) == {int, float} else "/".join(x.__name__ for x in t)
+    if key.length:
+        names = f"a list of {key.length} numbers"
+    rng = ""
+    if key.lo is not None and key.hi is not None:
+        rng = f" in [{key.lo}, {key.hi}]"
+    elif key.lo is not None:
+        rng = f" >= {key.lo}"
+    elif key.hi is not None:
+        rng = f" <= {key.hi}"
+    return names + rng + (" or null" if key.nullable else "")
+
+
+def _check(path: str, value: Any, where: str) -> Any:
+    key = SPEC[path]
+
+    def bad(why: str = "") -> UsageError:
+        return UsageError(f"{where}: {path} = {value!r}{': ' + why if why else ''} (allowed: {_allowed(key)})")
+
+    if value is None:
+        if key.nullable:
+            return None
+        raise bad("must be set")
+    if key.type is bool:
+        if not isinstance(value, bool):
+            raise bad("wrong type")
+        return value
+    if isinstance(value, bool) or not isinstance(value, key.type):
+        raise bad("wrong type")
+    if key.choices is not None and value not in key.choices:
+        raise bad("not allowed")
+    if isinstance(value, list):
+        if key.length is not None:
+            if len(value) != key.length or not all(isinstance(x, NUM) and not isinstance(x, bool) for x in value):
+                raise bad("wrong length or not numbers")
+            return [float(x) for x in value]
+        return list(value)
+    if isinstance(value, NUM):
+        if key.lo is not None and value < key.lo or key.hi is not None and value > key.hi:
+            raise bad("out of range")
+    return value
+
+
+def validate(raw: dict, where: str = "scenario") -> dict:
+    """Check a (partial) scenario dict and fill in the defaults; raises UsageError naming the key."""
+    if not isinstance(raw, dict):
+        raise UsageError(f"{where}: a scenario must be a mapping of keys, got {type(raw).__name__}")
+    for s in SECTIONS:
+        if s in raw and not isinstance(raw[s], dict):
+            raise UsageError(f"{where}: {s} = {raw[s]!r}: must be a mapping of keys")
+    out = defaults()
+    for path, value in _flatten(raw).items():
+        if path not in SPEC:
+            section = path.split(".")[0]
+            if section in SECTIONS:
+                known = sorted(k for k in SPEC if k.startswith(section + "."))
+            else:
+                known = sorted([k for k in SPEC if "." not in k] + SECTIONS)
+            raise UsageError(f"{where}: unknown key '{path}' (known: {', '.join(known)})")
+        _set(out, path, _check(path, value, where))
+    for lvl in out["protocol"]["landmark_captures"]:
+        if lvl not in ("L1", "L2", "L3", "L4", "L5"):
+            raise UsageError(f"{where}: protocol.landmark_captures contains {lvl!r} (allowed: L1..L5)")
+    return out
+
+
+def load_scenario(path: str | Path) -> dict:
+    """Read and validate a scenario YAML file (defaults filled in)."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, "no such scenario file") from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputError(path, f"not valid YAML{at}") from None
+    return validate(raw or {}, where=str(path))
+
+
+def describe_defaults() -> str:
+    """A table of every key with its default and what is allowed (for ``--help`` and docs)."""
+    rows = [(p, repr(k.default), _allowed(k), k.doc) for p, k in SPEC.items()]
+    w0, w1 = max(len(r[0]) for r in rows), max(len(r[1]) for r in rows)
+    return "\n".join(f"{a:<{w0}}  {b:<{w1}}  {d} ({c})" for a, b, c, d in rows)
+
+
+def render_yaml(values: dict | None = None) -> str:
+    """A complete scenario file with every key and its documentation as comments."""
+    values = values or defaults()
+    flat = _flatten(values)
+    lines = ["# lpguide scenario: every key with its default; see sim/scenario.py (SPEC).", ""]
+    section = None
+    for path, key in SPEC.items():
+        head, _, name = path.rpartition(".")
+        if head != section and head:
+            lines.append(f"{head}:")
+            section = head
+        indent = "  " if head else ""
+        text = yaml.safe_dump(flat[path], default_flow_style=True).strip()
+        text = text.removesuffix("...").strip()
+        lines.append(f"{indent}{name or path}: {text}  # {key.doc}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,50 @@
+"""Scenario files: defaults in one place, every file valid, bad keys named with exit code 2."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lpguide.errors import UsageError
+from lpguide.paths import SCENARIOS_DIR
+from sim.scenario import defaults, load_scenario, render_yaml, validate
+
+
+def test_default_file_is_the_defaults():
+    """scenarios/default.yaml spells out exactly the documented defaults."""
+    assert load_scenario(SCENARIOS_DIR / "default.yaml") == defaults()
+    assert (SCENARIOS_DIR / "default.yaml").read_text() == render_yaml()
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS_DIR.glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_shipped_scenario_is_valid(path):
+    """Every scenario in scenarios/ loads."""
+    load_scenario(path)
+
+
+@pytest.mark.parametrize("raw, needle", [
+    ({"ultrasound": {"gainn": 60}}, "unknown key 'ultrasound.gainn'"),
+    ({"bogus": 1}, "unknown key 'bogus'"),
+    ({"ultrasound": {"gain": 140}}, "ultrasound.gain = 140: out of range"),
+    ({"ultrasound": {"depth_in": 7}}, "ultrasound.depth_in = 7: not allowed"),
+    ({"tracking": {"rate_hz": "fast"}}, "tracking.rate_hz = 'fast': wrong type"),
+    ({"protocol": {"registration_sweep": 1}}, "protocol.registration_sweep = 1: wrong type"),
+    ({"mri": {"voxel_mm": [0.3, 0.3]}}, "mri.voxel_mm"),
+    ({"tracking": 3}, "tracking = 3"),
+])
+def test_invalid_scenarios_name_the_key(raw, needle):
+    """Unknown keys, wrong types and out-of-range values raise UsageError (exit 2) naming the key."""
+    with pytest.raises(UsageError) as err:
+        validate(raw, "s.yaml")
+    assert needle in str(err.value) and err.value.exit_code == 2
+    assert "\n" not in str(err.value)
+
+
+def test_partial_file_takes_defaults(tmp_path):
+    """A file with one key differs from the defaults in that key only."""
+    p = Path(tmp_path) / "s.yaml"
+    p.write_text(yaml.safe_dump({"tracking": {"marker_noise_mm": 0.5}}))
+    s = load_scenario(p)
+    d = defaults()
+    d["tracking"]["marker_noise_mm"] = 0.5
+    assert s == d
