@@ -1,0 +1,90 @@
+"""Every frame and pose source keeps the written contract of lpguide.hardware.protocols."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lpguide.dataset import DatasetFrameSource, DatasetPoseSource, DatasetWriter
+from lpguide.hardware.contract import ContractViolation, check_frame_source, check_pose_source
+from lpguide.hardware.types import ScreenFrame
+from lpguide.hardware.uvc import UVCFrameSource
+from lpguide.hardware.vicon import ViconPoseSource
+from tests.fakes import (
+    FakeViconSDK,
+    ListFrameSource,
+    draw_frame,
+    fake_capture_factory,
+    make_sample,
+    marker_positions,
+    scripted_frames,
+)
+
+
+def _small_dataset(path):
+    """Six frames: the first without a pose, one with marker P2 occluded, one repeated sample."""
+    with DatasetWriter(path, ("P1", "P2", "P3"), {"settings": {}}) as w:
+        w.append(ScreenFrame(draw_frame(0, 32, 24), 0.0, 0), None)
+        for i in range(1, 6):
+            k = min(i, 4)  # rows 4 and 5 share tracker sample 4
+            occ = [False, i == 2, False]
+            w.append(
+                ScreenFrame(draw_frame(i, 32, 24), 0.1 * i, i),
+                make_sample(100 + k, 0.1 * k - 0.01, marker_positions(k), occ),
+            )
+    return path
+
+
+FRAME_SOURCES = {
+    "uvc-fake": lambda tmp: UVCFrameSource(
+        0, 64, 48, 30, capture_factory=fake_capture_factory(rate_hz=300), read_timeout_s=1.0
+    ),
+    "dataset": lambda tmp: DatasetFrameSource(_small_dataset(tmp / "ds")),
+}
+POSE_SOURCES = {
+    "vicon-fake": lambda tmp: ViconPoseSource(
+        sdk_module=FakeViconSDK(scripted_frames(8, occluded=[(1, "P2"), (3, "P1")], repeats=[2])),
+        poll_timeout_s=0.2,
+    ),
+    "vicon-fake-live": lambda tmp: ViconPoseSource(sdk_module=FakeViconSDK(forever=True)),
+    "dataset": lambda tmp: DatasetPoseSource(_small_dataset(tmp / "ds")),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(FRAME_SOURCES))
+def test_frame_source_contract(kind, tmp_path):
+    """Each frame source keeps the FrameSource contract."""
+    frames = check_frame_source(FRAME_SOURCES[kind](tmp_path), n=8)
+    assert len(frames) >= 6
+
+
+@pytest.mark.parametrize("kind", sorted(POSE_SOURCES))
+def test_pose_source_contract(kind, tmp_path):
+    """Each pose source keeps the PoseSource contract (occluded rows NaN, numbers increasing)."""
+    samples = check_pose_source(POSE_SOURCES[kind](tmp_path), n=8)
+    assert len(samples) >= 6
+
+
+def test_contract_catches_a_broken_source():
+    """The checker itself fails a source whose timestamps do not increase."""
+    with pytest.raises(ContractViolation, match="does not increase"):
+        check_frame_source(ListFrameSource([0.0, 0.1, 0.1]), n=3)
+
+
+def test_contract_catches_nan_outside_occlusion():
+    """The checker fails a pose source reporting NaN for a visible marker."""
+
+    class Bad:
+        def read(self):
+            s = make_sample(1, 0.0, np.zeros((3, 3)))
+            s.positions_mm[0, 0] = np.nan
+            return s
+
+        def describe(self):
+            return {"kind": "bad", "marker_names": ["P1", "P2", "P3"]}
+
+        def close(self):
+            pass
+
+    with pytest.raises(ContractViolation, match="visible rows must be finite"):
+        check_pose_source(Bad(), n=1)
