@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -62,6 +60,46 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, type=Path, help="output folder (replaced only on success)")
     s.add_argument("--threshold", type=float, default=None, help="bone intensity threshold (default: automatic)")
 
+    sm = sub.add_parser("simulate", help="simulate a scenario into a dataset (the twin through the real recorder)",
+                        description="Simulate SCENARIO (YAML; see scenarios/ and 'lpguide scenario defaults') into "
+                                    "DATASET: images/, poses.csv, session.json, phantom/ (MRI DICOM + landmarks) "
+                                    "and the truth sidecar truth/ (never read by the pipeline).")
+    sm.add_argument("scenario", type=Path, help="scenario YAML file, e.g. scenarios/default.yaml")
+    sm.add_argument("--out", required=True, type=Path, help="dataset folder (replaced only on success)")
+    sm.add_argument("--no-mri", action="store_true", help="skip the phantom's synthetic MRI")
+
+    rc = sub.add_parser("record", help="record frames paired with tracker poses into a dataset",
+                        description="Pair a frame source with a pose source and record the dataset layout of "
+                                    "conventions.md. Sources: rig[:DEVICE|HOST], sim[:SCENARIO], replay:PATH "
+                                    "(a dataset folder or a PLUS .igs.mha/.seq.nrrd file).")
+    rc.add_argument("--frames", required=True, help="rig[:DEVICE] | sim[:SCENARIO.yaml] | replay:PATH")
+    rc.add_argument("--poses", required=True, help="rig[:HOST[:PORT]] | sim[:SCENARIO.yaml] | replay:PATH")
+    rc.add_argument("--out", required=True, type=Path, help="new dataset folder")
+    rc.add_argument("--pairing", choices=("latest", "interpolate"), default="latest",
+                    help="latest: the newest pose at each frame (the thesis' rule); interpolate: between the bracketing samples")
+    rc.add_argument("--max-frames", type=int, default=None, help="stop after N frames (default: until the source ends or Ctrl-C)")
+    rc.add_argument("--calibration", type=Path, default=None, help="probe calibration file (JSON/YAML) stored in session.json")
+
+    ins = sub.add_parser("inspect", help="counts, rates, gaps, occlusions and time offsets of a dataset",
+                         description="Summarise a recorded dataset: counts, frame and tracker rates, gaps, "
+                                     "occlusions per marker, frame-pose time offsets.")
+    ins.add_argument("dataset", type=Path)
+    ins.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    ex = sub.add_parser("export-plus", help="export a dataset as a PLUS sequence file (3D Slicer opens it)",
+                        description="Write the dataset's B-mode images (cropped from the screens) with per-frame "
+                                    "ProbeToTracker, ImageToProbe and ImageToTracker transforms as a PLUS sequence "
+                                    "file (.igs.mha or .seq.nrrd).")
+    ex.add_argument("dataset", type=Path)
+    ex.add_argument("--out", required=True, type=Path, help="output .igs.mha or .seq.nrrd file")
+
+    sc = sub.add_parser("scenario", help="scenario files: print the defaults, check a file")
+    scs = sc.add_subparsers(dest="scenario_command", metavar="SUBCOMMAND", required=True)
+    scs.add_parser("defaults", help="every scenario key with its default and allowed values",
+                   description="Print every scenario key with its default and what is allowed.")
+    chk = scs.add_parser("check", help="validate a scenario file", description="Validate a scenario file (exit 2 naming the bad key).")
+    chk.add_argument("scenario", type=Path)
+
     d = sub.add_parser("demo", help="the main job: run what exists end to end and print a summary",
                        description="Build the default phantom (kyoto-lp2a), write its MRI, segment it back and "
                                    "print the surface error against the true bone mesh.")
@@ -83,41 +121,20 @@ def build_phantom_dir(name: str, out: Path, *, seed=None, skin_depth=None, level
                       voxel=(0.293, 0.293, 1.0), with_mri=True, mri_seed=0) -> dict:
     """Build a phantom into ``out`` atomically; returns a summary (timings in s)."""
     from lpguide.io_utils import atomic_output_dir
-    from lpguide.paths import cache_dir
+    from sim.phantom.export import export_phantom
     from sim.phantom.library import build_phantom
 
     overrides = {"tissue": {"skin_depth_mm": skin_depth}} if skin_depth is not None else None
     t0 = time.perf_counter()
     _say(f"building phantom {name} ...")
     phantom = build_phantom(name, seed=seed, overrides=overrides, levels=levels)
-    t_build = time.perf_counter() - t0
-    summary = {"phantom": phantom.name, "levels": phantom.levels, "build_s": round(t_build, 2),
+    summary = {"phantom": phantom.name, "levels": phantom.levels,
+               "build_s": round(time.perf_counter() - t0, 2),
                "target_cone_half_angle_deg": phantom.params.get("target_cone_half_angle_deg")}
     with atomic_output_dir(out) as tmp:
-        phantom.save(tmp)
-        if with_mri:
-            from sim.mri import mri_series_cached
-
-            t1 = time.perf_counter()
-            _say(f"writing synthetic MRI (voxel {voxel[0]} x {voxel[1]} x {voxel[2]} mm) ...")
-            series = mri_series_cached(phantom, cache_dir() / "mri", spacing=voxel, seed=mri_seed)
-            _link_or_copy_tree(series, tmp / "mri")
-            shutil.copy2(series.parent / "mri.json", tmp / "mri.json")
-            summary["mri_s"] = round(time.perf_counter() - t1, 2)
+        summary.update(export_phantom(phantom, tmp, voxel=voxel, mri_seed=mri_seed, with_mri=with_mri))
         (tmp / "build.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _link_or_copy_tree(src: Path, dst: Path) -> None:
-    """Copy a folder of cached files, hard-linking them where the file system allows."""
-
-    def link(a, b):
-        try:
-            os.link(a, b)
-        except OSError:
-            shutil.copy2(a, b)
-
-    shutil.copytree(src, dst, copy_function=link)
 
 
 def cmd_phantom_build(args: argparse.Namespace) -> int:
@@ -139,6 +156,74 @@ def cmd_mri_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from sim.scenario import load_scenario
+    from sim.session import simulate_scenario
+
+    summary = simulate_scenario(load_scenario(args.scenario), args.out, with_mri=not args.no_mri)
+    print(f"dataset written to {args.out}: {summary['n_frames']} frames "
+          f"({summary['n_frames_registration']} registration, {summary['n_frames_dynamic']} dynamic), "
+          f"landmark captures {', '.join(summary['landmark_frames']) or 'none'}; truth in {args.out / 'truth'}")
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from lpguide.calibration import ProbeCalibration
+    from lpguide.recorder import record
+    from lpguide_cli.sources import frame_source, pose_source
+
+    session = {}
+    if args.calibration is not None:
+        session["calibration"] = ProbeCalibration.load(args.calibration)
+    frames = frame_source(args.frames)
+    try:
+        poses = pose_source(args.poses)
+        if args.calibration is None and getattr(frames, "calibration", None) is not None:
+            session["calibration"] = frames.calibration
+        try:
+            summary = record(frames, poses, args.out, pairing=args.pairing, max_frames=args.max_frames,
+                             session=session)
+        finally:
+            poses.close()
+    finally:
+        frames.close()
+    print(f"recorded {summary['n_frames']} frames into {args.out} ({summary['stopped_by']}; "
+          f"{summary['n_frames_without_pose']} without pose)")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from lpguide.recorder import format_inspection, inspect_dataset
+
+    info = inspect_dataset(args.dataset)
+    print(json.dumps(info, indent=2, default=str) if args.json else format_inspection(info))
+    return 0
+
+
+def cmd_export_plus(args: argparse.Namespace) -> int:
+    from lpguide.export import export_plus_sequence
+
+    info = export_plus_sequence(args.dataset, args.out)
+    print(f"PLUS sequence written to {args.out}: {info['n_frames']} frames {info['size_px'][0]}x{info['size_px'][1]} px, "
+          f"{info['n_frames_invalid']} without a valid pose")
+    return 0
+
+
+def cmd_scenario_defaults(args: argparse.Namespace) -> int:
+    from sim.scenario import describe_defaults
+
+    print(describe_defaults())
+    return 0
+
+
+def cmd_scenario_check(args: argparse.Namespace) -> int:
+    from sim.scenario import load_scenario
+
+    load_scenario(args.scenario)
+    print(f"{args.scenario}: valid")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from lpguide_cli.demo import run_demo
 
@@ -153,6 +238,12 @@ COMMANDS = {
     ("phantom", "list"): cmd_phantom_list,
     ("phantom", "build"): cmd_phantom_build,
     ("mri", "segment"): cmd_mri_segment,
+    ("simulate", None): cmd_simulate,
+    ("record", None): cmd_record,
+    ("inspect", None): cmd_inspect,
+    ("export-plus", None): cmd_export_plus,
+    ("scenario", "defaults"): cmd_scenario_defaults,
+    ("scenario", "check"): cmd_scenario_check,
     ("demo", None): cmd_demo,
 }
 
@@ -160,7 +251,7 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns the process exit code."""
     args = build_parser().parse_args(argv)
-    key = (args.command, getattr(args, f"{args.command}_command", None))
+    key = (args.command, getattr(args, f"{args.command.replace('-', '_')}_command", None))
     try:
         return COMMANDS[key](args)
     except LpguideError as err:

@@ -97,3 +97,37 @@ def test_segment_corrupt_dicom(tmp_path):
     res = run_cli("mri", "segment", str(series), "--out", str(out))
     assert_one_line_error(res, victim.name)
     assert not out.exists()
+
+
+def test_invalid_scenario_exits_2_naming_the_key(tmp_path):
+    """simulate with an unknown key, a wrong type or a value out of range exits 2 and names the key."""
+    for body, needle in [("ultrasound:\n  gainn: 3\n", "ultrasound.gainn"),
+                         ("tracking:\n  rate_hz: fast\n", "tracking.rate_hz"),
+                         ("ultrasound:\n  depth_in: 9\n", "ultrasound.depth_in")]:
+        scen = tmp_path / "bad.yaml"
+        scen.write_text(body)
+        out = tmp_path / "ds"
+        res = run_cli("simulate", str(scen), "--out", str(out))
+        assert res.returncode == 2
+        assert_one_line_error(res, needle)
+        assert not out.exists()
+
+
+def test_missing_hardware_is_one_line(tmp_path):
+    """record with no capture device or no Vicon SDK says what is missing, without a traceback."""
+    res = run_cli("record", "--frames", "rig:/dev/no-such-video", "--poses", "rig", "--out", str(tmp_path / "r"))
+    assert_one_line_error(res, "no-such-video")
+    ds = tmp_path / "ds"
+    (ds / "images").mkdir(parents=True)
+    res = run_cli("record", "--frames", f"replay:{ds}", "--poses", "rig", "--out", str(tmp_path / "r"))
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+
+
+def test_inspect_malformed_csv(tmp_path):
+    """inspect on a dataset whose poses.csv lacks columns names the file and the column."""
+    ds = tmp_path / "ds"
+    (ds / "images").mkdir(parents=True)
+    (ds / "session.json").write_text('{"marker_names": ["P1", "P2", "P3"]}')
+    (ds / "poses.csv").write_text("frame,image_file\n0,images/000000.png\n")
+    res = run_cli("inspect", str(ds))
+    assert_one_line_error(res, "poses.csv")

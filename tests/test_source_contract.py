@@ -35,13 +35,41 @@ def _small_dataset(path):
     return path
 
 
+def _sim_sources(tmp):
+    """The twin's pair for a small scenario (built once per test process)."""
+    from sim.scenario import validate
+    from sim.session import sim_sources
+
+    if "sim" not in _SIM:
+        _SIM["sim"] = validate({"phantom": {"name": "ssm-mean"},
+                                "protocol": {"registration_sweep": False, "dynamic_frames": 8},
+                                "tracking": {"occlusion_rate": 0.1}})
+    return sim_sources(_SIM["sim"])
+
+
+def _plus(kind):
+    from lpguide.hardware.plus_replay import PlusFrameSource, PlusPoseSource
+    from lpguide.paths import shared_data_dir
+
+    path = shared_data_dir() / "plus-spine-us" / "SpinePhantomFreehand.igs.mha"
+    if not path.is_file():
+        pytest.skip(f"shared data not found: {path}")
+    return PlusFrameSource(path) if kind == "frames" else PlusPoseSource(path)
+
+
+_SIM: dict = {}
+
 FRAME_SOURCES = {
+    "sim": lambda tmp: _sim_sources(tmp)[0],
+    "plus-replay": lambda tmp: _plus("frames"),
     "uvc-fake": lambda tmp: UVCFrameSource(
         0, 64, 48, 30, capture_factory=fake_capture_factory(rate_hz=300), read_timeout_s=1.0
     ),
     "dataset": lambda tmp: DatasetFrameSource(_small_dataset(tmp / "ds")),
 }
 POSE_SOURCES = {
+    "sim": lambda tmp: _sim_sources(tmp)[1],
+    "plus-replay": lambda tmp: _plus("poses"),
     "vicon-fake": lambda tmp: ViconPoseSource(
         sdk_module=FakeViconSDK(scripted_frames(8, occluded=[(1, "P2"), (3, "P1")], repeats=[2])),
         poll_timeout_s=0.2,

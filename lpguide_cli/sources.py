@@ -1,0 +1,82 @@
+"""Turn ``--frames`` / ``--poses`` specifications into sources (rig, twin or replay).
+
+``--frames``: ``rig`` or ``rig:DEVICE`` (UVC capture card, index or /dev path; default 0),
+``sim`` or ``sim:SCENARIO.yaml`` (the twin's screen grabber), ``replay:PATH`` (a recorded
+dataset folder or a PLUS sequence file ``.igs.mha`` / ``.seq.mha`` / ``.seq.nrrd``).
+
+``--poses``: ``rig`` or ``rig:HOST[:PORT]`` (Vicon DataStream, default localhost:801),
+``sim`` or ``sim:SCENARIO.yaml`` (the twin's Vicon), ``replay:PATH`` (as above).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lpguide.errors import UsageError
+
+PLUS_SUFFIXES = (".mha", ".mhd", ".nrrd", ".nhdr")
+
+
+def _split(spec: str, what: str) -> tuple[str, str | None]:
+    kind, _, arg = spec.partition(":")
+    if kind not in ("rig", "sim", "replay"):
+        raise UsageError(f"--{what} {spec!r}: expected rig[:...], sim[:SCENARIO] or replay:PATH")
+    if kind == "replay" and not arg:
+        raise UsageError(f"--{what} {spec!r}: replay needs a path, e.g. replay:data/session1")
+    return kind, arg or None
+
+
+_SIM_CACHE: dict[str, tuple] = {}
+
+
+def _sim_pair(scenario_path: str | None):
+    """The twin's frame and pose sources for one scenario (built once, shared by both flags)."""
+    from lpguide.paths import SCENARIOS_DIR
+
+    key = str(scenario_path or SCENARIOS_DIR / "default.yaml")
+    if key not in _SIM_CACHE:
+        from sim.scenario import load_scenario
+        from sim.session import sim_sources
+
+        _SIM_CACHE[key] = sim_sources(load_scenario(key))
+    return _SIM_CACHE[key]
+
+
+def frame_source(spec: str):
+    """A FrameSource from a ``--frames`` specification."""
+    kind, arg = _split(spec, "frames")
+    if kind == "rig":
+        from lpguide.hardware.uvc import UVCFrameSource
+
+        device: int | str = int(arg) if arg is not None and arg.isdigit() else (arg or 0)
+        return UVCFrameSource(device)
+    if kind == "sim":
+        return _sim_pair(arg)[0]
+    path = Path(arg)
+    if path.suffix.lower() in PLUS_SUFFIXES:
+        from lpguide.hardware.plus_replay import PlusFrameSource
+
+        return PlusFrameSource(path)
+    from lpguide.dataset import DatasetFrameSource
+
+    return DatasetFrameSource(path)
+
+
+def pose_source(spec: str):
+    """A PoseSource from a ``--poses`` specification."""
+    kind, arg = _split(spec, "poses")
+    if kind == "rig":
+        from lpguide.hardware.vicon import ViconPoseSource
+
+        host = arg or "localhost:801"
+        return ViconPoseSource(host if ":" in host else f"{host}:801")
+    if kind == "sim":
+        return _sim_pair(arg)[1]
+    path = Path(arg)
+    if path.suffix.lower() in PLUS_SUFFIXES:
+        from lpguide.hardware.plus_replay import PlusPoseSource
+
+        return PlusPoseSource(path)
+    from lpguide.dataset import DatasetPoseSource
+
+    return DatasetPoseSource(path)

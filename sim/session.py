@@ -1,0 +1,269 @@
+"""Simulate a scenario into a dataset: the twin's screen grabber and Vicon through the real recorder.
+
+What the rig would record goes into the dataset (``images/``, ``poses.csv``, ``session.json``, and
+``phantom/`` holding the MRI DICOM series with its landmarks, as the clinician's planning data);
+what only the twin knows goes into the truth sidecar ``truth/`` (true poses, true ``world_T_mri(t)``,
+true bone surface and masks per frame, the scenario and every seed). The pipeline never reads
+``truth/``.
+
+Seeds: the scenario's master ``seed`` is split with :class:`numpy.random.SeedSequence` into one
+stream per purpose (ultrasound speckle and noise, tracking, motion, each trajectory), so that
+changing one part leaves the draws of the others unchanged; the derived seeds are recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lpguide.calibration import ProbeCalibration
+from lpguide.hardware.screen_layout import LOGIQ_E9
+from lpguide.hardware.types import ScreenFrame
+from lpguide.io_utils import atomic_output_dir, to_jsonable
+from lpguide.progress import progress
+from lpguide.recorder import record
+from sim.motion import PatientMotion, motion_params_from_scenario
+from sim.phantom.library import build_phantom
+from sim.phantom.model import Phantom
+from sim.tracking import SimPoseSource, tracking_params_from_scenario
+from sim.trajectory import Trajectory, dynamic_sweep, registration_sweep, world_pose_fn
+from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
+from sim.ultrasound.screen import compose_screen
+
+SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep")
+SWEEP_GAP_S = 10.0  # between the registration sweep and the dynamic sweep
+
+
+def derived_seeds(seed: int) -> dict[str, int]:
+    """One 32-bit seed per purpose, derived from the master seed."""
+    children = np.random.SeedSequence(seed).spawn(len(SEED_PURPOSES))
+    return {p: int(c.generate_state(1)[0]) for p, c in zip(SEED_PURPOSES, children)}
+
+
+def phantom_from_scenario(s: dict) -> Phantom:
+    """Build the scenario's phantom (name or mesh path, skin depth, variation, scoliosis)."""
+    ph = s["phantom"]
+    overrides: dict = {"tissue": {"skin_depth_mm": ph["skin_depth_mm"]}}
+    if ph["name"] == "kyoto-lp2a" and ph["scoliosis_cobb_deg"]:
+        overrides["scoliosis"] = {"cobb_deg": ph["scoliosis_cobb_deg"]}
+    return build_phantom(ph["name"], seed=ph["seed"], overrides=overrides, levels=ph["levels"])
+
+
+def ultrasound_params_from_scenario(s: dict, seed: int) -> UltrasoundParams:
+    """Scanner settings of the scenario's ``ultrasound`` section."""
+    u = s["ultrasound"]
+    nf = u["noise_floor"]
+    return UltrasoundParams(
+        depth_in=u["depth_in"], gain=float(u["gain"]), frequency_mhz=float(u["frequency_mhz"]),
+        lines=u["lines"], samples=u["samples"], dynamic_range_db=float(u["dynamic_range_db"]),
+        tgc_db=tuple(u["tgc_db"]), tissue_echogenicity=float(u["speckle"]),
+        noise_floor_db=-24.0 + (20 * math.log10(nf) if nf > 0 else -96.0),
+        reverberation=float(u["reverberation"]), seed=seed,
+    )
+
+
+def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Trajectory:
+    """The scenario's probe path: registration sweep (horizontal), then dynamic sweep (vertical)."""
+    p = s["protocol"]
+    parts = []
+    if p["registration_sweep"]:
+        levels = [lv for lv in p["landmark_captures"] if lv in phantom.landmarks.alignment_centres]
+        parts.append(registration_sweep(phantom, frame_rate_hz=p["frame_rate_hz"], landmark_levels=levels,
+                                        dwell_frames=2 if levels else 0, seed=seeds["registration_sweep"]))
+    if p["dynamic_frames"] > 0:
+        parts.append(dynamic_sweep(phantom, n_frames=p["dynamic_frames"], frame_rate_hz=p["frame_rate_hz"],
+                                   seed=seeds["dynamic_sweep"]))
+    if not parts:
+        raise ValueError("the scenario's protocol has neither a registration sweep nor dynamic frames")
+    return Trajectory.concatenate(parts, gap_s=SWEEP_GAP_S) if len(parts) > 1 else parts[0]
+
+
+class SimFrameSource:
+    """The twin's capture card: a simulated Logiq E9 screen at each scheduled frame time.
+
+    Keeps the :class:`~lpguide.hardware.protocols.FrameSource` contract. The truth of every
+    delivered frame (the simulator's :class:`~sim.ultrasound.SimFrame`) is kept in :attr:`truth`.
+    """
+
+    def __init__(self, simulator: UltrasoundSimulator, trajectory: Trajectory, motion: PatientMotion,
+                 show_progress: bool = False):
+        self.sim = simulator
+        self.traj = trajectory
+        self.motion = motion
+        p = simulator.params
+        self.layout = LOGIQ_E9[p.depth_in]
+        self.calibration = _crop_calibration(simulator)  # what the rig's calibration file would say
+        self.truth: list = []
+        self._i = 0
+        self._closed = False
+        self._bar = progress(range(len(trajectory.times_s)), desc="simulate frames", unit="frame") if show_progress else None
+        self._bar_iter = iter(self._bar) if self._bar is not None else None
+
+    def read(self) -> ScreenFrame | None:
+        if self._closed or self._i >= len(self.traj.times_s):
+            return None
+        i = self._i
+        f = self.sim.simulate(self.traj.poses[i], frame_index=i)
+        p = self.sim.params
+        screen = compose_screen(f.bmode, self.layout, depth_in=p.depth_in, gain=p.gain,
+                                frequency_mhz=p.frequency_mhz, dynamic_range_db=p.dynamic_range_db,
+                                focus_mm=p.focus_mm)
+        self.truth.append(f)
+        self._i += 1
+        if self._bar_iter is not None:
+            next(self._bar_iter, None)
+        return ScreenFrame(image=screen, timestamp_s=float(self.traj.times_s[i]), index=i)
+
+    def describe(self) -> dict:
+        p = self.sim.params
+        return {"kind": "sim", "device": "digital twin (GE Logiq E9 + 9L, simulated)",
+                "size_px": list(self.layout.screen_size_px),
+                "requested_rate_hz": None, "n_frames": len(self.traj.times_s),
+                "ultrasound": p.to_dict()}
+
+    def close(self) -> None:
+        self._closed = True
+
+
+def _crop_calibration(sim: UltrasoundSimulator) -> ProbeCalibration:
+    """Calibration of the B-mode image as the pipeline crops it from the screen."""
+    lay = LOGIQ_E9[sim.params.depth_in]
+    _, _, w, h = lay.image_rect_px
+    return ProbeCalibration(image_size_px=(w, h), field_width_mm=lay.field_width_mm, depth_mm=lay.depth_mm)
+
+
+@dataclass
+class SimRun:
+    """Everything one simulated run is made of (built by :func:`build_sim_run`)."""
+
+    scenario: dict
+    seeds: dict[str, int]
+    phantom: Phantom
+    motion: PatientMotion
+    trajectory: Trajectory
+    simulator: UltrasoundSimulator
+    frames: SimFrameSource
+    poses: SimPoseSource
+    session: dict
+    phantom_s: float
+
+
+def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
+    """Phantom, motion, probe path, simulator and the twin's two sources for a validated scenario."""
+    import sys
+
+    t0 = time.perf_counter()
+    seeds = derived_seeds(scenario["seed"])
+    print(f"building phantom {scenario['phantom']['name']} ...", file=sys.stderr, flush=True)
+    phantom = phantom_from_scenario(scenario)
+    t_phantom = time.perf_counter() - t0
+    motion = PatientMotion(motion_params_from_scenario(scenario, seed=seeds["motion"]))
+    traj = protocol_trajectory(phantom, scenario, seeds)
+    sim = UltrasoundSimulator(phantom, ultrasound_params_from_scenario(scenario, seeds["ultrasound"]))
+    calib_crop = _crop_calibration(sim)
+    frames = SimFrameSource(sim, traj, motion, show_progress=show_progress)
+    margin = 1.0  # tracker runs a little before the first and after the last frame, s
+    poses = SimPoseSource(world_pose_fn(traj, motion), calib_crop,
+                          tracking_params_from_scenario(scenario, seed=seeds["tracking"]),
+                          t_start=traj.t_start_s - margin, t_end=traj.t_end_s + margin)
+    protocol = {
+        "phase": [("dynamic" if t == "dynamic" else "registration") for t in traj.tags],
+        "landmark_frames": {lv: [int(i) for i in idx] for lv, idx in traj.landmark_captures().items()},
+        "frame_rate_hz": scenario["protocol"]["frame_rate_hz"],
+    }
+    session = {
+        "settings": {"machine": "GE Logiq E9 (simulated)", "probe": "9L", "screen_layout": "LOGIQ_E9",
+                     "depth_in": sim.params.depth_in, "gain": sim.params.gain,
+                     "frequency_mhz": sim.params.frequency_mhz, "lines": sim.params.lines,
+                     "dynamic_range_db": sim.params.dynamic_range_db},
+        "calibration": calib_crop,
+        "protocol": protocol,
+    }
+    return SimRun(scenario, seeds, phantom, motion, traj, sim, frames, poses, session, t_phantom)
+
+
+def sim_sources(scenario: dict) -> tuple[SimFrameSource, SimPoseSource]:
+    """The twin's frame and pose sources for a scenario (for ``lpguide record --frames sim``)."""
+    run = build_sim_run(scenario)
+    return run.frames, run.poses
+
+
+def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = True,
+                      with_mri: bool = True) -> dict:
+    """Simulate a validated scenario into the dataset folder ``out`` (written atomically).
+
+    Returns a summary: frame counts, seeds, timings (s) and the recorder's summary.
+    """
+    from sim.phantom.export import export_phantom
+
+    t0 = time.perf_counter()
+    run = build_sim_run(scenario, show_progress=show_progress)
+    session = dict(run.session, mri="phantom/mri" if with_mri else None, landmarks="phantom/landmarks.json")
+    out = Path(out)
+    with atomic_output_dir(out) as tmp:
+        t1 = time.perf_counter()
+        rec = record(run.frames, run.poses, tmp / "dataset.partial", pairing=scenario["protocol"]["pairing"],
+                     session=session)
+        t_record = time.perf_counter() - t1
+        # the recorder wants a fresh folder; its contents become the dataset's top level
+        for item in (tmp / "dataset.partial").iterdir():
+            item.rename(tmp / item.name)
+        (tmp / "dataset.partial").rmdir()
+        timings = export_phantom(run.phantom, tmp / "phantom", voxel=scenario["mri"]["voxel_mm"],
+                                 mri_seed=scenario["seed"],
+                                 mri_params={"noise_sigma": scenario["mri"]["noise_sigma"],
+                                             "bias_field": scenario["mri"]["bias_field"]},
+                                 with_mri=with_mri)
+        write_truth(tmp / "truth", run)
+        phase = run.session["protocol"]["phase"]
+        summary = {"n_frames": rec["n_frames"], "n_frames_registration": phase.count("registration"),
+                   "n_frames_dynamic": phase.count("dynamic"),
+                   "landmark_frames": run.session["protocol"]["landmark_frames"], "seeds": run.seeds,
+                   "phantom_s": round(run.phantom_s, 2), "simulate_record_s": round(t_record, 2),
+                   **timings, "total_s": round(time.perf_counter() - t0, 2)}
+        (tmp / "truth" / "summary.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
+    return summary
+
+
+def write_truth(folder: Path, run: SimRun) -> None:
+    """The truth sidecar: everything the twin knows, per frame and per run."""
+    import yaml
+
+    scenario, seeds, phantom, traj = run.scenario, run.seeds, run.phantom, run.trajectory
+    motion, poses, frames = run.motion, run.poses, run.frames
+    folder.mkdir(parents=True)
+    n = len(frames.truth)
+    t = traj.times_s[:n]
+    world_T_mri = motion.world_T_mri(t)
+    mri_T_probetip = np.stack([f.mri_T_probetip for f in frames.truth]) if n else np.zeros((0, 4, 4))
+    (folder / "scenario.yaml").write_text(yaml.safe_dump(scenario, sort_keys=False))
+    meta = {
+        "frames": "per frame index of the dataset (images/NNNNNN.png)",
+        "seeds": seeds,
+        "motion": motion.draw_params(),
+        "trajectory": traj.to_dict(),
+        "tracking": poses.describe(),
+        "ultrasound": frames.sim.params.to_dict(),
+        "bmode_pixel_spacing_mm": list(frames.truth[0].pixel_spacing_mm) if n else None,
+        "bmode_shape": list(frames.truth[0].bmode.shape) if n else None,
+        "phantom": phantom.name,
+    }
+    (folder / "truth.json").write_text(json.dumps(meta, indent=2, default=to_jsonable) + "\n")
+    np.savez_compressed(
+        folder / "frames.npz",
+        time_s=t,
+        world_T_mri=world_T_mri,
+        mri_T_probetip=mri_T_probetip,
+        world_T_probetip=world_T_mri @ mri_T_probetip if n else mri_T_probetip,
+        bone_surface_px=np.stack([f.bone_surface_px for f in frames.truth]) if n else np.zeros((0, 0)),
+        bone_mask=np.packbits(np.stack([f.bone_mask for f in frames.truth]), axis=-1) if n else np.zeros(0, np.uint8),
+        shadow_mask=np.packbits(np.stack([f.shadow_mask for f in frames.truth]), axis=-1) if n else np.zeros(0, np.uint8),
+        tags=np.array(traj.tags[:n]),
+    )
+    np.savez_compressed(folder / "tracker.npz", time_s=poses.true_times_s,
+                        world_T_probetip=poses.true_world_T_probetip, markers_mm=poses.true_markers_mm)

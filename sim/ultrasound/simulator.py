@@ -1,0 +1,523 @@
+"""Ray-traced B-mode simulator of a linear array over a phantom (see :mod:`sim.ultrasound`)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from lpguide.calibration import ProbeCalibration, default_probetip_T_image
+from sim.phantom.model import Phantom
+from sim.ultrasound.params import UltrasoundParams
+from sim.ultrasound.speckle import ScattererField
+
+__all__ = ["SimFrame", "UltrasoundSimulator", "MEDIA"]
+
+#: Media codes along a ray (index into the per-medium tables); higher codes win where meshes overlap.
+MEDIA = ("gel", "tissue", "csf", "bone")
+GEL, TISSUE, CSF, BONE = range(4)
+
+_LN10_20 = math.log(10.0) / 20.0
+
+
+@dataclass
+class SimFrame:
+    """One simulated B-mode frame and its ground truth.
+
+    Attributes
+    ----------
+    bmode : (samples, lines) uint8
+        The image in the ``image`` frame: row v = axial sample (depth ``v * sv`` mm below the
+        transducer face), column u = scan line (lateral ``u * su - field_width_mm / 2`` mm in
+        probetip x). Pixel ``(u, v)`` sits at ``(u * su, v * sv, 0)`` mm, as in
+        :func:`lpguide.calibration.default_probetip_T_image`.
+    pixel_spacing_mm : (su, sv), mm per column and per row.
+    mri_T_probetip : (4, 4) the probe pose that was imaged.
+    mri_T_image : (4, 4) ``mri_T_probetip @ probetip_T_image``.
+    bone_surface_px : (lines,) float, row coordinate v (fractional, ``depth / sv``) of the first
+        bone surface on each line's central (in-plane) ray; NaN where the line meets no bone
+        within the depth.
+    bone_surface_uv : (n, 2) float, ``(u, v)`` pixel coordinates of those surface points.
+    bone_mask : (samples, lines) bool, the truth bone region: on each line, the pixels from the
+        first bone surface down to where the ray leaves that bone (the bone's thickness along the
+        beam; pixels below the exit are not included). The IoU metric's reference.
+    shadow_mask : (samples, lines) bool, all pixels at and below the first bone surface.
+    frame_index : the noise realisation index used.
+    seed : the simulator's seed.
+    timings_s : wall time of the stages, s (``raycast``, ``physics``, ``total``).
+    """
+
+    bmode: np.ndarray
+    pixel_spacing_mm: tuple[float, float]
+    mri_T_probetip: np.ndarray
+    mri_T_image: np.ndarray
+    bone_surface_px: np.ndarray
+    bone_surface_uv: np.ndarray
+    bone_mask: np.ndarray
+    shadow_mask: np.ndarray
+    frame_index: int = 0
+    seed: int = 0
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def _gauss_kernel(sigma: float) -> np.ndarray:
+    """Gaussian kernel with unit energy (sum of squares 1), float32 column (n, 1)."""
+    sigma = max(float(sigma), 1e-3)
+    half = max(1, int(math.ceil(3.0 * sigma)))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    k /= np.sqrt(np.sum(k**2))
+    return k.astype(np.float32).reshape(-1, 1)
+
+
+class _SceneData:
+    """The labelled Open3D scene and the per-geometry tables (shared between simulators)."""
+
+    def __init__(self, phantom: Phantom):
+        self.scene = o3d.t.geometry.RaycastingScene()
+        medium, normals, offsets = [], [], []
+        count = 0
+        parts = [(phantom.tissue, TISSUE), (phantom.dural_sac, CSF)]
+        parts += [(phantom.bones[k], BONE) for k in phantom.levels]
+        for mesh, code in parts:
+            gid = self.scene.add_triangles(
+                o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
+                o3d.core.Tensor(np.ascontiguousarray(mesh.faces, np.uint32)),
+            )
+            assert int(gid) == len(medium)
+            medium.append(code)
+            offsets.append(count)
+            n = np.asarray(mesh.face_normals, np.float64)
+            normals.append(n)
+            count += len(n)
+        self.medium_of_geom = np.array(medium, np.int8)
+        self.face_offset = np.array(offsets, np.int64)
+        self.normals = np.vstack(normals)
+
+
+class UltrasoundSimulator:
+    """B-mode frames of a phantom seen by a linear array at a given probe pose.
+
+    Parameters
+    ----------
+    phantom : Phantom
+        Meshes in the ``mri`` frame (mm); tissue, dural sac and bones are ray cast together.
+    params : UltrasoundParams, optional
+        Scanner settings (defaults: GE 9L, 256 lines x 1000 samples, 5 in, 6 MHz, gain 60).
+
+    Notes
+    -----
+    The scene and the scatterer lattice are built once (about a second); :meth:`replace` makes
+    a simulator with other settings that shares them. :attr:`calibration` is the
+    :class:`~lpguide.calibration.ProbeCalibration` of the produced images.
+    """
+
+    def __init__(self, phantom: Phantom, params: UltrasoundParams | None = None, *,
+                 _scene: _SceneData | None = None, _field: ScattererField | None = None):
+        self.phantom = phantom
+        self.params = p = params if params is not None else UltrasoundParams()
+        self._sd = _scene if _scene is not None else _SceneData(phantom)
+        fkey = (p.seed, p.speckle_spacing_mm, p.speckle_cells, p.scatterer_fraction,
+                p.speckle_smoothing_mm)
+        if _field is not None and getattr(_field, "_key", None) == fkey:
+            self._field = _field
+        else:
+            self._field = ScattererField(p.seed, p.speckle_spacing_mm, p.speckle_cells,
+                                         p.scatterer_fraction, p.speckle_smoothing_mm)
+            self._field._key = fkey
+        self._setup()
+
+    # ---------------------------------------------------------------------------------------
+    # set-up (once per settings)
+
+    def replace(self, **changes: Any) -> UltrasoundSimulator:
+        """A simulator with some settings changed, sharing this one's scene (and lattice)."""
+        return UltrasoundSimulator(self.phantom, self.params.replace(**changes),
+                                   _scene=self._sd, _field=self._field)
+
+    @property
+    def calibration(self) -> ProbeCalibration:
+        """The probe calibration of the images: size ``(lines, samples)``, field and depth."""
+        p = self.params
+        return ProbeCalibration(image_size_px=(p.lines, p.samples),
+                                field_width_mm=p.field_width_mm, depth_mm=p.depth_mm)
+
+    def lateral_fwhm_mm(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Two-way lateral beam width (FWHM, mm) at the given depths (mm).
+
+        Transmit: a focused Gaussian beam, ``w0 * sqrt(1 + ((d - F) / DOF)**2)`` with
+        ``w0 = 1.02 lambda F / D`` and ``DOF = 7 lambda (F / D)**2``. Receive: dynamic focusing
+        at ``receive_f_number`` until the aperture ``D`` is reached, ``1.02 lambda d / D_rx(d)``.
+        The two-way beam is their product: ``1/w^2 = 1/w_tx^2 + 1/w_rx^2``.
+        """
+        p = self.params
+        lam, F, D = p.wavelength_mm, p.focus_depth_mm, p.aperture_mm
+        d = np.maximum(np.asarray(depth_mm, float), 0.1)
+        w0 = 1.02 * lam * F / D
+        dof = 7.0 * lam * (F / D) ** 2
+        w_tx = w0 * np.sqrt(1.0 + ((d - F) / dof) ** 2)
+        d_rx = np.minimum(d / p.receive_f_number, D)
+        w_rx = 1.02 * lam * d / d_rx
+        return 1.0 / np.sqrt(1.0 / w_tx**2 + 1.0 / w_rx**2)
+
+    def axial_fwhm_mm(self) -> float:
+        """Axial resolution: the echo envelope's FWHM, ``pulse_cycles * wavelength / 2``, mm."""
+        return self.params.pulse_cycles * self.params.wavelength_mm / 2.0
+
+    def _setup(self) -> None:
+        p = self.params
+        L, S = p.lines, p.samples
+        su, sv = p.pixel_spacing_mm
+        self._su, self._dz = su, sv
+        self._x_lines = np.arange(L) * su - 0.5 * p.field_width_mm  # probetip x of each line, mm
+        # elevation rays: offsets across the slice, weighted by a Gaussian elevation profile
+        E = p.elevation_rays
+        if E == 1 or p.elevation_thickness_mm == 0:
+            z = np.zeros(1)
+        else:
+            z = np.linspace(-0.5, 0.5, E) * p.elevation_thickness_mm
+        sig = max(p.elevation_thickness_mm / 2.3548, 1e-6)
+        w = np.exp(-0.5 * (z / sig) ** 2)
+        if not np.any(z == 0):  # a central ray for the truth only
+            z, w = np.append(z, 0.0), np.append(w, 0.0)
+        self._z_rays = z
+        self._w_rays = (w / w.sum()).astype(np.float32)
+        self._center_ray = int(np.flatnonzero(z == 0)[0])
+        ns = p.speckle_elevation_samples
+        zs = np.linspace(-0.5, 0.5, ns) * p.elevation_thickness_mm if ns > 1 else np.zeros(1)
+        ws = np.exp(-0.5 * (zs / sig) ** 2)
+        ws = ws / np.sqrt(np.sum(ws**2))  # keep the RMS ~1 for independent planes
+        self._speckle_planes = [(float(a), np.float32(b)) for a, b in zip(zs, ws)]
+        E1 = len(z)
+        local = np.zeros((E1, L, 3))
+        local[:, :, 0] = self._x_lines[None, :]
+        local[:, :, 1] = -p.ray_standoff_mm
+        local[:, :, 2] = z[:, None]
+        self._local_origins = local.reshape(-1, 3)
+        # per-medium tables
+        f = p.frequency_mhz
+        self._alpha = np.array([0.0, p.attenuation_db_cm_mhz, p.csf_attenuation_db_cm_mhz,
+                                p.bone_attenuation_db_cm_mhz]) * f  # dB/cm one way
+        self._amp = np.array([0.0, p.tissue_echogenicity, p.csf_echogenicity, p.bone_echogenicity])
+        self._lnamp = np.log(np.maximum(self._amp, math.exp(-50.0)))  # zero backscatter -> e**-50
+        self._Z = np.array([p.impedance_gel_mrayl, p.impedance_tissue_mrayl, p.impedance_csf_mrayl,
+                            p.impedance_bone_mrayl])
+        # PSF kernels (unit energy, so the speckle RMS stays 1 for unit echogenicity)
+        self._k_ax = _gauss_kernel(self.axial_fwhm_mm() / 2.3548 / sv)
+        depths = np.arange(S) * sv
+        n_bands = min(16, S)
+        edges = np.linspace(0, S, n_bands + 1).round().astype(int)
+        self._bands = []
+        for a, b in zip(edges[:-1], edges[1:]):
+            if b <= a:
+                continue
+            fw = float(self.lateral_fwhm_mm(depths[(a + b - 1) // 2]))
+            self._bands.append((int(a), int(b), _gauss_kernel(fw / 2.3548 / su).ravel().copy()))
+        self._speckle_row_scale = self._speckle_normalisation(S, L, su, sv)
+        k_lat_focus = _gauss_kernel(float(self.lateral_fwhm_mm(p.focus_depth_mm)) / 2.3548 / su)
+        # echo of a planar R = 1 interface at the focus: specular_echo_db above the speckle RMS
+        self._spec_scale = 10 ** (p.specular_echo_db / 20) / (float(self._k_ax.max()) * float(k_lat_focus.sum()))
+        # display: gray = a * ln(power) + b[row]
+        tgc_auto = np.minimum(p.tgc_compensation * 2.0 * p.attenuation_db_cm_mhz * f * depths / 10.0,
+                              p.tgc_max_db)
+        slider_depths = (np.arange(8) + 0.5) / 8.0 * p.depth_mm
+        tgc = tgc_auto + np.interp(depths, slider_depths, np.asarray(p.tgc_db))
+        floor_db = p.white_level_db - p.dynamic_range_db
+        scale = 255.0 / p.dynamic_range_db
+        self._disp_a = np.float32(scale * 10.0 / math.log(10.0))
+        self._disp_b = ((p.gain_db + tgc - floor_db) * scale + 0.5).astype(np.float32)[:, None]
+        # electronic noise bank (complex Gaussian), referred to the TGC output: RMS
+        # noise_floor_db (re the speckle RMS) after the depth gain, the same at every depth
+        rng = np.random.default_rng(np.random.SeedSequence([p.seed, 0x0415E]))
+        nrms = (10 ** ((p.noise_floor_db - tgc) / 20) / math.sqrt(2.0)).astype(np.float32)[:, None]
+        self._noise = [rng.standard_normal((2, S, L), dtype=np.float32) * nrms
+                       for _ in range(p.noise_frames)]
+        self._s1 = (np.arange(S, dtype=np.float32) + 1)[:, None]
+        self._rows = np.arange(S, dtype=np.float64)[:, None] * sv
+
+    def _log_level(self, integ: np.ndarray, rows: np.ndarray, cols: np.ndarray, EL: int) -> np.ndarray:
+        """``ln(amp) - c A`` (the log diffuse level) at (sample, ray column) pairs."""
+        P = integ[rows, cols + 1].astype(np.float64) - integ[rows, cols]
+        Q = integ[rows, EL + cols + 1].astype(np.float64) - integ[rows, EL + cols]
+        return Q - (rows + 1) * P + self._lnamp[GEL]
+
+    def _speckle_normalisation(self, S: int, L: int, su: float, sv: float) -> np.ndarray:
+        """Per-row factor making the speckle RMS after the PSF 1 (unit echogenicity), (S, 1).
+
+        The scatterer field is correlated over ~``speckle_smoothing_mm``, so the PSF's gain on it
+        depends on the sampling; it is measured once on a fixed plane through the lattice.
+        """
+        re, im = self._field.sample_plane(np.zeros(3), np.array([su, 0.0, 0.0]),
+                                          np.array([0.0, sv, 0.0]), (S, L))
+        one = np.ones(1, np.float32)
+        power = np.zeros((S, L), np.float32)
+        for plane in (re, im):
+            iq = cv2.sepFilter2D(plane, -1, one, self._k_ax, borderType=cv2.BORDER_REFLECT)
+            for a, b, kx in self._bands:
+                iq[a:b] = cv2.sepFilter2D(iq[a:b], -1, kx, one, borderType=cv2.BORDER_REFLECT)
+            power += iq * iq
+        centers, rms = [], []
+        for a, b, _ in self._bands:
+            centers.append(0.5 * (a + b - 1))
+            rms.append(np.sqrt(power[a:b].mean()))
+        scale = 1.0 / np.interp(np.arange(S), centers, rms)
+        return scale.astype(np.float32)[:, None]
+
+    def _dense_buffer(self, size: int) -> np.ndarray:
+        """A zeroed float32 work buffer, reused between frames (callers reset what they touch)."""
+        buf = getattr(self, "_buf", None)
+        if buf is None or buf.size != size:
+            buf = self._buf = np.zeros(size, np.float32)
+        return buf
+
+    # ---------------------------------------------------------------------------------------
+    # per frame
+
+    def simulate(self, mri_T_probetip: np.ndarray, frame_index: int = 0) -> SimFrame:
+        """Simulate the B-mode frame seen from a probe pose.
+
+        Parameters
+        ----------
+        mri_T_probetip : (4, 4) array_like
+            Rigid pose of the probetip frame in the ``mri`` frame (mm).
+        frame_index : int
+            Picks the electronic-noise realisation (``frame_index % noise_frames``).
+
+        Returns
+        -------
+        SimFrame
+        """
+        t0 = time.perf_counter()
+        T = np.asarray(mri_T_probetip, float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError("mri_T_probetip must be a finite (4, 4) matrix")
+        p = self.params
+        L, S = p.lines, p.samples
+        E1 = len(self._z_rays)
+        R3, t3 = T[:3, :3], T[:3, 3]
+        beam = R3[:, 1] / np.linalg.norm(R3[:, 1])
+        origins = self._local_origins @ R3.T + t3
+        rays = np.empty((len(origins), 6), np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = beam
+        ans = self._sd.scene.list_intersections(o3d.core.Tensor(rays))
+        t_hit = ans["t_hit"].numpy().astype(np.float64)
+        ray = ans["ray_ids"].numpy().astype(np.int64)
+        gid = ans["geometry_ids"].numpy().astype(np.int64)
+        prim = ans["primitive_ids"].numpy().astype(np.int64)
+        t1 = time.perf_counter()
+
+        # ---- sparse: the crossings along each ray, in order
+        keep = t_hit <= p.ray_standoff_mm + p.depth_mm + 1.0
+        t_hit, ray, gid, prim = t_hit[keep], ray[keep], gid[keep], prim[keep]
+        order = np.lexsort((t_hit, ray))
+        t_hit, ray, gid, prim = t_hit[order], ray[order], gid[order], prim[order]
+        nrm = self._sd.normals[self._sd.face_offset[gid] + prim]
+        dot = nrm @ beam
+        # a ray through a shared edge or vertex can report the same crossing twice: keep one
+        dup = np.zeros(len(t_hit), bool)
+        dup[1:] = ((ray[1:] == ray[:-1]) & (gid[1:] == gid[:-1]) & (t_hit[1:] - t_hit[:-1] < 1e-4)
+                   & (np.sign(dot[1:]) == np.sign(dot[:-1])))
+        if dup.any():
+            t_hit, ray, gid, dot = t_hit[~dup], ray[~dup], gid[~dup], dot[~dup]
+        n = len(t_hit)
+        med_geom = self._sd.medium_of_geom[gid]
+        sign = np.where(dot < 0, 1, -1)  # outward normals: entering where the normal faces the beam
+        cosang = np.abs(dot)
+        first = np.ones(n, bool)
+        first[1:] = ray[1:] != ray[:-1]
+        start = np.maximum.accumulate(np.where(first, np.arange(n), 0))
+        med_after = np.zeros(n, np.int64)
+        for code in (TISSUE, CSF, BONE):  # priority: a later code overrides
+            s = np.where(med_geom == code, sign, 0)
+            c = np.cumsum(s)
+            inside = c - (c - s)[start]
+            med_after[inside > 0] = code
+        med_before = np.zeros(n, np.int64)
+        med_before[1:] = med_after[:-1]
+        med_before[first] = GEL
+        depth = t_hit - p.ray_standoff_mm
+        dz = self._dz
+        ks = np.clip(np.ceil(depth / dz), 0, S).astype(np.int64)
+        e_idx, l_idx = np.divmod(ray, L)
+        changed = med_before != med_after
+        Z1, Z2 = self._Z[med_before], self._Z[med_after]
+        rc = (Z2 - Z1) / (Z2 + Z1)
+        Rint = rc**2
+        # first entry into tissue per ray: skin (dermis band, fascia layers)
+        skin = changed & (med_before == GEL) & (med_after == TISSUE)
+        skin_first = skin & (np.cumsum(skin) - (np.cumsum(skin) - skin)[start] == 1)
+
+        tk = {"sparse": time.perf_counter()}
+        # ---- dense per-ray profiles: rows = samples, columns = (quantity, elevation ray, line).
+        # The diffuse echo level of sample s is amp(s) * 10**(-A(s) / 20), A the two-way
+        # attenuation. With c = ln(10) / 20 its log is  Q(s) - (s + 1) * P(s), where P and Q are
+        # column cumulative sums of per-crossing jumps (cv2.integral, then a column difference):
+        # P: c * attenuation rate (dB/sample), Q: jump of ln(amp) + c * (rate * ks - loss).
+        EL = E1 * L
+        col = e_idx * L + l_idx
+        c_ln = _LN10_20
+        rate = (self._alpha[med_after] - self._alpha[med_before]) * (2.0 * dz / 10.0)
+        with np.errstate(divide="ignore"):
+            loss = -20.0 * np.log10(np.maximum(1.0 - Rint, 1e-12))  # two-way transmission loss, dB
+        lnamp = self._lnamp[med_after] - self._lnamp[med_before]
+        dens = ks < S
+        D = self._dense_buffer(S * 2 * EL)
+        base = ks[dens] * (2 * EL) + col[dens]
+        touched = [base, base + EL]
+        np.add.at(D, base, (c_ln * rate)[dens])
+        np.add.at(D, base + EL, (lnamp + c_ln * (rate * ks - loss))[dens])
+        if p.skin_echogenicity > 0 and p.skin_thickness_mm > 0:
+            jump = math.log1p(p.skin_echogenicity / max(p.tissue_echogenicity, 1e-6))
+            ks2 = np.clip(np.ceil((depth + p.skin_thickness_mm) / dz), 0, S).astype(np.int64)
+            sf = skin_first & dens
+            np.add.at(D, ks[sf] * (2 * EL) + EL + col[sf], jump)
+            sf2 = sf & (ks2 < S)
+            i2 = ks2[sf2] * (2 * EL) + EL + col[sf2]
+            np.add.at(D, i2, -jump)
+            touched.append(i2)
+        integ = cv2.integral(D.reshape(S, 2 * EL), sdepth=cv2.CV_32F)[1:]
+        for ix in touched:  # reset the buffer for the next frame
+            D[ix] = 0.0
+        logd = integ[:, 1 : EL + 1] - integ[:, :EL]  # P
+        logd *= self._s1
+        np.subtract(integ[:, EL + 1 :], logd, out=logd)
+        logd -= integ[:, EL : 2 * EL]  # Q - (s + 1) P
+        logd += np.float32(self._lnamp[GEL])  # every ray starts in the gel
+        np.maximum(logd, np.float32(-60.0), out=logd)  # below e**-60 is zero (and no denormals)
+        expo = cv2.exp(logd)
+        c0 = self._center_ray
+        diffuse = expo[:, c0 * L : (c0 + 1) * L] * self._w_rays[c0]
+        for e in range(E1):
+            if e != c0 and self._w_rays[e] > 0:
+                diffuse += expo[:, e * L : (e + 1) * L] * self._w_rays[e]
+        diffuse *= self._speckle_row_scale
+
+        tk["profiles"] = time.perf_counter()
+        # ---- specular echoes (and their reverberations), splatted at sub-sample depth
+        # two-way path attenuation (as an amplitude factor) to each crossing: exp(-c A)
+        ks_prev = np.clip(ks - 1, 0, S - 1)
+        g = np.exp(np.minimum(self._log_level(integ, ks_prev, col, EL) - self._lnamp[med_before], 0.0))
+        wr = self._w_rays[e_idx]
+        cos_n = cosang ** p.specular_exponent
+        sel = changed & (wr > 0)
+        ech_d = [depth[sel]]
+        ech_a = [self._spec_scale * rc[sel] * cos_n[sel] * g[sel] * wr[sel]]
+        ech_l = [l_idx[sel]]
+        ech_g = [g[sel]]
+        if p.layer_reflection > 0 and p.layer_depths_mm:
+            sf = skin_first & (wr > 0)
+            for dl in p.layer_depths_mm:
+                dd = depth[sf] + dl
+                kk = np.clip(np.ceil(dd / dz), 0, S - 1).astype(np.int64)
+                # the layer's echo follows the local diffuse level (none in gel, weak in CSF)
+                gl = np.exp(np.minimum(self._log_level(integ, kk, col[sf], EL), 10.0)) / self._amp[TISSUE]
+                ech_d.append(dd)
+                ech_a.append(self._spec_scale * math.sqrt(p.layer_reflection) * cos_n[sf] * gl * wr[sf])
+                ech_l.append(l_idx[sf])
+                ech_g.append(gl)
+        d_all, a_all, l_all = np.concatenate(ech_d), np.concatenate(ech_a), np.concatenate(ech_l)
+        if p.reverberation > 0 and p.reverberation_orders > 0:
+            g_all = np.concatenate(ech_g)
+            parts_d, parts_a, parts_l = [d_all], [a_all], [l_all]
+            for k in range(2, 2 + p.reverberation_orders):
+                parts_d.append(d_all * k)
+                parts_a.append(a_all * (p.reverberation * g_all) ** (k - 1))
+                parts_l.append(l_all)
+            d_all, a_all, l_all = (np.concatenate(parts_d), np.concatenate(parts_a),
+                                   np.concatenate(parts_l))
+        pos = d_all / dz
+        ok = (pos >= 0) & (pos < S - 1) & (a_all != 0)
+        pos, a_all, l_all, d_all = pos[ok], a_all[ok], l_all[ok], d_all[ok]
+        s0 = np.floor(pos).astype(np.int64)
+        fr = pos - s0
+        idx0 = s0 * L + l_all
+        idx2 = np.concatenate([idx0, idx0 + L])
+        w2 = np.concatenate([1.0 - fr, fr])
+        a2 = (np.concatenate([a_all, a_all]) * w2).astype(np.float32)
+
+        tk["specular"] = time.perf_counter()
+        # ---- reflectivity = speckle * diffuse profile + specular echoes; then the PSF (baseband IQ)
+        o_mri = R3 @ np.array([self._x_lines[0], 0.0, 0.0]) + t3
+        f_re = f_im = None
+        for z_e, w_e in self._speckle_planes:
+            a_re, a_im = self._field.sample_plane(o_mri + z_e * R3[:, 2], R3[:, 0] * self._su,
+                                                  R3[:, 1] * dz, (S, L))
+            if f_re is None:
+                f_re, f_im = a_re * w_e, a_im * w_e
+            else:
+                f_re += a_re * w_e
+                f_im += a_im * w_e
+        tk["speckle"] = time.perf_counter()
+        noise = self._noise[frame_index % p.noise_frames]
+        one = np.ones(1, np.float32)
+        power = None
+        for plane, spec, nz in ((f_re, a2, noise[0]), (f_im, None, noise[1])):
+            plane *= diffuse
+            if spec is not None:  # specular echoes in phase (real), see the module notes
+                np.add.at(plane.reshape(-1), idx2, spec)
+            iq = cv2.sepFilter2D(plane, -1, one, self._k_ax, borderType=cv2.BORDER_REFLECT)
+            for a, b, kx in self._bands:
+                iq[a:b] = cv2.sepFilter2D(iq[a:b], -1, kx, one, borderType=cv2.BORDER_REFLECT)
+            iq += nz
+            if power is None:
+                power = cv2.multiply(iq, iq)
+            else:
+                power += cv2.multiply(iq, iq)
+
+        tk["psf"] = time.perf_counter()
+        # ---- detection, gain, TGC, log compression, 8 bit
+        power += np.float32(1e-30)
+        gray = cv2.log(power)
+        gray *= self._disp_a
+        gray += self._disp_b
+        np.clip(gray, 0.0, 255.0, out=gray)
+        bmode = gray.astype(np.uint8)
+        t2 = time.perf_counter()
+
+        # ---- truth on the central ray of each line
+        c = self._center_ray
+        on_c = e_idx == c
+        entry = on_c & changed & (med_after == BONE) & (med_before != BONE)
+        d_en = np.full(L, np.inf)
+        d_ex = np.full(L, np.inf)
+        if np.any(entry):
+            idx = np.flatnonzero(entry)
+            lines_e = l_idx[idx]
+            uniq, firsts = np.unique(lines_e, return_index=True)
+            ie = idx[firsts]
+            d_en[uniq] = depth[ie]
+            nonbone = np.where(med_after != BONE, np.arange(n), n)
+            nxt = np.minimum.accumulate(nonbone[::-1])[::-1]
+            j = np.append(nxt, n)[ie + 1]
+            valid = j < n
+            valid[valid] &= ray[j[valid]] == ray[ie[valid]]
+            d_ex[uniq[valid]] = depth[j[valid]]
+        in_view = (d_en >= 0) & (d_en < p.depth_mm)
+        d_en[~in_view] = np.inf
+        sv = dz
+        surf = np.where(in_view, d_en / sv, np.nan)
+        cols = np.flatnonzero(in_view)
+        uv = np.stack([cols.astype(float), surf[cols]], axis=1)
+        shadow = self._rows >= d_en[None, :]
+        bone_mask = shadow & (self._rows < d_ex[None, :])
+        t3_ = time.perf_counter()
+        tk["display"] = t2
+        names, prev = list(tk), t1
+        stages = {}
+        for k in names:
+            stages[f"physics_{k}"] = tk[k] - prev
+            prev = tk[k]
+        return SimFrame(
+            bmode=bmode, pixel_spacing_mm=(self._su, sv), mri_T_probetip=T.copy(),
+            mri_T_image=T @ default_probetip_T_image(p.field_width_mm),
+            bone_surface_px=surf, bone_surface_uv=uv, bone_mask=bone_mask, shadow_mask=shadow,
+            frame_index=int(frame_index), seed=p.seed,
+            timings_s={"raycast": t1 - t0, "physics": t2 - t1, "truth": t3_ - t2,
+                       "total": t3_ - t0, **stages},
+        )

@@ -1,0 +1,163 @@
+"""The B-mode simulator: determinism, speckle fixed in the phantom, truth, shadow, display, screen."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from lpguide.errors import LpguideError
+from lpguide.geometry.raycast import MeshScene
+from lpguide.hardware.screen_layout import LOGIQ_E9, crop_bmode
+from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
+from sim.ultrasound.screen import compose_screen
+
+
+@pytest.fixture(scope="module")
+def coarse():
+    from sim.phantom.library import build_phantom
+
+    return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+
+
+@pytest.fixture(scope="module")
+def sim(coarse):
+    return UltrasoundSimulator(coarse, UltrasoundParams(seed=7))
+
+
+@pytest.fixture(scope="module")
+def pose(coarse):
+    return probe_pose_over(coarse, "L3", "horizontal")
+
+
+def _shift(T: np.ndarray, dx_mm: float) -> np.ndarray:
+    """Move the probe along its own lateral axis (probetip x)."""
+    S = T.copy()
+    S[:3, 3] += dx_mm * T[:3, 0]
+    return S
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    a = a.astype(float) - a.mean()
+    b = b.astype(float) - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+def test_deterministic(coarse, sim, pose):
+    f1 = sim.simulate(pose)
+    f2 = sim.simulate(pose)
+    f3 = UltrasoundSimulator(coarse, UltrasoundParams(seed=7)).simulate(pose)
+    assert f1.bmode.shape == (1000, 256) and f1.bmode.dtype == np.uint8
+    assert np.array_equal(f1.bmode, f2.bmode) and np.array_equal(f1.bmode, f3.bmode)
+    other = UltrasoundSimulator(coarse, UltrasoundParams(seed=8)).simulate(pose)
+    assert not np.array_equal(f1.bmode, other.bmode)
+
+
+def test_speckle_fixed_in_phantom(sim, pose):
+    # a tissue patch above the bone, away from the skin: rows 3-12 mm, columns clear of the spine
+    f0 = sim.simulate(pose)
+    sv = f0.pixel_spacing_mm[1]
+    rows = slice(int(3 / sv), int(12 / sv))
+    cols = slice(20, 100)
+    assert np.all(np.isnan(f0.bone_surface_px[cols]) | (f0.bone_surface_px[cols] > 14 / sv))
+    near = sim.simulate(_shift(pose, 0.1))
+    far = sim.simulate(_shift(pose, 5.0))
+    # same tissue when the probe returns; in image coordinates after a 0.1 mm shift, and 5 mm
+    c_near = _ncc(f0.bmode[rows, cols], near.bmode[rows, cols])
+    c_far = _ncc(f0.bmode[rows, cols], far.bmode[rows, cols])
+    assert c_near > 0.9, c_near
+    assert abs(c_far) < 0.2, c_far
+    # the 5 mm shifted frame, shifted back by its columns, sees the same speckle again
+    k = int(round(5.0 / f0.pixel_spacing_mm[0]))
+    c_back = _ncc(f0.bmode[rows, 20 + k : 100 + k], far.bmode[rows, 20:100])
+    assert c_back > 0.8, c_back
+
+
+def test_speckle_is_rayleigh(sim, pose):
+    """Undoing the log compression, a tissue patch has the Rayleigh envelope's SNR 1.91."""
+    from sim.ultrasound.realism import speckle_snr
+
+    f = sim.simulate(pose)
+    sv = f.pixel_spacing_mm[1]
+    patch = f.bmode[int(16 / sv) : int(22 / sv), 20:90]
+    assert np.all(np.isnan(f.bone_surface_px[20:90]) | (f.bone_surface_px[20:90] > 25 / sv))
+    snr = speckle_snr(patch, sim.params.dynamic_range_db)["snr_linear"]
+    assert 1.7 < snr < 2.1, snr
+
+
+def test_truth_matches_direct_ray_cast(coarse, sim, pose):
+    f = sim.simulate(pose)
+    p = sim.params
+    su, sv = f.pixel_spacing_mm
+    x = np.arange(p.lines) * su - p.field_width_mm / 2
+    origins = (pose[:3, :3] @ np.stack([x, np.zeros_like(x), np.zeros_like(x)])).T + pose[:3, 3]
+    t, _ = MeshScene(coarse.bones).first_hit(origins, np.broadcast_to(pose[:3, 1], origins.shape))
+    expect = np.where(t < p.depth_mm, t / sv, np.nan)
+    assert np.array_equal(np.isnan(expect), np.isnan(f.bone_surface_px))
+    assert np.isfinite(expect).sum() > 20
+    assert np.nanmax(np.abs(expect - f.bone_surface_px)) <= 1.0
+    # mask starts at the surface and lies inside the shadow
+    cols = np.flatnonzero(np.isfinite(f.bone_surface_px))
+    first = np.argmax(f.bone_mask[:, cols], axis=0)
+    assert np.all(np.abs(first - np.ceil(f.bone_surface_px[cols])) <= 1)
+    assert not np.any(f.bone_mask & ~f.shadow_mask)
+    assert np.allclose(f.bone_surface_uv[:, 1], f.bone_surface_px[cols])
+
+
+def test_shadow_dark_but_not_zero(sim, pose):
+    f = sim.simulate(pose)
+    sv = f.pixel_spacing_mm[1]
+    cols = np.flatnonzero(np.isfinite(f.bone_surface_px))
+    top = np.nanmin(f.bone_surface_px)
+    # the spinous tip: lines whose bone surface is within 3 mm of the shallowest
+    tip = cols[f.bone_surface_px[cols] < top + 3 / sv]
+    below, above = [], []
+    for c in tip:
+        v = int(np.ceil(f.bone_surface_px[c]))
+        below.append(f.bmode[v + int(1 / sv) : v + int(6 / sv), c])
+        above.append(f.bmode[int(3 / sv) : v - int(2 / sv), c])
+    below, above = np.concatenate(below).astype(float), np.concatenate(above).astype(float)
+    assert below.mean() < 0.25 * above.mean(), (below.mean(), above.mean())
+    assert below.mean() > 0.0
+    # the bone echo itself is bright
+    peak = [f.bmode[int(f.bone_surface_px[c]) - 3 : int(f.bone_surface_px[c]) + 4, c].max() for c in tip]
+    assert np.median(peak) > 200
+
+
+def test_gain_monotone_and_depth_spacing(sim, pose):
+    means = [sim.replace(gain=g).simulate(pose).bmode.mean() for g in (30, 60, 90)]
+    assert means[0] < means[1] < means[2]
+    spacing = [sim.replace(depth_in=d).simulate(pose).pixel_spacing_mm[1] for d in (4, 5, 6)]
+    assert spacing[0] < spacing[1] < spacing[2]
+    assert np.isclose(spacing[1], 127.0 / 1000)
+    cal = sim.calibration
+    assert cal.image_size_px == (256, 1000) and np.allclose(cal.pixel_spacing_mm, sim.params.pixel_spacing_mm)
+
+
+@pytest.mark.parametrize("depth_in", [4, 5, 6])
+def test_screen_round_trip(sim, pose, depth_in):
+    f = sim.replace(depth_in=depth_in).simulate(pose)
+    screen = compose_screen(f.bmode, depth_in=depth_in, gain=60, frequency_mhz=6.0)
+    assert screen.shape == (1080, 1920, 3) and screen.dtype == np.uint8
+    layout = LOGIQ_E9[depth_in]
+    crop = crop_bmode(screen, layout)
+    x, y, w, h = layout.image_rect_px
+    assert crop.shape == (h, w)
+    assert np.array_equal(crop, cv2.resize(f.bmode, (w, h), interpolation=cv2.INTER_LINEAR))
+    back = cv2.resize(crop, f.bmode.shape[::-1], interpolation=cv2.INTER_AREA)
+    blur = cv2.GaussianBlur(f.bmode, (0, 0), 2.0)
+    assert np.abs(cv2.GaussianBlur(back, (0, 0), 2.0).astype(float) - blur).mean() < 8.0
+    sx, sy = layout.scale_mm_per_px
+    assert abs(sx - sy) / sy < 0.01  # square screen pixels
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("depth_in", 7), ("frequency_mhz", 10.0), ("gain", 120), ("lines", 0), ("tgc_db", [0.0] * 7),
+     ("elevation_rays", 0), ("noise_floor_db", float("nan")), ("samples", 100.5)],
+)
+def test_invalid_params_name_the_key(key, value):
+    with pytest.raises((ValueError, LpguideError), match=key):
+        UltrasoundParams(**{key: value})
+    with pytest.raises(LpguideError, match="bogus"):
+        UltrasoundParams.from_dict({"bogus": 1})
