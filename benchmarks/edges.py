@@ -1,0 +1,287 @@
+"""Bone edge detectors scored against the twin's truth, with pictures of their stages and outputs.
+
+Simulates ~40 seeded twin frames (horizontal and vertical probe poses over L1..L5 and the
+interspinous spaces, random lateral offsets, console gains 40/60/80), runs every method of
+:mod:`lpguide.imaging.edges` on each, scores it against the truth bone surface
+(:func:`lpguide.imaging.scoring.edge_scores`, tolerance 1 mm) and prints a table: mean error
+mm, recall, precision, ms per frame, plus the speed of the per-pixel-loop thesis version against
+the vectorised one. Writes ``benchmarks/results/edges.json`` and the pictures
+``docs/edges_stages.jpg`` (the thesis method's stages), ``docs/edges_methods.jpg`` (every
+method on one twin frame with its score) and ``docs/edges_real.jpg`` (every method on real
+frames of the PLUS SpinePhantomFreehand sequence).
+
+    .venv/bin/python benchmarks/edges.py [--frames 40] [--seed 1] [--loop-frames 2] [--fine]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lpguide.imaging.edges import METHODS, edges_thesis, thesis_debug_picture
+from lpguide.imaging.scoring import edge_scores
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = ["thesis", "dp", "canny", "threshold"]
+COLORS = {"thesis": (0, 0, 255), "dp": (0, 255, 255), "canny": (255, 0, 255),
+          "threshold": (255, 160, 0), "truth": (0, 255, 0)}
+LEVELS = ["L1", "L2", "L3", "L4", "L5", "L1/L2", "L2/L3", "L3/L4", "L4/L5"]
+
+
+def make_frames(n: int, seed: int, fine: bool) -> tuple[list, list[dict]]:
+    """Simulate ``n`` seeded twin frames; returns the SimFrames and their pose descriptions."""
+    from sim.phantom.library import build_phantom
+    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
+
+    ph = build_phantom("kyoto-lp2a", overrides=None if fine else {"mesh": {"voxel_mm": 1.0}})
+    base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed))
+    sims = {g: base.replace(gain=float(g)) for g in (40, 60, 80)}
+    rng = np.random.default_rng(seed)
+    frames, info = [], []
+    for i in range(n):
+        orient = ("horizontal", "vertical")[i % 2]
+        level = LEVELS[(i // 2) % len(LEVELS)]
+        gain = (40, 60, 80)[i % 3]
+        lat = float(rng.uniform(-12.0, 12.0)) if orient == "vertical" else float(rng.uniform(-6, 6))
+        f = sims[gain].simulate(probe_pose_over(ph, level, orient, lateral_offset_mm=lat),
+                                frame_index=i)
+        frames.append(f)
+        info.append({"orientation": orient, "level": level, "gain": gain, "lateral_offset_mm": lat})
+    return frames, info
+
+
+def _aspect_resize(img: np.ndarray, spacing: tuple[float, float], width: int,
+                   max_depth_mm: float | None = None) -> tuple[np.ndarray, float, float]:
+    """Resize to square pixels of ``width`` columns; returns it and the (x, y) scale factors."""
+    su, sv = spacing
+    H, W = img.shape[:2]
+    if max_depth_mm is not None:
+        img = img[: min(H, int(max_depth_mm / sv))]
+        H = img.shape[0]
+    fx = width / W
+    fy = fx * sv / su
+    out = cv2.resize(img, (width, max(1, int(round(H * fy)))), interpolation=cv2.INTER_AREA)
+    return out, fx, fy
+
+
+def _draw(pic: np.ndarray, rows: np.ndarray, fx: float, fy: float, color, r: int = 1) -> None:
+    for u in np.flatnonzero(np.isfinite(rows)):
+        y = int(round(rows[u] * fy))
+        if 0 <= y < pic.shape[0]:
+            cv2.circle(pic, (int(round((u + 0.5) * fx)), y), r, color, -1)
+
+
+def _label(pic: np.ndarray, lines: list[str]) -> None:
+    if not lines:
+        return
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.42
+    wmax = max(cv2.getTextSize(s, font, scale, 1)[0][0] for s in lines)
+    cv2.rectangle(pic, (0, 0), (wmax + 8, 6 + 15 * len(lines)), (0, 0, 0), -1)
+    for i, s in enumerate(lines):
+        cv2.putText(pic, s, (4, 16 + 15 * i), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def _write(path: Path, img: np.ndarray) -> int:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 88])
+    return path.stat().st_size
+
+
+def stages_picture(f, width: int = 240, depth_mm: float = 80.0) -> np.ndarray:
+    """The thesis method's stages on one frame, as in the thesis' Fig 3.5."""
+    res = edges_thesis(f.bmode, f.pixel_spacing_mm)
+    panels = []
+    for stage, title in [("input", "input"), ("bright", "bright points (blue)"),
+                         ("transition", "transition points (green)"),
+                         ("kept", "kept points (red)"), ("fit", "Gaussian fit (red)")]:
+        pic = thesis_debug_picture(f.bmode, res, stage=stage, radius=2)
+        small, _, _ = _aspect_resize(pic, f.pixel_spacing_mm, width, depth_mm)
+        _label(small, [title])
+        panels.append(small)
+    return np.hstack(panels)
+
+
+def methods_picture(f, width: int = 224, depth_mm: float = 80.0) -> np.ndarray:
+    """Every method's edge on the same frame with its score (as the thesis' Fig 3.2)."""
+    gray = cv2.cvtColor(f.bmode, cv2.COLOR_GRAY2BGR)
+    base, fx, fy = _aspect_resize(gray, f.pixel_spacing_mm, width, depth_mm)
+    panels = []
+    truth = base.copy()
+    _draw(truth, f.bone_surface_px, fx, fy, COLORS["truth"])
+    _label(truth, ["truth"])
+    panels.append(truth)
+    for m in FAST:
+        res = METHODS[m](f.bmode, f.pixel_spacing_mm)
+        s = edge_scores(res.rows, f.bone_surface_px, f.pixel_spacing_mm[1])
+        pic = base.copy()
+        _draw(pic, res.rows, fx, fy, COLORS[m])
+        _label(pic, [m, f"err {s['edge_error_mm_mean']:.2f} mm",
+                     f"R {s['edge_recall']:.2f} P {s['edge_precision']:.2f}"])
+        panels.append(pic)
+    return np.hstack(panels)
+
+
+def real_picture(n_frames: int = 3, width: int = 200) -> tuple[np.ndarray | None, dict]:
+    """Every method on a few real frames of the PLUS SpinePhantomFreehand sequence."""
+    from lpguide.plus.device_set import image_to_probe
+    from lpguide.plus.sequence import read_plus_sequence
+
+    d = Path("/work/shared/data/plus-spine-us")
+    mha = d / "SpinePhantomFreehand.igs.mha"
+    xml = d / "PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"
+    if not mha.is_file() or not xml.is_file():
+        return None, {}
+    seq = read_plus_sequence(mha)
+    imgs = np.asarray(seq.images)
+    if imgs.ndim == 4:
+        imgs = imgs[..., 0]
+    _, spacing = image_to_probe(xml)
+    spacing = (float(spacing[0]), float(spacing[1]))
+    idx = np.linspace(0, len(imgs) - 1, n_frames + 2).round().astype(int)[1:-1]
+    rows_out, meta = [], {"file": mha.name, "frames": idx.tolist(), "spacing_mm": spacing,
+                          "image_shape": list(imgs.shape[1:]), "ms_per_frame": {}}
+    for i in idx:
+        img = np.ascontiguousarray(imgs[i], np.uint8)
+        gray = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        base, fx, fy = _aspect_resize(gray, spacing, width)
+        panels = [base.copy()]
+        _label(panels[0], [f"frame {i}"])
+        for m in FAST:
+            t0 = time.perf_counter()
+            res = METHODS[m](img, spacing)
+            meta["ms_per_frame"].setdefault(m, []).append(1e3 * (time.perf_counter() - t0))
+            pic = base.copy()
+            _draw(pic, res.rows, fx, fy, COLORS[m])
+            _label(pic, [m, f"{len(res.points_uv)} cols"])
+            panels.append(pic)
+        rows_out.append(np.hstack(panels))
+    hmax = max(r.shape[0] for r in rows_out)
+    rows_out = [np.pad(r, ((0, hmax - r.shape[0]), (0, 0), (0, 0))) for r in rows_out]
+    meta["ms_per_frame"] = {k: float(np.mean(v)) for k, v in meta["ms_per_frame"].items()}
+    return np.vstack(rows_out), meta
+
+
+def _no_nan(x):
+    """NaN -> None throughout nested dicts and lists (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _no_nan(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_no_nan(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return None if not np.isfinite(x) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--loop-frames", type=int, default=2,
+                    help="frames timed with the per-pixel-loop thesis version (slow)")
+    ap.add_argument("--fine", action="store_true", help="full-resolution phantom mesh (slow build)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "edges.json"))
+    ap.add_argument("--no-pictures", action="store_true")
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    frames, info = make_frames(args.frames, args.seed, args.fine)
+    print(f"simulated {len(frames)} frames in {time.perf_counter() - t0:.1f} s")
+    per: dict[str, list[dict]] = {m: [] for m in FAST}
+    abs_err: dict[str, list[np.ndarray]] = {m: [] for m in FAST}
+    for f in frames:
+        sv = f.pixel_spacing_mm[1]
+        for m in FAST:
+            t1 = time.perf_counter()
+            res = METHODS[m](f.bmode, f.pixel_spacing_mm)
+            dt = time.perf_counter() - t1
+            s = edge_scores(res.rows, f.bone_surface_px, sv)
+            s["ms"] = 1e3 * dt
+            per[m].append(s)
+            e = np.abs(res.rows - f.bone_surface_px) * sv
+            abs_err[m].append(e[np.isfinite(e)])
+    summary = {}
+    for m in FAST:
+        rs = per[m]
+        # pooled over columns (each column counts once), and the mean of the per-frame numbers
+        n_t = sum(r["n_true"] for r in rs)
+        n_d = sum(r["n_detected"] for r in rs)
+        n_b = sum(r["n_both"] for r in rs)
+        good_r = sum(r["edge_recall"] * r["n_true"] for r in rs if r["n_true"])
+        err = [r["edge_error_mm_mean"] * r["n_both"] for r in rs if r["n_both"]]
+        summary[m] = {
+            "edge_error_mm_mean": float(sum(err) / n_b) if n_b else float("nan"),
+            "edge_recall": float(good_r / n_t) if n_t else float("nan"),
+            "edge_precision": float(good_r / n_d) if n_d else float("nan"),
+            "edge_error_mm_median": float(np.median(np.concatenate(abs_err[m]))),
+            "gross_error_fraction_over_3mm": float(np.mean(np.concatenate(abs_err[m]) > 3.0)),
+            "ms_per_frame": float(np.mean([r["ms"] for r in rs])),
+        }
+    # loop vs vectorised thesis
+    nl = max(0, min(args.loop_frames, len(frames)))
+    loop = {}
+    if nl:
+        tl, tv, same = 0.0, 0.0, True
+        for f in frames[:nl]:
+            t1 = time.perf_counter()
+            a = METHODS["thesis_loop"](f.bmode, f.pixel_spacing_mm)
+            tl += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            b = edges_thesis(f.bmode, f.pixel_spacing_mm)
+            tv += time.perf_counter() - t1
+            same &= bool(np.allclose(a.rows, b.rows, equal_nan=True, atol=1e-9))
+        loop = {"frames": nl, "loop_ms_per_frame": 1e3 * tl / nl,
+                "vectorised_ms_per_frame": 1e3 * tv / nl, "speedup": tl / max(tv, 1e-12),
+                "identical_rows": same}
+
+    print(f"\n{'method':<12}{'error mm':>10}{'median mm':>11}{'>3 mm':>7}{'recall':>9}"
+          f"{'precision':>11}{'ms/frame':>10}")
+    for m, s in summary.items():
+        print(f"{m:<12}{s['edge_error_mm_mean']:>10.3f}{s['edge_error_mm_median']:>11.3f}"
+              f"{s['gross_error_fraction_over_3mm']:>7.3f}{s['edge_recall']:>9.3f}"
+              f"{s['edge_precision']:>11.3f}{s['ms_per_frame']:>10.1f}")
+    if loop:
+        print(f"\nthesis per-pixel loop {loop['loop_ms_per_frame']:.0f} ms/frame vs vectorised "
+              f"{loop['vectorised_ms_per_frame']:.1f} ms/frame: {loop['speedup']:.0f}x "
+              f"(identical: {loop['identical_rows']})")
+    f0 = frames[0]
+    out = {
+        "benchmark": "edges", "frames": len(frames), "seed": args.seed,
+        "image_shape_px": list(f0.bmode.shape), "pixel_spacing_mm": list(f0.pixel_spacing_mm),
+        "tolerance_mm": 1.0, "phantom": "kyoto-lp2a" + ("" if args.fine else " (1 mm mesh)"),
+        "pooling": "over all columns of all frames (error over columns with both; recall over "
+                   "true-bone columns; precision over detected columns)",
+        "methods": summary, "thesis_loop_vs_vectorised": loop, "poses": info,
+        "per_frame": per, "python": platform.python_version(), "machine": platform.machine(),
+    }
+    if not args.no_pictures:
+        pics = {}
+        iv = next((i for i, d in enumerate(info) if d["orientation"] == "vertical"
+                   and "/" in d["level"]), 1)
+        ih = next((i for i, d in enumerate(info) if d["orientation"] == "horizontal"
+                   and d["gain"] == 60), 0)
+        pics["docs/edges_stages.jpg"] = _write(ROOT / "docs/edges_stages.jpg",
+                                               stages_picture(frames[ih]))
+        pics["docs/edges_methods.jpg"] = _write(
+            ROOT / "docs/edges_methods.jpg",
+            np.vstack([methods_picture(frames[ih]), methods_picture(frames[iv])]))
+        real, meta = real_picture()
+        if real is not None:
+            pics["docs/edges_real.jpg"] = _write(ROOT / "docs/edges_real.jpg", real)
+            out["real"] = meta
+        out["pictures_bytes"] = pics
+        print("\npictures:", ", ".join(f"{k} ({v // 1024} KB)" for k, v in pics.items()))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(_no_nan(out), indent=2, allow_nan=False) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
