@@ -93,6 +93,22 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("dataset", type=Path)
     ex.add_argument("--out", required=True, type=Path, help="output .igs.mha or .seq.nrrd file")
 
+    pr = sub.add_parser("process", help="run the guidance pipeline on a dataset",
+                        description="Bone edges -> ultrasound cloud -> registration to the MRI bone -> per-frame "
+                                    "local optimisation. Writes us_cloud.pcd, registration.json, estimates.npz.")
+    pr.add_argument("dataset", type=Path)
+    pr.add_argument("--mri", required=True, type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom")
+    pr.add_argument("--out", required=True, type=Path)
+    pr.add_argument("--edge-method", default="dp", help="dp | thesis | canny | threshold (default dp)")
+    pr.add_argument("--registration", default="robust", choices=("thesis", "robust", "landmark-free"))
+    pr.add_argument("--local", default="in-plane", choices=("off", "in-plane"))
+
+    rn = sub.add_parser("run", help="simulate a scenario, process it and score it against the truth",
+                        description="simulate SCENARIO into OUT/dataset, process it into OUT/results and write "
+                                    "OUT/metrics.json (scored against the truth sidecar).")
+    rn.add_argument("scenario", type=Path)
+    rn.add_argument("--out", required=True, type=Path)
+
     sc = sub.add_parser("scenario", help="scenario files: print the defaults, check a file")
     scs = sc.add_subparsers(dest="scenario_command", metavar="SUBCOMMAND", required=True)
     scs.add_parser("defaults", help="every scenario key with its default and allowed values",
@@ -209,6 +225,49 @@ def cmd_export_plus(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_process(args: argparse.Namespace) -> int:
+    from lpguide.pipeline import PipelineConfig, process
+
+    cfg = PipelineConfig(edge_method=args.edge_method, registration=args.registration, local_optimisation=args.local)
+    summary = process(args.dataset, args.mri, args.out, cfg)
+    print(f"registered ({summary['registration_method']}): fitness {summary['fitness']:.3f}, inlier RMSE "
+          f"{summary['inlier_rmse_mm']:.2f} mm, {summary['n_cloud_points']} US points; "
+          f"{summary['n_frames_dynamic']} dynamic frames -> {args.out}")
+    return 0
+
+
+def run_scenario(scenario_path: Path, out: Path) -> dict:
+    """simulate + process + score one scenario into ``out``; returns the metrics."""
+    from lpguide.evaluation import score
+    from lpguide.pipeline import PipelineConfig, process
+    from sim.scenario import load_scenario
+    from sim.session import simulate_scenario
+
+    s = load_scenario(scenario_path)
+    out.mkdir(parents=True, exist_ok=True)
+    sim = simulate_scenario(s, out / "dataset")
+    p = s["pipeline"]
+    cfg = PipelineConfig(edge_method="dp" if p["edge_method"] == "auto" else p["edge_method"],
+                         registration=p["registration"],
+                         local_optimisation="off" if p["local_optimisation"] == "off" else "in-plane")
+    process(out / "dataset", out / "dataset" / "phantom", out / "results", cfg)
+    metrics = score(out / "dataset", out / "results", out / "dataset" / "phantom")
+    metrics["simulate_s"] = sim["total_s"]
+    tmp = out / ".metrics.json.partial"
+    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
+    tmp.replace(out / "metrics.json")
+    return metrics
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    metrics = run_scenario(args.scenario, args.out)
+    for k, v in metrics.items():
+        if not isinstance(v, dict):
+            print(f"  {k:36s} {v}")
+    print(f"  metrics: {args.out / 'metrics.json'}")
+    return 0
+
+
 def cmd_scenario_defaults(args: argparse.Namespace) -> int:
     from sim.scenario import describe_defaults
 
@@ -242,6 +301,8 @@ COMMANDS = {
     ("record", None): cmd_record,
     ("inspect", None): cmd_inspect,
     ("export-plus", None): cmd_export_plus,
+    ("process", None): cmd_process,
+    ("run", None): cmd_run,
     ("scenario", "defaults"): cmd_scenario_defaults,
     ("scenario", "check"): cmd_scenario_check,
     ("demo", None): cmd_demo,

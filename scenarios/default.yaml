@@ -45,5 +45,5 @@ motion:
   breathing_period_s: 4.0  # breathing period, s
 pipeline:
   edge_method: auto  # bone edge method
-  registration: thesis  # registration variant
+  registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)
   local_optimisation: in-plane  # per-frame refinement

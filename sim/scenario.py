@@ -84,7 +84,7 @@ SPEC: dict[str, Key] = {
     "motion.breathing_period_s": Key(4.0, NUM, "breathing period, s", lo=0.5, hi=30),
     # pipeline
     "pipeline.edge_method": Key("auto", str, "bone edge method", choices=("auto", "thesis", "dp", "phase", "canny", "threshold")),
-    "pipeline.registration": Key("thesis", str, "registration variant", choices=("thesis", "robust", "landmark-free")),
+    "pipeline.registration": Key("robust", str, "registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)", choices=("thesis", "robust", "landmark-free")),
     "pipeline.local_optimisation": Key("in-plane", str, "per-frame refinement", choices=("off", "in-plane", "6dof")),
 }
 SECTIONS = sorted({k.split(".")[0] for k in SPEC if "." in k})

@@ -1,0 +1,134 @@
+"""Scoring a pipeline run against the twin's truth sidecar (``DATASET/truth/``).
+
+Only this module reads the truth, and only to score: the pipeline's outputs (``registration.json``,
+``estimates.npz``) are compared with the true ``world_T_mri(t)``, the true bone surface per scan
+line and the planning targets. Metric keys carry their units and keep their meaning (README).
+
+Bone masks (the thesis' IoU) are *bone-and-shadow* masks: in each image column, the pixels at and
+below the first bone surface. ``iou_before_mean`` / ``iou_after_mean`` compare the mask under the
+detected ultrasound edges with the MRI slice's mask (the virtual probe through the segmented MRI at
+the estimated ``world_T_mri``), before and after the local optimisation, as the thesis did;
+``iou_truth_*`` compare the MRI slice's mask with the true bone mask instead.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from lpguide.calibration import world_T_image
+from lpguide.dataset import open_dataset
+from lpguide.errors import InputError
+from lpguide.geometry.raycast import MeshScene
+from lpguide.geometry.transforms import apply, invert, transform_error
+from lpguide.imaging.scoring import edge_scores
+from lpguide.landmarks import Landmarks
+from lpguide.pointcloud import session_calibration
+from lpguide.registration.local import mask_iou, shadow_mask_from_rows, virtual_probe_rows
+
+
+def _truth(dataset: Path) -> tuple[dict, dict]:
+    folder = dataset / "truth"
+    if not (folder / "frames.npz").is_file():
+        raise InputError(folder, "no truth sidecar (only simulated datasets can be scored)")
+    with np.load(folder / "frames.npz") as z:
+        frames = {k: z[k] for k in z.files}
+    return frames, json.loads((folder / "truth.json").read_text())
+
+
+def truth_rows_on_image_grid(rows_sim: np.ndarray, sim_spacing: tuple[float, float],
+                             image_spacing: tuple[float, float], width: int) -> np.ndarray:
+    """Resample the simulator's per-line truth rows onto the cropped image's columns and rows."""
+    su_s, sv_s = sim_spacing
+    su, sv = image_spacing
+    x = np.arange(width) * su / su_s  # fractional simulator line of each image column
+    k0 = np.clip(np.floor(x).astype(int), 0, len(rows_sim) - 1)
+    k1 = np.clip(k0 + 1, 0, len(rows_sim) - 1)
+    f = x - np.floor(x)
+    a, b = rows_sim[k0], rows_sim[k1]
+    r = np.where(np.isfinite(a) & np.isfinite(b), (1 - f) * a + f * b, np.where(f < 0.5, a, b))
+    return r * sv_s / sv
+
+
+def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict:
+    """Metrics of one run (``results`` = the pipeline's output folder) against the truth."""
+    dataset, results = Path(dataset), Path(results)
+    ds = open_dataset(dataset)
+    truth, meta = _truth(dataset)
+    reg = json.loads((results / "registration.json").read_text())
+    with np.load(results / "estimates.npz") as z:
+        est = {k: z[k] for k in z.files}
+    mri_dir = Path(mri_dir)
+    lm = Landmarks.load(mri_dir / "landmarks.json" if (mri_dir / "landmarks.json").is_file()
+                        else mri_dir.parent / "landmarks.json")
+    targets = lm.interspinous_targets
+    calib = session_calibration(ds)
+    spacing = calib.pixel_spacing_mm
+    w, h = calib.image_size_px
+    bone = MeshScene(trimesh.load(results / "mri_bone.stl", force="mesh"))
+
+    T_reg = np.asarray(reg["world_T_mri"], float)
+    i_reg = int(est["registration_rows"][-1])
+    T_true_reg = truth["world_T_mri"][i_reg]
+    rot_deg, trans_mm = transform_error(T_reg, T_true_reg)
+    names = sorted(targets)
+    P = np.array([targets[k] for k in names])
+    tre_reg = np.linalg.norm(apply(T_reg, P) - apply(T_true_reg, P), axis=1)
+
+    dyn = est["dynamic_rows"]
+    tre_dyn_before, tre_dyn_after = [], []
+    iou_b, iou_a, iou_tb, iou_ta = [], [], [], []
+    edge_est, edge_true = [], []
+    sim_spacing = tuple(meta["bmode_pixel_spacing_mm"])
+    for j, i in enumerate(dyn):
+        Ttrue = truth["world_T_mri"][i]
+        for key, acc in (("world_T_mri_before", tre_dyn_before), ("world_T_mri_after", tre_dyn_after)):
+            acc.append(np.linalg.norm(apply(est[key][j], P) - apply(Ttrue, P), axis=1))
+        true_rows = truth_rows_on_image_grid(truth["bone_surface_px"][i], sim_spacing, spacing, w)
+        edge_est.append(est["edge_rows"][j])
+        edge_true.append(true_rows)
+        if ds.occluded[i].any():
+            continue
+        wTi = world_T_image(ds.positions_mm[i], calib)
+        us_mask = shadow_mask_from_rows(est["edge_rows"][j], h)
+        true_mask = shadow_mask_from_rows(true_rows, h)
+        for key, acc_us, acc_true in (("world_T_mri_before", iou_b, iou_tb), ("world_T_mri_after", iou_a, iou_ta)):
+            rows = virtual_probe_rows(bone, invert(est[key][j]) @ wTi, spacing, (h, w))
+            mri_mask = shadow_mask_from_rows(rows, h)
+            acc_us.append(mask_iou(us_mask, mri_mask))
+            acc_true.append(mask_iou(true_mask, mri_mask))
+    es = edge_scores(np.concatenate(edge_est), np.concatenate(edge_true), spacing[1]) if edge_est else {}
+    after = np.concatenate(tre_dyn_after) if tre_dyn_after else np.array([np.nan])
+    before = np.concatenate(tre_dyn_before) if tre_dyn_before else np.array([np.nan])
+    ms = est["frame_ms"]
+
+    def r(x, nd=4):
+        return None if x is None or not np.isfinite(x) else round(float(x), nd)
+
+    return {
+        "iou_before_mean": r(np.mean(iou_b)) if iou_b else None,
+        "iou_after_mean": r(np.mean(iou_a)) if iou_a else None,
+        "iou_truth_before_mean": r(np.mean(iou_tb)) if iou_tb else None,
+        "iou_truth_after_mean": r(np.mean(iou_ta)) if iou_ta else None,
+        "tre_mm_median": r(np.median(tre_reg)),
+        "tre_mm_p95": r(np.percentile(tre_reg, 95)),
+        "tre_mm_per_target": {k: r(v) for k, v in zip(names, tre_reg)},
+        "tre_mm_median_dynamic_before_local": r(np.median(before)),
+        "tre_mm_median_after_local": r(np.median(after)),
+        "tre_mm_p95_after_local": r(np.percentile(after, 95)),
+        "rotation_error_deg": r(rot_deg),
+        "translation_error_mm": r(trans_mm),
+        "registration_fitness": r(reg["fitness"]),
+        "registration_inlier_rmse_mm": r(reg["inlier_rmse_mm"]),
+        "edge_error_mm_mean": r(es.get("edge_error_mm_mean")),
+        "edge_recall": r(es.get("edge_recall")),
+        "edge_precision": r(es.get("edge_precision")),
+        "frame_ms_p50": r(np.nanmedian(ms), 2) if len(ms) else None,
+        "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
+        "registration_s": r(reg["registration_s"], 3),
+        "n_frames_dynamic": int(len(dyn)),
+        "n_frames_registration": int(len(est["registration_rows"])),
+    }
