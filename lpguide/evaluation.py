@@ -8,7 +8,9 @@ Bone masks (the thesis' IoU) are *bone-and-shadow* masks: in each image column, 
 below the first bone surface. ``iou_before_mean`` / ``iou_after_mean`` compare the mask under the
 detected ultrasound edges with the MRI slice's mask (the virtual probe through the segmented MRI at
 the estimated ``world_T_mri``), before and after the local optimisation, as the thesis did;
-``iou_truth_*`` compare the MRI slice's mask with the true bone mask instead.
+``iou_truth_*`` compare the MRI slice's mask with the true bone mask instead. "Before" is the
+global registration alone; "after" is the estimate carried through the local optimisation up to
+and including that frame.
 """
 
 from __future__ import annotations
@@ -85,8 +87,11 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
     sim_spacing = tuple(meta["bmode_pixel_spacing_mm"])
     for j, i in enumerate(dyn):
         Ttrue = truth["world_T_mri"][i]
-        for key, acc in (("world_T_mri_before", tre_dyn_before), ("world_T_mri_after", tre_dyn_after)):
-            acc.append(np.linalg.norm(apply(est[key][j], P) - apply(Ttrue, P), axis=1))
+        # "before" = the global registration alone (the thesis' baseline); "after" = the carried
+        # estimate once this frame's local optimisation has run
+        stages = (("before", T_reg), ("after", est["world_T_mri_after"][j]))
+        for (_, T), acc in zip(stages, (tre_dyn_before, tre_dyn_after)):
+            acc.append(np.linalg.norm(apply(T, P) - apply(Ttrue, P), axis=1))
         true_rows = truth_rows_on_image_grid(truth["bone_surface_px"][i], sim_spacing, spacing, w)
         edge_est.append(est["edge_rows"][j])
         edge_true.append(true_rows)
@@ -95,8 +100,8 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         wTi = world_T_image(ds.positions_mm[i], calib)
         us_mask = shadow_mask_from_rows(est["edge_rows"][j], h)
         true_mask = shadow_mask_from_rows(true_rows, h)
-        for key, acc_us, acc_true in (("world_T_mri_before", iou_b, iou_tb), ("world_T_mri_after", iou_a, iou_ta)):
-            rows = virtual_probe_rows(bone, invert(est[key][j]) @ wTi, spacing, (h, w))
+        for (_, T), acc_us, acc_true in zip(stages, (iou_b, iou_a), (iou_tb, iou_ta)):
+            rows = virtual_probe_rows(bone, invert(T) @ wTi, spacing, (h, w))
             mri_mask = shadow_mask_from_rows(rows, h)
             acc_us.append(mask_iou(us_mask, mri_mask))
             acc_true.append(mask_iou(true_mask, mri_mask))

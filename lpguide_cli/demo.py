@@ -1,21 +1,21 @@
-"""``lpguide demo``: what exists, end to end, measured against the truth.
+"""``lpguide demo``: the default scenario end to end, measured against the truth.
 
-Until the ultrasound pipeline lands, the demo runs the MRI ground-truth path: build the default
-phantom, write its synthetic MRI as DICOM, segment bone back out of the DICOM like the pipeline
-does, and score the segmented surface against the phantom's true bone mesh.
+Simulate the default scenario (kyoto-lp2a phantom, its MRI as DICOM, the registration sweep and 44
+dynamic frames through the real recorder), run the pipeline on the dataset (MRI segmentation,
+bone edges, ultrasound cloud, registration, per-frame local optimisation) and score it against the
+truth sidecar; the segmented MRI bone surface is also scored against the phantom's true bone.
 """
 
 from __future__ import annotations
 
 import json
 import resource
-import sys
 import time
 from pathlib import Path
 
 import trimesh
 
-from lpguide.io_utils import atomic_output_dir
+from lpguide.paths import SCENARIOS_DIR
 
 
 def peak_rss_mb() -> float:
@@ -23,50 +23,47 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run_demo(out: Path, phantom_name: str = "kyoto-lp2a") -> int:
-    """Run the demo into ``out``; prints a summary table and writes ``metrics.json``."""
+ROWS = [
+    ("tre_mm_median", "TRE at interspinous targets after registration, median", "mm"),
+    ("tre_mm_p95", "TRE after registration, 95th percentile", "mm"),
+    ("tre_mm_median_after_local", "TRE over dynamic frames after local optimisation, median", "mm"),
+    ("rotation_error_deg", "registration rotation error", "deg"),
+    ("iou_before_mean", "IoU US vs MRI-slice bone masks, before local (thesis 72.15%)", ""),
+    ("iou_after_mean", "IoU after local optimisation (thesis 85.35%)", ""),
+    ("iou_truth_after_mean", "IoU MRI-slice vs true bone mask, after local", ""),
+    ("edge_error_mm_mean", "bone edge error vs true surface, mean", "mm"),
+    ("edge_recall", "bone edge recall", ""),
+    ("edge_precision", "bone edge precision", ""),
+    ("surface_assd_mm", "segmented MRI bone vs true bone, mean surface distance", "mm"),
+    ("surface_p95_mm", "segmented MRI bone vs true bone, 95th percentile", "mm"),
+    ("frame_ms_p50", "time per dynamic frame, median", "ms"),
+    ("frame_ms_p95", "time per dynamic frame, 95th percentile", "ms"),
+    ("total_s", "demo wall time", "s"),
+    ("peak_rss_mb", "peak memory", "MiB"),
+]
+
+
+def run_demo(out: Path, scenario: Path | None = None) -> int:
+    """Run the demo into ``out``; prints a summary table and writes ``out/metrics.json``."""
     from lpguide.geometry.surface_distance import surface_distances
-    from lpguide.mri.segment import segment_dicom_to_files
-    from lpguide_cli.main import build_phantom_dir
+    from lpguide_cli.main import run_scenario
 
     t0 = time.perf_counter()
-    with atomic_output_dir(out) as tmp:
-        build = build_phantom_dir(phantom_name, tmp / "phantom")
-        t1 = time.perf_counter()
-        print("segmenting bone from the DICOM series ...", file=sys.stderr, flush=True)
-        seg = segment_dicom_to_files(tmp / "phantom" / "mri", tmp / "segmentation", progress=True)
-        t_seg = time.perf_counter() - t1
-        truth = trimesh.load(tmp / "phantom" / "bone.stl", force="mesh")
-        est = trimesh.load(tmp / "segmentation" / "bone.stl", force="mesh")
-        dist = surface_distances(est, truth)
-        cones = build.get("target_cone_half_angle_deg") or {}
-        metrics = {
-            "phantom": build["phantom"],
-            "surface_assd_mm": round(dist["assd_mm"], 4),
-            "surface_p95_mm": round(dist["p95_mm"], 4),
-            "surface_hausdorff_mm": round(dist["hausdorff_mm"], 4),
-            "bone_threshold": seg["threshold"],
-            "n_interspinous_targets": len(cones),
-            "target_cone_half_angle_deg": cones,
-            "phantom_build_s": build["build_s"],
-            "mri_write_s": build.get("mri_s"),
-            "segment_s": round(t_seg, 2),
-            "total_s": round(time.perf_counter() - t0, 2),
-            "peak_rss_mb": round(peak_rss_mb(), 1),
-        }
-        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    rows = [
-        ("phantom", metrics["phantom"], ""),
-        ("segmented vs true bone: mean surface distance", f"{metrics['surface_assd_mm']:.3f}", "mm"),
-        ("segmented vs true bone: 95th percentile", f"{metrics['surface_p95_mm']:.3f}", "mm"),
-        ("segmented vs true bone: Hausdorff", f"{metrics['surface_hausdorff_mm']:.3f}", "mm"),
-        ("interspinous targets with a bone-free cone", f"{sum(v > 0 for v in cones.values())}/{len(cones)}", ""),
-        ("phantom build / MRI write / segmentation", f"{metrics['phantom_build_s']} / {metrics['mri_write_s']} / {metrics['segment_s']}", "s"),
-        ("peak memory", f"{metrics['peak_rss_mb']:.0f}", "MiB"),
-    ]
-    w = max(len(r[0]) for r in rows)
-    print(f"\nlpguide demo ({out})")
-    for name, val, unit in rows:
-        print(f"  {name:<{w}}  {val:>14} {unit}")
-    print(f"  metrics: {out / 'metrics.json'}")
+    scenario = scenario or SCENARIOS_DIR / "default.yaml"
+    metrics = run_scenario(scenario, out)
+    est = trimesh.load(out / "results" / "mri_bone.stl", force="mesh")
+    truth = trimesh.load(out / "dataset" / "phantom" / "bone.stl", force="mesh")
+    d = surface_distances(est, truth)
+    metrics.update({"surface_assd_mm": round(d["assd_mm"], 4), "surface_p95_mm": round(d["p95_mm"], 4),
+                    "total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)})
+    tmp = out / ".metrics.json.partial"
+    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
+    tmp.replace(out / "metrics.json")
+    w = max(len(r[1]) for r in ROWS)
+    print(f"\nlpguide demo: {scenario.name} -> {out}")
+    for key, label, unit in ROWS:
+        v = metrics.get(key)
+        text = "n/a" if v is None else (f"{100 * v:.1f} %" if unit == "" and isinstance(v, float) and v <= 1 else f"{v} {unit}")
+        print(f"  {label:<{w}}  {text}")
+    print(f"  all metrics: {out / 'metrics.json'}")
     return 0

@@ -116,11 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     chk = scs.add_parser("check", help="validate a scenario file", description="Validate a scenario file (exit 2 naming the bad key).")
     chk.add_argument("scenario", type=Path)
 
-    d = sub.add_parser("demo", help="the main job: run what exists end to end and print a summary",
-                       description="Build the default phantom (kyoto-lp2a), write its MRI, segment it back and "
-                                   "print the surface error against the true bone mesh.")
+    d = sub.add_parser("demo", help="the main job: the default scenario end to end, scored against the truth",
+                       description="Simulate the default scenario, run the pipeline on it, score it against the "
+                                   "truth sidecar and print a summary table (metrics.json in --out).")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
-    d.add_argument("--phantom", default="kyoto-lp2a", help="phantom name (default kyoto-lp2a)")
+    d.add_argument("--scenario", type=Path, default=None, help="scenario file (default scenarios/default.yaml)")
     return p
 
 
@@ -245,6 +245,7 @@ def run_scenario(scenario_path: Path, out: Path) -> dict:
 
     s = load_scenario(scenario_path)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").unlink(missing_ok=True)  # never leave an old run's metrics beside new data
     sim = simulate_scenario(s, out / "dataset")
     p = s["pipeline"]
     cfg = PipelineConfig(edge_method="dp" if p["edge_method"] == "auto" else p["edge_method"],
@@ -286,7 +287,7 @@ def cmd_scenario_check(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from lpguide_cli.demo import run_demo
 
-    return run_demo(args.out, args.phantom)
+    return run_demo(args.out, args.scenario)
 
 
 def _say(msg: str) -> None:
