@@ -105,6 +105,7 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
             mri_mask = shadow_mask_from_rows(rows, h)
             acc_us.append(mask_iou(us_mask, mri_mask))
             acc_true.append(mask_iou(true_mask, mri_mask))
+    guidance = _score_guidance(dataset, results, est, truth, lm, calib, ds)
     es = edge_scores(np.concatenate(edge_est), np.concatenate(edge_true), spacing[1]) if edge_est else {}
     after = np.concatenate(tre_dyn_after) if tre_dyn_after else np.array([np.nan])
     before = np.concatenate(tre_dyn_before) if tre_dyn_before else np.array([np.nan])
@@ -134,6 +135,54 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         "frame_ms_p50": r(np.nanmedian(ms), 2) if len(ms) else None,
         "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
         "registration_s": r(reg["registration_s"], 3),
+        **guidance,
         "n_frames_dynamic": int(len(dyn)),
         "n_frames_registration": int(len(est["registration_rows"])),
+    }
+
+
+def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: Landmarks, calib, ds) -> dict:
+    """Overlay Dice (drawn vs drawn with the true transform) and the recommended paths vs true bone."""
+    from lpguide.guidance.safe_region import precompute_safe_regions, project_regions
+
+    if "status" not in est or not lm.interspinous_targets:
+        return {}
+    spacing = calib.pixel_spacing_mm
+    w, h = calib.image_size_px
+    bone = MeshScene(trimesh.load(results / "mri_bone.stl", force="mesh"))
+    skin = MeshScene(trimesh.load(results / "mri_skin.stl", force="mesh"))
+    regions = precompute_safe_regions(bone, skin, lm.interspinous_targets)
+    drawn = np.unpackbits(est["drawn_mask"], axis=-1, count=w).astype(bool)
+    dice = []
+    for j, i in enumerate(est["dynamic_rows"]):
+        if est["status"][j] != "valid" or ds.occluded[i].any():
+            continue
+        wTi = world_T_image(ds.positions_mm[i], calib)
+        masks, _ = project_regions(regions, invert(truth["world_T_mri"][i]) @ wTi, spacing, (h, w))
+        true_mask = np.zeros((h, w), bool)
+        for m in masks.values():
+            true_mask |= m
+        total = drawn[j].sum() + true_mask.sum()
+        dice.append(1.0 if total == 0 else 2.0 * np.logical_and(drawn[j], true_mask).sum() / total)
+    # the recommended path of each level with the final estimate, checked against the true anatomy
+    j_last = len(est["dynamic_rows"]) - 1
+    T_est = est["world_T_mri_after"][j_last] if j_last >= 0 else est["world_T_mri_registration"]
+    T_true = truth["world_T_mri"][est["dynamic_rows"][j_last] if j_last >= 0 else est["registration_rows"][-1]]
+    true_bone = MeshScene(trimesh.load(dataset / "phantom" / "bone.stl", force="mesh"))
+    to_true = invert(T_true) @ T_est  # estimated mri coordinates -> true mri coordinates
+    errs, hits = [], 0
+    for r in regions.values():
+        if r.empty:
+            continue
+        entry, target = apply(to_true, r.recommended_entry), apply(to_true, r.target)
+        errs.append(float(np.linalg.norm(target - r.target)))
+        d = target - entry
+        length = float(np.linalg.norm(d))
+        t, _ = true_bone.first_hit(entry[None], (d / length)[None])
+        hits += int(t[0] < length)
+    return {
+        "overlay_dice_mean": round(float(np.mean(dice)), 4) if dice else None,
+        "needle_target_error_mm": round(float(np.median(errs)), 4) if errs else None,
+        "needle_bone_hits": hits,
+        "n_frames_withheld": int((est["status"] != "valid").sum()),
     }

@@ -10,9 +10,15 @@ Stages, each from its own module:
    turns cloud + landmarks into ``world_T_mri``.
 3. Dynamic frames: each frame's edges refine ``world_T_mri`` in the image plane
    (:mod:`lpguide.registration.local`, the thesis' Algorithm 1), carried from frame to frame.
+4. Guidance (the thesis' Algorithm 2, :mod:`lpguide.guidance`): the safe insertion regions,
+   computed once from the MRI's bone and skin, are cut by each frame's image plane and drawn over
+   it, only while the trust gate says the registration holds; otherwise the frame is marked
+   plainly as not registered.
 
-Outputs in ``out``: ``us_cloud.pcd``, ``registration.json`` and ``estimates.npz`` (per dynamic
-frame: ``world_T_mri`` before and after the local step, detected edge rows, milliseconds). Nothing
+Outputs in ``out``: ``us_cloud.pcd``, ``mri_bone.stl``, ``mri_skin.stl``, ``registration.json``,
+``safe_regions.json``, ``overlay/NNNNNN.png`` and ``estimates.npz`` (per dynamic frame:
+``world_T_mri`` before and after the local step, detected edge rows, gate status and reason,
+the drawn region mask, milliseconds). Nothing
 here reads the twin's truth; :mod:`lpguide.evaluation` scores the outputs against it.
 """
 
@@ -23,6 +29,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -30,6 +37,13 @@ from lpguide.calibration import world_T_image
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.raycast import MeshScene
+from lpguide.geometry.transforms import invert
+from lpguide.guidance.safe_region import (
+    GuidanceGate,
+    draw_overlay,
+    precompute_safe_regions,
+    project_regions,
+)
 from lpguide.imaging.edges import detect_edges
 from lpguide.io_utils import atomic_output_dir, to_jsonable
 from lpguide.landmarks import Landmarks
@@ -55,8 +69,33 @@ class PipelineConfig:
     local_optimisation: str = "in-plane"  # off | in-plane
 
 
-def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, Landmarks, dict]:
-    """Bone surface and landmarks from a phantom/MRI folder: ``mri/`` (DICOM) + ``landmarks.json``.
+def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
+    """The body surface (air/tissue boundary) of an MRI volume, mri frame mm.
+
+    Otsu's threshold between air and everything else on an in-plane subsampled copy, inner
+    cavities (CSF reads dark) filled, the largest component kept, marching cubes at that level.
+    """
+    from scipy import ndimage
+    from skimage.filters import threshold_otsu
+    from skimage.measure import marching_cubes
+
+    a = vol.array[:, ::step, ::step]
+    thr = float(threshold_otsu(a[::2, ::2, ::2]))
+    body = ndimage.binary_fill_holes(a > thr)
+    lab, n = ndimage.label(body)
+    if n == 0:
+        raise InputError("MRI", "no body found above the air threshold")
+    body = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    field = ndimage.gaussian_filter(np.pad(body.astype(np.float32), 1), 1.0)
+    verts, faces, _, _ = marching_cubes(field, level=0.5)
+    kji = verts - 1.0
+    ijk = np.stack([kji[:, 2] * step, kji[:, 1] * step, kji[:, 0]], axis=1)
+    xyz = vol.voxel_to_mri(ijk)
+    return trimesh.Trimesh(xyz, faces[:, ::-1], process=True)
+
+
+def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
+    """Bone and skin surfaces and landmarks from a folder with ``mri/`` (DICOM) + ``landmarks.json``.
 
     ``mri_dir`` may also be the DICOM folder itself, with ``landmarks.json`` in its parent.
     """
@@ -72,8 +111,9 @@ def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, Landmarks, dict]:
     vol = read_dicom_series(series)
     thr = bone_threshold_auto(vol)
     mesh = bone_surface_mesh(vol, threshold=thr)
-    return mesh, Landmarks.load(lm_path), {"threshold": thr, "segment_s": round(time.perf_counter() - t0, 2),
-                                           "faces": len(mesh.faces)}
+    skin = skin_surface_mesh(vol)
+    info = {"threshold": thr, "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
+    return mesh, skin, Landmarks.load(lm_path), info
 
 
 def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
@@ -93,7 +133,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     if not reg_rows:
         raise InputError(ds.path / "session.json", "no registration frames: nothing to register the MRI to")
 
-    mesh, landmarks, mri_info = load_mri(mri_dir)
+    mesh, skin, landmarks, mri_info = load_mri(mri_dir)
 
     def detector(img, sp):
         return detect_edges(img, sp, method=config.edge_method).points_uv
@@ -115,6 +155,9 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     t_reg = time.perf_counter() - t0
 
     bone = MeshScene(mesh)
+    targets = landmarks.interspinous_targets
+    regions = precompute_safe_regions(bone, MeshScene(skin), targets) if targets else {}
+    gate = GuidanceGate(ref_points_mri=np.array(list(targets.values())) if targets else None)
     T = reg.world_T_mri.copy()
     n = len(dyn_rows)
     before = np.full((n, 4, 4), np.nan)
@@ -122,6 +165,10 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     rows_est = np.full((n, calib.image_size_px[0]), np.nan)
     frame_ms = np.full(n, np.nan)
     updated = np.zeros(n, bool)
+    status = np.zeros(n, dtype="U8")
+    reasons: list[str] = []
+    drawn = np.zeros((n, calib.image_size_px[1], calib.image_size_px[0]), bool)
+    overlays = []
     it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
     for j in it:
         i = dyn_rows[j]
@@ -136,12 +183,30 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             T = lr.world_T_mri
             updated[j] = lr.updated
         after[j] = T
+        # guidance (Algorithm 2): the safe regions in this image plane, only when trusted
+        st, why = gate.update(float(ds.image_time_s[i]), None if ds.occluded[i].any() else T,
+                              reg.fitness, reg.inlier_rmse_mm, len(res.points_uv) > 0)
+        masks, paths = ({}, {})
+        if st == "valid":
+            wTi = world_T_image(ds.positions_mm[i], calib)
+            masks, paths = project_regions(regions, invert(T) @ wTi, spacing, img.shape)
+            for m in masks.values():
+                drawn[j] |= m
+        overlays.append(draw_overlay(img, masks, paths, st, why))
+        status[j] = st
+        reasons.append(why)
         frame_ms[j] = (time.perf_counter() - t1) * 1e3
 
     out = Path(out)
     with atomic_output_dir(out) as tmp:
         save_pcd(cloud, tmp / "us_cloud.pcd")
         mesh.export(tmp / "mri_bone.stl")
+        skin.export(tmp / "mri_skin.stl")
+        (tmp / "overlay").mkdir()
+        for j, img in enumerate(overlays):
+            cv2.imwrite(str(tmp / "overlay" / f"{dyn_rows[j]:06d}.png"), img)
+        (tmp / "safe_regions.json").write_text(json.dumps({k: r.summary() for k, r in regions.items()},
+                                                          indent=2, default=to_jsonable) + "\n")
         summary = {
             "dataset": str(ds.path), "mri": str(mri_dir), "config": asdict(config),
             "world_T_mri": reg.world_T_mri, "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
@@ -149,10 +214,12 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),
             "n_frames_registration": len(reg_rows), "n_frames_dynamic": n,
             "n_frames_updated": int(updated.sum()), "mri_segmentation": mri_info,
+            "n_frames_withheld": int((status != "valid").sum()),
         }
         (tmp / "registration.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
         np.savez_compressed(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
                             registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri,
                             world_T_mri_before=before, world_T_mri_after=after, edge_rows=rows_est,
-                            frame_ms=frame_ms, updated=updated)
+                            frame_ms=frame_ms, updated=updated, status=status,
+                            reasons=np.array(reasons, dtype="U120"), drawn_mask=np.packbits(drawn, axis=-1))
     return summary
