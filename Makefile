@@ -16,3 +16,5 @@ lint: venv
 
 bench: venv
 	.venv/bin/python benchmarks/foundation.py
+	.venv/bin/python benchmarks/ultrasound_fps.py
+	.venv/bin/python benchmarks/edges.py --loop-frames 3
