@@ -15,6 +15,7 @@ lint: venv
 	.venv/bin/ruff check lpguide sim lpguide_cli tests benchmarks
 
 bench: venv
+	.venv/bin/lpguide bench
 	.venv/bin/python benchmarks/foundation.py
 	.venv/bin/python benchmarks/ultrasound_fps.py
 	.venv/bin/python benchmarks/edges.py --loop-frames 3

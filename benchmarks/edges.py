@@ -118,7 +118,7 @@ def methods_picture(f, width: int = 224, depth_mm: float = 80.0) -> np.ndarray:
     panels.append(truth)
     for m in FAST:
         res = METHODS[m](f.bmode, f.pixel_spacing_mm)
-        s = edge_scores(res.rows, f.bone_surface_px, f.pixel_spacing_mm[1])
+        s = edge_scores(res.rows, f.bone_surface_px, f.pixel_spacing_mm)
         pic = base.copy()
         _draw(pic, res.rows, fx, fy, COLORS[m])
         _label(pic, [m, f"err {s['edge_error_mm_mean']:.2f} mm",
@@ -129,10 +129,11 @@ def methods_picture(f, width: int = 224, depth_mm: float = 80.0) -> np.ndarray:
 
 def real_picture(n_frames: int = 3, width: int = 200) -> tuple[np.ndarray | None, dict]:
     """Every method on a few real frames of the PLUS SpinePhantomFreehand sequence."""
+    from lpguide.paths import shared_data_dir
     from lpguide.plus.device_set import image_to_probe
     from lpguide.plus.sequence import read_plus_sequence
 
-    d = Path("/work/shared/data/plus-spine-us")
+    d = shared_data_dir() / "plus-spine-us"
     mha = d / "SpinePhantomFreehand.igs.mha"
     xml = d / "PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"
     if not mha.is_file() or not xml.is_file():
@@ -194,36 +195,23 @@ def main() -> None:
     t0 = time.perf_counter()
     frames, info = make_frames(args.frames, args.seed, args.fine)
     print(f"simulated {len(frames)} frames in {time.perf_counter() - t0:.1f} s")
-    per: dict[str, list[dict]] = {m: [] for m in FAST}
-    abs_err: dict[str, list[np.ndarray]] = {m: [] for m in FAST}
+    est: dict[str, list[np.ndarray]] = {m: [] for m in FAST}
+    ms: dict[str, list[float]] = {m: [] for m in FAST}
     for f in frames:
-        sv = f.pixel_spacing_mm[1]
         for m in FAST:
             t1 = time.perf_counter()
             res = METHODS[m](f.bmode, f.pixel_spacing_mm)
-            dt = time.perf_counter() - t1
-            s = edge_scores(res.rows, f.bone_surface_px, sv)
-            s["ms"] = 1e3 * dt
-            per[m].append(s)
-            e = np.abs(res.rows - f.bone_surface_px) * sv
-            abs_err[m].append(e[np.isfinite(e)])
+            ms[m].append(1e3 * (time.perf_counter() - t1))
+            est[m].append(res.rows)
+    true = np.stack([f.bone_surface_px for f in frames])
+    spacing = frames[0].pixel_spacing_mm
     summary = {}
     for m in FAST:
-        rs = per[m]
-        # pooled over columns (each column counts once), and the mean of the per-frame numbers
-        n_t = sum(r["n_true"] for r in rs)
-        n_d = sum(r["n_detected"] for r in rs)
-        n_b = sum(r["n_both"] for r in rs)
-        good_r = sum(r["edge_recall"] * r["n_true"] for r in rs if r["n_true"])
-        err = [r["edge_error_mm_mean"] * r["n_both"] for r in rs if r["n_both"]]
-        summary[m] = {
-            "edge_error_mm_mean": float(sum(err) / n_b) if n_b else float("nan"),
-            "edge_recall": float(good_r / n_t) if n_t else float("nan"),
-            "edge_precision": float(good_r / n_d) if n_d else float("nan"),
-            "edge_error_mm_median": float(np.median(np.concatenate(abs_err[m]))),
-            "gross_error_fraction_over_3mm": float(np.mean(np.concatenate(abs_err[m]) > 3.0)),
-            "ms_per_frame": float(np.mean([r["ms"] for r in rs])),
-        }
+        s = edge_scores(np.stack(est[m]), true, spacing)  # pooled over the points of all frames
+        e = np.abs(np.stack(est[m]) - true) * spacing[1]
+        s["gross_error_fraction_over_3mm"] = float(np.mean(e[np.isfinite(e)] > 3.0))
+        s["ms_per_frame"] = float(np.mean(ms[m]))
+        summary[m] = s
     # loop vs vectorised thesis
     nl = max(0, min(args.loop_frames, len(frames)))
     loop = {}
@@ -256,10 +244,12 @@ def main() -> None:
         "benchmark": "edges", "frames": len(frames), "seed": args.seed,
         "image_shape_px": list(f0.bmode.shape), "pixel_spacing_mm": list(f0.pixel_spacing_mm),
         "tolerance_mm": 1.0, "phantom": "kyoto-lp2a" + ("" if args.fine else " (1 mm mesh)"),
-        "pooling": "over all columns of all frames (error over columns with both; recall over "
-                   "true-bone columns; precision over detected columns)",
+        "pooling": "over the points of all frames, in-plane distance to the other curve "
+                   "(lpguide.imaging.scoring.edge_scores): error over the detected points of "
+                   "frames with bone, recall over the true surface points, precision over the "
+                   "detected points; the gross fraction on the column-wise depth difference",
         "methods": summary, "thesis_loop_vs_vectorised": loop, "poses": info,
-        "per_frame": per, "python": platform.python_version(), "machine": platform.machine(),
+        "python": platform.python_version(), "machine": platform.machine(),
     }
     if not args.no_pictures:
         pics = {}

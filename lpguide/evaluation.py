@@ -82,6 +82,7 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
 
     dyn = est["dynamic_rows"]
     tre_dyn_before, tre_dyn_after = [], []
+    tre_img_before, tre_img_after = [], []
     iou_b, iou_a, iou_tb, iou_ta = [], [], [], []
     edge_est, edge_true = [], []
     sim_spacing = tuple(meta["bmode_pixel_spacing_mm"])
@@ -90,8 +91,18 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         # "before" = the global registration alone (the thesis' baseline); "after" = the carried
         # estimate once this frame's local optimisation has run
         stages = (("before", T_reg), ("after", est["world_T_mri_after"][j]))
-        for (_, T), acc in zip(stages, (tre_dyn_before, tre_dyn_after)):
+        # in world: the maintained estimate (6dof mode: without the frame's in-plane view)
+        kept = est.get("world_T_mri_tracked", est["world_T_mri_after"])[j]
+        for T, acc in zip((T_reg, kept), (tre_dyn_before, tre_dyn_after)):
             acc.append(np.linalg.norm(apply(T, P) - apply(Ttrue, P), axis=1))
+        # where the targets land in this frame's image (what the overlay shows): through the
+        # tracked pose with the estimate, against the true pose with the true world_T_mri
+        if not ds.occluded[i].any():
+            wTi_est = world_T_image(ds.positions_mm[i], calib)
+            wTi_true = truth["world_T_probetip"][i] @ calib.probetip_T_image
+            p_true = apply(invert(wTi_true) @ Ttrue, P)
+            for (_, T), acc in zip(stages, (tre_img_before, tre_img_after)):
+                acc.append(np.linalg.norm(apply(invert(wTi_est) @ T, P) - p_true, axis=1))
         true_rows = truth_rows_on_image_grid(truth["bone_surface_px"][i], sim_spacing, spacing, w)
         edge_est.append(est["edge_rows"][j])
         edge_true.append(true_rows)
@@ -106,7 +117,7 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
             acc_us.append(mask_iou(us_mask, mri_mask))
             acc_true.append(mask_iou(true_mask, mri_mask))
     guidance = _score_guidance(dataset, results, est, truth, lm, calib, ds)
-    es = edge_scores(np.concatenate(edge_est), np.concatenate(edge_true), spacing[1]) if edge_est else {}
+    es = edge_scores(np.stack(edge_est), np.stack(edge_true), spacing) if edge_est else {}
     after = np.concatenate(tre_dyn_after) if tre_dyn_after else np.array([np.nan])
     before = np.concatenate(tre_dyn_before) if tre_dyn_before else np.array([np.nan])
     ms = est["frame_ms"]
@@ -125,6 +136,7 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         "tre_mm_median_dynamic_before_local": r(np.median(before)),
         "tre_mm_median_after_local": r(np.median(after)),
         "tre_mm_p95_after_local": r(np.percentile(after, 95)),
+        **_image_tre(tre_img_before, tre_img_after, r),
         "rotation_error_deg": r(rot_deg),
         "translation_error_mm": r(trans_mm),
         "registration_fitness": r(reg["fitness"]),
@@ -132,6 +144,8 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         "edge_error_mm_mean": r(es.get("edge_error_mm_mean")),
         "edge_recall": r(es.get("edge_recall")),
         "edge_precision": r(es.get("edge_precision")),
+        "edge_error_mm_median": r(es.get("edge_error_mm_median")),
+        "edge_error_mm_axial_mean": r(es.get("edge_error_mm_axial_mean")),
         "frame_ms_p50": r(np.nanmedian(ms), 2) if len(ms) else None,
         "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
         "registration_s": r(reg["registration_s"], 3),
@@ -139,6 +153,16 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         "n_frames_dynamic": int(len(dyn)),
         "n_frames_registration": int(len(est["registration_rows"])),
     }
+
+
+def _image_tre(before: list, after: list, r) -> dict:
+    """Target error in the image frame (mm), before and after the local optimisation."""
+    out = {}
+    for name, acc in (("before_local", before), ("after_local", after)):
+        a = np.concatenate(acc) if acc else np.array([np.nan])
+        out[f"tre_image_mm_median_{name}"] = r(np.median(a))
+        out[f"tre_image_mm_p95_{name}"] = r(np.percentile(a, 95))
+    return out
 
 
 def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: Landmarks, calib, ds) -> dict:
@@ -186,3 +210,58 @@ def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: La
         "needle_bone_hits": hits,
         "n_frames_withheld": int((est["status"] != "valid").sum()),
     }
+
+
+def iou_per_frame(dataset: str | Path, results: str | Path,
+                  bone: MeshScene | None = None) -> dict[str, np.ndarray]:
+    """The thesis' IoU of every dynamic frame, before and after the local optimisation.
+
+    The same masks as :func:`score` (whose ``iou_*_mean`` are the means of these arrays): the
+    bone-and-shadow mask under the detected edges against the MRI slice's mask, with the global
+    registration ("before") and with the carried estimate ("after"). Needs no truth; when the
+    dataset has a truth sidecar the ``iou_truth_*`` arrays compare the MRI slice's mask with the
+    true bone mask instead.
+
+    Returns
+    -------
+    dict with ``dynamic_rows`` (n,) int and ``iou_before``, ``iou_after`` (n,) float (NaN for a
+    frame with an occluded marker, which is not scored), plus ``iou_truth_before`` and
+    ``iou_truth_after`` when the truth sidecar is present. ``bone``: the scene of
+    ``results/mri_bone.stl`` when the caller has it already (loaded otherwise).
+    """
+    dataset, results = Path(dataset), Path(results)
+    ds = open_dataset(dataset)
+    reg = json.loads((results / "registration.json").read_text())
+    with np.load(results / "estimates.npz") as z:
+        est = {k: z[k] for k in ("dynamic_rows", "world_T_mri_after", "edge_rows")}
+    try:
+        truth, meta = _truth(dataset)
+    except InputError:
+        truth = meta = None
+    calib = session_calibration(ds)
+    spacing = calib.pixel_spacing_mm
+    w, h = calib.image_size_px
+    if bone is None:
+        bone = MeshScene(trimesh.load(results / "mri_bone.stl", force="mesh"))
+    T_reg = np.asarray(reg["world_T_mri"], float)
+    dyn = est["dynamic_rows"]
+    out = {k: np.full(len(dyn), np.nan) for k in ("iou_before", "iou_after")}
+    if truth is not None:
+        out |= {k: np.full(len(dyn), np.nan) for k in ("iou_truth_before", "iou_truth_after")}
+    for j, i in enumerate(dyn):
+        if ds.occluded[i].any():
+            continue
+        wTi = world_T_image(ds.positions_mm[i], calib)
+        us_mask = shadow_mask_from_rows(est["edge_rows"][j], h)
+        true_mask = None
+        if truth is not None:
+            true_rows = truth_rows_on_image_grid(truth["bone_surface_px"][i],
+                                                 tuple(meta["bmode_pixel_spacing_mm"]), spacing, w)
+            true_mask = shadow_mask_from_rows(true_rows, h)
+        for stage, T in (("before", T_reg), ("after", est["world_T_mri_after"][j])):
+            rows = virtual_probe_rows(bone, invert(T) @ wTi, spacing, (h, w))
+            mri_mask = shadow_mask_from_rows(rows, h)
+            out[f"iou_{stage}"][j] = mask_iou(us_mask, mri_mask)
+            if true_mask is not None:
+                out[f"iou_truth_{stage}"][j] = mask_iou(true_mask, mri_mask)
+    return {"dynamic_rows": np.asarray(dyn, int), **out}

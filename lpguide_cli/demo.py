@@ -27,6 +27,8 @@ ROWS = [
     ("tre_mm_median", "TRE at interspinous targets after registration, median", "mm"),
     ("tre_mm_p95", "TRE after registration, 95th percentile", "mm"),
     ("tre_mm_median_after_local", "TRE over dynamic frames after local optimisation, median", "mm"),
+    ("tre_image_mm_median_before_local", "target error in the image (what the overlay shows), before local", "mm"),
+    ("tre_image_mm_median_after_local", "target error in the image, after local", "mm"),
     ("rotation_error_deg", "registration rotation error", "deg"),
     ("iou_before_mean", "IoU US vs MRI-slice bone masks, before local (thesis 72.15%)", ""),
     ("iou_after_mean", "IoU after local optimisation (thesis 85.35%)", ""),
@@ -70,4 +72,5 @@ def run_demo(out: Path, scenario: Path | None = None) -> int:
         text = "n/a" if v is None else (f"{100 * v:.1f} %" if unit == "" and isinstance(v, float) and v <= 1 else f"{v} {unit}")
         print(f"  {label:<{w}}  {text}")
     print(f"  all metrics: {out / 'metrics.json'}")
+    print(f"  report:      {out / 'report.html'}")
     return 0

@@ -101,11 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", required=True, type=Path)
     pr.add_argument("--edge-method", default="dp", help="dp | thesis | canny | threshold (default dp)")
     pr.add_argument("--registration", default="robust", choices=("thesis", "robust", "landmark-free"))
-    pr.add_argument("--local", default="in-plane", choices=("off", "in-plane"))
+    pr.add_argument("--local", default="6dof", choices=("off", "in-plane", "6dof"),
+                    help="per-frame refinement: off, in-plane (thesis Algorithm 1) or 6dof (default)")
 
     rn = sub.add_parser("run", help="simulate a scenario, process it and score it against the truth",
                         description="simulate SCENARIO into OUT/dataset, process it into OUT/results and write "
-                                    "OUT/metrics.json (scored against the truth sidecar).")
+                                    "OUT/metrics.json (scored against the truth sidecar) and OUT/report.html.")
     rn.add_argument("scenario", type=Path)
     rn.add_argument("--out", required=True, type=Path)
 
@@ -121,6 +122,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "truth sidecar and print a summary table (metrics.json in --out).")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     d.add_argument("--scenario", type=Path, default=None, help="scenario file (default scenarios/default.yaml)")
+
+    from lpguide_cli import bench, sweep
+
+    sweep.add_parser(sub)
+    bench.add_parser(sub)
     return p
 
 
@@ -236,8 +242,9 @@ def cmd_process(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_scenario(scenario_path: Path, out: Path) -> dict:
-    """simulate + process + score one scenario into ``out``; returns the metrics."""
+def run_scenario(scenario_path: Path, out: Path, *, report: bool = True) -> dict:
+    """simulate + process + score one scenario into ``out`` (``metrics.json``, and
+    ``report.html`` unless ``report`` is False); returns the metrics."""
     from lpguide.evaluation import score
     from lpguide.pipeline import PipelineConfig, process
     from sim.scenario import load_scenario
@@ -250,13 +257,19 @@ def run_scenario(scenario_path: Path, out: Path) -> dict:
     p = s["pipeline"]
     cfg = PipelineConfig(edge_method="dp" if p["edge_method"] == "auto" else p["edge_method"],
                          registration=p["registration"],
-                         local_optimisation="off" if p["local_optimisation"] == "off" else "in-plane")
+                         local_optimisation=p["local_optimisation"])
     process(out / "dataset", out / "dataset" / "phantom", out / "results", cfg)
     metrics = score(out / "dataset", out / "results", out / "dataset" / "phantom")
     metrics["simulate_s"] = sim["total_s"]
+    (out / "report.html").unlink(missing_ok=True)
     tmp = out / ".metrics.json.partial"
     tmp.write_text(json.dumps(metrics, indent=2) + "\n")
     tmp.replace(out / "metrics.json")
+    if report:
+        from lpguide.report import write_report
+
+        write_report(out / "dataset", out / "results", out / "dataset" / "phantom", metrics,
+                     out / "report.html")
     return metrics
 
 
@@ -266,6 +279,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not isinstance(v, dict):
             print(f"  {k:36s} {v}")
     print(f"  metrics: {args.out / 'metrics.json'}")
+    print(f"  report:  {args.out / 'report.html'}")
     return 0
 
 
@@ -307,6 +321,8 @@ COMMANDS = {
     ("scenario", "defaults"): cmd_scenario_defaults,
     ("scenario", "check"): cmd_scenario_check,
     ("demo", None): cmd_demo,
+    ("sweep", None): lambda a: __import__("lpguide_cli.sweep", fromlist=["cmd_sweep"]).cmd_sweep(a),
+    ("bench", None): lambda a: __import__("lpguide_cli.bench", fromlist=["cmd_bench"]).cmd_bench(a),
 }
 
 

@@ -46,4 +46,4 @@ motion:
 pipeline:
   edge_method: auto  # bone edge method
   registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)
-  local_optimisation: in-plane  # per-frame refinement
+  local_optimisation: 6dof  # per-frame refinement (in-plane: the thesis' Algorithm 1, carried; 6dof: a filter over a window of frames in 6 DoF, plus each frame's in-plane view)

@@ -83,9 +83,9 @@ SPEC: dict[str, Key] = {
     "motion.breathing_amplitude_mm": Key(0.0, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
     "motion.breathing_period_s": Key(4.0, NUM, "breathing period, s", lo=0.5, hi=30),
     # pipeline
-    "pipeline.edge_method": Key("auto", str, "bone edge method", choices=("auto", "thesis", "dp", "phase", "canny", "threshold")),
+    "pipeline.edge_method": Key("auto", str, "bone edge method", choices=("auto", "thesis", "dp", "canny", "threshold")),
     "pipeline.registration": Key("robust", str, "registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)", choices=("thesis", "robust", "landmark-free")),
-    "pipeline.local_optimisation": Key("in-plane", str, "per-frame refinement", choices=("off", "in-plane", "6dof")),
+    "pipeline.local_optimisation": Key("6dof", str, "per-frame refinement (in-plane: the thesis' Algorithm 1, carried; 6dof: a filter over a window of frames in 6 DoF, plus each frame's in-plane view)", choices=("off", "in-plane", "6dof")),
 }
 SECTIONS = sorted({k.split(".")[0] for k in SPEC if "." in k})
 

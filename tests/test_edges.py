@@ -36,39 +36,49 @@ def frames(twin):
 
 
 def _pooled(method: str, frames) -> dict[str, float]:
-    err, n_both, good, n_true, n_det = 0.0, 0, 0.0, 0, 0
-    for f in frames:
-        res = detect_edges(f.bmode, f.pixel_spacing_mm, method)
-        s = edge_scores(res.rows, f.bone_surface_px, f.pixel_spacing_mm[1])
-        err += s["edge_error_mm_mean"] * s["n_both"]
-        n_both += s["n_both"]
-        good += s["edge_recall"] * s["n_true"]
-        n_true += s["n_true"]
-        n_det += s["n_detected"]
-    return {"error": err / n_both, "recall": good / n_true, "precision": good / n_det}
+    rows = np.stack([detect_edges(f.bmode, f.pixel_spacing_mm, method).rows for f in frames])
+    true = np.stack([f.bone_surface_px for f in frames])
+    s = edge_scores(rows, true, frames[0].pixel_spacing_mm)
+    return {"error": s["edge_error_mm_mean"], "recall": s["edge_recall"],
+            "precision": s["edge_precision"]}
 
 
 def test_edge_scores_hand_made():
-    """Error, recall and precision of hand-made rows match the definitions."""
+    """Error, recall and precision of hand-made rows match the in-plane definitions."""
+    sp = (1.0, 0.5)
     true = np.array([10.0, 10.0, 10.0, np.nan, np.nan, 20.0])
     est = np.array([10.0, 12.0, np.nan, 5.0, np.nan, 20.5])
-    s = edge_scores(est, true, sv_mm=0.5, tol_mm=0.5)
-    assert s["edge_error_mm_mean"] == pytest.approx((0.0 + 1.0 + 0.25) / 3)
-    assert s["edge_recall"] == pytest.approx(2 / 4)  # columns 0 and 5 of the 4 true ones
-    assert s["edge_precision"] == pytest.approx(2 / 4)  # of the 4 detected columns
-    empty = edge_scores(np.full(3, np.nan), np.full(3, np.nan), 0.1)
+    s = edge_scores(est, true, sp, tol_mm=0.5)
+    # detected points (mm): (0, 5), (1, 6), (3, 2.5), (5, 10.25); true curve (0..2, 5) and (5, 10)
+    d = [0.0, 1.0, np.hypot(1.0, 2.5), 0.25]
+    assert s["edge_error_mm_mean"] == pytest.approx(np.mean(d))
+    assert s["edge_precision"] == pytest.approx(2 / 4)
+    # true points (0, 5), (1, 5), (2, 5), (5, 10); the detected curve links (0, 5)-(1, 6) (the
+    # other detections are single columns): (1, 5) is 0.71 mm from that segment, so only (0, 5)
+    # and (5, 10) are matched
+    assert s["edge_recall"] == pytest.approx(2 / 4)
+    assert s["edge_error_mm_axial_mean"] == pytest.approx((0.0 + 1.0 + 0.25) / 3)
+    # a steep wall: detection beside it, 2 px deeper per column: in-plane error small
+    wall = np.array([0.0, 8.0, 16.0, 24.0])
+    s = edge_scores(wall + [0, 4, 4, 0], wall, (0.2, 0.1), tol_mm=0.5)
+    assert s["edge_error_mm_axial_mean"] == pytest.approx(0.2)
+    assert s["edge_error_mm_mean"] < 0.1 and s["edge_recall"] == 1.0
+    # frames stacked: a frame without bone makes its detections wrong, and is no error
+    two = edge_scores(np.stack([est, [1.0] * 6]), np.stack([true, [np.nan] * 6]), sp, tol_mm=0.5)
+    assert two["edge_precision"] == pytest.approx(2 / 10)
+    assert two["edge_error_mm_mean"] == pytest.approx(np.mean(d))
+    empty = edge_scores(np.full(3, np.nan), np.full(3, np.nan), (0.1, 0.1))
     assert np.isnan(empty["edge_recall"]) and np.isnan(empty["edge_precision"])
 
 
 def test_default_method_meets_target_on_twin(frames):
-    """The default (dp) method: error <= 0.5 mm, recall ~0.9 on two canonical twin frames."""
+    """The default (dp) method meets the project target on two canonical twin frames:
+    in-plane error <= 0.5 mm, recall >= 0.9 (measured 0.06 mm, 0.93, precision 1.0)."""
     assert DEFAULT_METHOD == "dp"
     s = _pooled(DEFAULT_METHOD, frames)
-    assert s["error"] <= 0.5, s  # measured 0.174 mm
-    # project target: recall >= 0.9; measured 0.898 (missed: steep flanks and run ends, where the
-    # truth's central ray and the laterally blurred echo disagree), so asserted at what is achieved
-    assert s["recall"] >= 0.89, s
-    assert s["precision"] >= 0.85, s
+    assert s["error"] <= 0.5, s
+    assert s["recall"] >= 0.9, s
+    assert s["precision"] >= 0.9, s
 
 
 def test_every_method_runs(frames):
@@ -131,3 +141,29 @@ def test_auto_crop_recovers_preset(frames):
         got = np.array(auto_crop_bmode(screen))
         want = np.array(LOGIQ_E9[depth_in].image_rect_px)
         assert np.all(np.abs(got - want) <= 2), (got, want)
+
+
+def test_viterbi_compiled_equals_numpy(frames):
+    """The compiled dynamic programme returns the numpy reference's path (ties included)."""
+    from lpguide.imaging.edges import _viterbi, _viterbi_numpy, bone_score
+
+    f = frames[1]
+    cost = 0.06 - bone_score(f.bmode, f.pixel_spacing_mm)["score"].astype(float)
+    step = np.abs(np.arange(-8, 9)) * 0.127 * 0.15
+    np.testing.assert_array_equal(_viterbi(cost, 8, step, 0.6, 0.4), _viterbi_numpy(cost, 8, step, 0.6, 0.4))
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        c = np.round(rng.normal(size=(60, 40)), 1)  # coarse values: many ties
+        s = np.abs(np.arange(-2, 3)) * 0.1
+        np.testing.assert_array_equal(_viterbi(c, 2, s, 0.5, 0.3), _viterbi_numpy(c, 2, s, 0.5, 0.3))
+
+
+def test_shadow_compiled_equals_numpy(frames):
+    """The compiled shadow map equals the numpy reference (also at the image borders)."""
+    from lpguide.imaging.edges import _shadow_compiled, _shadow_numpy, _smooth
+
+    for f in frames:
+        Is = _smooth(f.bmode, *f.pixel_spacing_mm, 0.4, 0.3)
+        for g, nb, na, nd in ((6, 63, 24, 94), (1, 2, 2, 0), (3, 40, 10, 5)):
+            np.testing.assert_allclose(_shadow_compiled(Is, g, nb, na, nd),
+                                       _shadow_numpy(Is, g, nb, na, nd), atol=2e-6)

@@ -620,11 +620,11 @@ def draw_overlay(
         if m is not None and m.shape == (h, w):
             union |= m
     if union.any():
-        sel = out[union].astype(np.float32)
-        out[union] = np.round((1 - alpha) * sel + alpha * np.array(GREEN, np.float32)).astype(
-            np.uint8)
-        contours, _ = cv2.findContours(union.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                       cv2.CHAIN_APPROX_SIMPLE)
+        u8 = union.astype(np.uint8)
+        green = np.empty_like(out)
+        green[:] = GREEN
+        cv2.copyTo(cv2.addWeighted(out, 1 - alpha, green, alpha, 0.0), u8, out)
+        contours, _ = cv2.findContours(u8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, GREEN, 1, cv2.LINE_AA)
     texts = []
     for level in sorted(set(masks) | set(entries)):
@@ -744,7 +744,7 @@ class GuidanceGate:
         return ""
 
     def update(self, t_s: float, world_T_mri: ArrayLike | None, fitness: float, rmse_mm: float,
-               has_bone_edges: bool) -> tuple[str, str]:
+               has_bone_edges: bool, local_problem: str = "") -> tuple[str, str]:
         """Feed one frame; returns ``(status, reason)``, status ``"valid"`` or ``"withheld"``.
 
         Parameters
@@ -754,9 +754,12 @@ class GuidanceGate:
         fitness : registration fitness in [0, 1] (inlier fraction).
         rmse_mm : inlier RMSE, mm.
         has_bone_edges : whether bone edges were found in this frame.
+        local_problem : non-empty when the per-frame refinement distrusts the registration
+            (e.g. its updates keep being rejected); withholds like any other problem.
         """
         problem = self._problem(float(t_s), world_T_mri, float(fitness), float(rmse_mm),
                                 bool(has_bone_edges))
+        problem = local_problem or problem
         k = self.thresholds.recover_frames
         if problem:
             self._good_run = 0
