@@ -19,3 +19,4 @@ bench: venv
 	.venv/bin/python benchmarks/foundation.py
 	.venv/bin/python benchmarks/ultrasound_fps.py
 	.venv/bin/python benchmarks/edges.py --loop-frames 3
+	.venv/bin/python benchmarks/plus_reconstruction.py

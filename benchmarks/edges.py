@@ -197,6 +197,8 @@ def main() -> None:
     print(f"simulated {len(frames)} frames in {time.perf_counter() - t0:.1f} s")
     est: dict[str, list[np.ndarray]] = {m: [] for m in FAST}
     ms: dict[str, list[float]] = {m: [] for m in FAST}
+    for m in FAST:  # warm up (the compiled kernels load on first use)
+        METHODS[m](frames[0].bmode, frames[0].pixel_spacing_mm)
     for f in frames:
         for m in FAST:
             t1 = time.perf_counter()

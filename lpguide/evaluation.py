@@ -145,6 +145,7 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
         "edge_recall": r(es.get("edge_recall")),
         "edge_precision": r(es.get("edge_precision")),
         "edge_error_mm_median": r(es.get("edge_error_mm_median")),
+        "edge_recall_facing": r(es.get("edge_recall_facing")),
         "edge_error_mm_axial_mean": r(es.get("edge_error_mm_axial_mean")),
         "frame_ms_p50": r(np.nanmedian(ms), 2) if len(ms) else None,
         "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
@@ -188,22 +189,29 @@ def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: La
             true_mask |= m
         total = drawn[j].sum() + true_mask.sum()
         dice.append(1.0 if total == 0 else 2.0 * np.logical_and(drawn[j], true_mask).sum() / total)
-    # the recommended path of each level with the final estimate, checked against the true anatomy
-    j_last = len(est["dynamic_rows"]) - 1
-    T_est = est["world_T_mri_after"][j_last] if j_last >= 0 else est["world_T_mri_registration"]
-    T_true = truth["world_T_mri"][est["dynamic_rows"][j_last] if j_last >= 0 else est["registration_rows"][-1]]
-    true_bone = MeshScene(trimesh.load(dataset / "phantom" / "bone.stl", force="mesh"))
-    to_true = invert(T_true) @ T_est  # estimated mri coordinates -> true mri coordinates
+    # the recommended path of each level as the last frame that showed guidance placed it,
+    # against the true anatomy: the path is shown relative to the probe, so it is carried into
+    # the true mri frame through that frame's tracked and true poses (the frame's refinement
+    # corrects its own tracking error; comparing in world would count that as an error)
+    shown = [j for j in range(len(est["dynamic_rows"])) if est["status"][j] == "valid"
+             and not ds.occluded[est["dynamic_rows"][j]].any()]
     errs, hits = [], 0
-    for r in regions.values():
-        if r.empty:
-            continue
-        entry, target = apply(to_true, r.recommended_entry), apply(to_true, r.target)
-        errs.append(float(np.linalg.norm(target - r.target)))
-        d = target - entry
-        length = float(np.linalg.norm(d))
-        t, _ = true_bone.first_hit(entry[None], (d / length)[None])
-        hits += int(t[0] < length)
+    if shown:
+        j = shown[-1]
+        i = est["dynamic_rows"][j]
+        wTi = world_T_image(ds.positions_mm[i], calib)
+        wTi_true = truth["world_T_probetip"][i] @ calib.probetip_T_image
+        to_true = invert(truth["world_T_mri"][i]) @ wTi_true @ invert(wTi) @ est["world_T_mri_after"][j]
+        true_bone = MeshScene(trimesh.load(dataset / "phantom" / "bone.stl", force="mesh"))
+        for r in regions.values():
+            if r.empty:
+                continue
+            entry, target = apply(to_true, r.recommended_entry), apply(to_true, r.target)
+            errs.append(float(np.linalg.norm(target - r.target)))
+            d = target - entry
+            length = float(np.linalg.norm(d))
+            t, _ = true_bone.first_hit(entry[None], (d / length)[None])
+            hits += int(t[0] < length)
     return {
         "overlay_dice_mean": round(float(np.mean(dice)), 4) if dice else None,
         "needle_target_error_mm": round(float(np.median(errs)), 4) if errs else None,

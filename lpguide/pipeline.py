@@ -169,6 +169,8 @@ class DynamicGuidance:
         self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
         self.gate = GuidanceGate(ref_points_mri=np.array(list(targets.values())) if targets else None)
         self.T = np.asarray(world_T_mri, float).copy()
+        # load the compiled kernels now, so that the first live frame is not the slow one
+        detect_edges(np.zeros((96, 48), np.uint8), calib.pixel_spacing_mm, method=config.edge_method)
         self.tracker = None
         if config.local_optimisation == "6dof":
             pivot = np.array(list(targets.values())).mean(0) if targets else bone.centroid

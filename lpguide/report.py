@@ -40,6 +40,7 @@ from lpguide.calibration import world_T_image
 from lpguide.dataset import Dataset, open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.transforms import apply, invert
+from lpguide.imaging.edges import draw_rows
 from lpguide.pointcloud import bmode_image, session_calibration, session_layout
 
 #: At most this many dynamic frames in the montage.
@@ -239,24 +240,6 @@ def _fig_tag(fig, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="{_b64(bio.getvalue(), "image/png")}">'
 
 
-def _draw_rows(pic: np.ndarray, rows: np.ndarray | None, color: tuple[int, int, int],
-               thickness: int = 2, max_jump_px: float = 12.0) -> None:
-    """A per-column row curve drawn as polylines, broken at NaN and at large jumps."""
-    if rows is None:
-        return
-    rows = np.asarray(rows, float)
-    u = np.flatnonzero(np.isfinite(rows))
-    if not len(u):
-        return
-    brk = np.flatnonzero((np.diff(u) > 1) | (np.abs(np.diff(rows[u])) > max_jump_px)) + 1
-    for seg in np.split(u, brk):
-        pts = np.stack([seg, np.round(rows[seg])], axis=1).astype(np.int32)
-        if len(seg) == 1:
-            cv2.circle(pic, (int(pts[0, 0]), int(pts[0, 1])), thickness, color, -1)
-        else:
-            cv2.polylines(pic, [pts.reshape(-1, 1, 2)], False, color, thickness, cv2.LINE_AA)
-
-
 def _gray_bgr(img: np.ndarray) -> np.ndarray:
     img = np.asarray(img)
     return cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
@@ -357,12 +340,12 @@ def _section_montage(run: _Run) -> str:
                 us[drawn] = (0.6 * us[drawn] + 0.4 * np.array(_GREEN)).astype(np.uint8)
         else:
             n_overlay += 1
-        _draw_rows(us, est["edge_rows"][j], _RED, 2)
-        _draw_rows(us, mri_rows, _YELLOW, 1)
+        draw_rows(us, est["edge_rows"][j], _RED, 2)
+        draw_rows(us, mri_rows, _YELLOW, 1)
         if vol is not None:
             sl = mri_slice(vol, mri_T_image, spacing, (h, w))
             mri = _gray_bgr(np.clip((sl - lo) / (hi - lo) * 255, 0, 255))
-            _draw_rows(mri, mri_rows, _YELLOW, 2)
+            draw_rows(mri, mri_rows, _YELLOW, 2)
             pair = np.hstack([mri, np.full((h, 4, 3), 255, np.uint8), us])
         else:
             pair = us
@@ -480,8 +463,8 @@ def _section_edges(run: _Run) -> str:
     tiles = []
     for name, (res, ms) in results.items():
         pic = _gray_bgr(img)
-        _draw_rows(pic, res.rows, _RED, 3)
-        _draw_rows(pic, truth, _GREEN, 1)
+        draw_rows(pic, res.rows, _RED, 3)
+        draw_rows(pic, truth, _GREEN, 1)
         tiles.append(_labelled(pic[v0:v1], name))
         row = {"method": name, "ms": ms, "n": int(np.isfinite(res.rows).sum())}
         if truth is not None:

@@ -167,3 +167,18 @@ def test_shadow_compiled_equals_numpy(frames):
         for g, nb, na, nd in ((6, 63, 24, 94), (1, 2, 2, 0), (3, 40, 10, 5)):
             np.testing.assert_allclose(_shadow_compiled(Is, g, nb, na, nd),
                                        _shadow_numpy(Is, g, nb, na, nd), atol=2e-6)
+
+
+def test_recall_facing_excludes_steep_walls():
+    """edge_recall_facing counts only the true points whose surface faces the probe."""
+    from lpguide.imaging.scoring import surface_incidence_deg
+
+    sp = (0.2, 0.1)
+    # flat at row 100 for 10 columns, then a wall dropping 20 rows (2 mm) per column
+    true = np.concatenate([np.full(10, 100.0), 100.0 + 20.0 * np.arange(1, 6)])
+    inc = surface_incidence_deg(true, sp)
+    assert np.all(inc[:9] < 1) and np.all(inc[10:] > 80)
+    est = np.concatenate([np.full(10, 100.0), np.full(5, np.nan)])  # the wall is missed
+    s = edge_scores(est, true, sp)
+    assert s["edge_recall_facing"] == 1.0
+    assert s["edge_recall"] == pytest.approx(10 / 15, abs=1 / 15)  # (the wall's top is near)

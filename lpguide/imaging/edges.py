@@ -344,13 +344,16 @@ def thesis_debug_picture(image: np.ndarray, result: EdgeResult, stage: str = "al
         for u in np.flatnonzero(np.isfinite(rows)):
             cv2.circle(pic, (int(u), int(round(rows[u]))), radius, color, -1)
     if stage in ("fit", "all"):
-        _draw_rows(pic, result.rows, (0, 0, 255) if stage == "fit" else (0, 255, 255), 1)
+        draw_rows(pic, result.rows, (0, 0, 255) if stage == "fit" else (0, 255, 255), 1)
     return pic
 
 
-def _draw_rows(pic: np.ndarray, rows: np.ndarray, color: tuple[int, int, int],
-               thickness: int = 1, max_jump_px: float = 12.0) -> None:
-    """Draw a per-column row curve as polylines (broken at NaN and at large jumps)."""
+def draw_rows(pic: np.ndarray, rows: np.ndarray | None, color: tuple[int, int, int],
+              thickness: int = 1, max_jump_px: float = 12.0) -> None:
+    """Draw a per-column row curve (an edge) on ``pic`` as polylines, broken at NaN and at
+    jumps over ``max_jump_px``; nothing when ``rows`` is None."""
+    if rows is None:
+        return
     rows = np.asarray(rows, float)
     u = np.flatnonzero(np.isfinite(rows))
     if not len(u):
@@ -414,11 +417,30 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     mx = cv2.dilate(pad, np.ones((nb, 1), np.uint8), anchor=(0, 0),
                     borderType=cv2.BORDER_CONSTANT, borderValue=0)
     max_below = mx[g : g + H]
-    last = np.clip(Is / np.maximum(max_below, 1.0) - 1.0, 0.0, 1.0)
-    inten = np.minimum(Is / float(bright_ref), 1.0)
-    score = (inten * (shadow if shadow_pow == 1.0 else shadow**shadow_pow) * last).astype(np.float32)
-    return {"smooth": Is, "intensity": inten.astype(np.float32),
-            "shadow": shadow, "last_bright": last.astype(np.float32), "score": score}
+    inten, last, score = _combine_compiled(np.ascontiguousarray(Is, np.float32),
+                                           np.ascontiguousarray(max_below, np.float32), shadow,
+                                           float(bright_ref), float(shadow_pow))
+    return {"smooth": Is, "intensity": inten, "shadow": shadow, "last_bright": last,
+            "score": score}
+
+
+@numba.njit(cache=True)
+def _combine_compiled(Is: np.ndarray, max_below: np.ndarray, shadow: np.ndarray, bright_ref: float,
+                      shadow_pow: float):  # pragma: no cover - compiled
+    """``intensity = min(I / bright_ref, 1)``, ``last = clip(I / max(max_below, 1) - 1, 0, 1)``
+    and ``score = intensity * shadow ** shadow_pow * last``, in one pass."""
+    H, W = Is.shape
+    inten = np.empty((H, W), np.float32)
+    last = np.empty((H, W), np.float32)
+    score = np.empty((H, W), np.float32)
+    for v in range(H):
+        for u in range(W):
+            i = Is[v, u]
+            a = min(i / bright_ref, 1.0)
+            b = min(max(i / max(max_below[v, u], 1.0) - 1.0, 0.0), 1.0)
+            sh = shadow[v, u] if shadow_pow == 1.0 else shadow[v, u] ** shadow_pow
+            inten[v, u], last[v, u], score[v, u] = a, b, a * sh * b
+    return inten, last, score
 
 
 def _shadow_numpy(Is: np.ndarray, g: int, nb: int, na: int, nd: int) -> np.ndarray:
@@ -453,30 +475,30 @@ def _shadow_numpy(Is: np.ndarray, g: int, nb: int, na: int, nd: int) -> np.ndarr
 @numba.njit(cache=True)
 def _shadow_compiled(Is: np.ndarray, g: int, nb: int, na: int,
                      nd: int) -> np.ndarray:  # pragma: no cover - compiled
-    """:func:`_shadow_numpy` compiled (numba): one pass per column over its cumulative sum."""
+    """:func:`_shadow_numpy` compiled (numba), row by row over the columns' cumulative sums."""
     H, W = Is.shape
     out = np.zeros((H, W), np.float32)
-    c = np.empty(H + 1)
-    for u in range(W):
-        c[0] = 0.0
-        for v in range(H):
-            c[v + 1] = c[v] + Is[v, u]
-        for v in range(H):
-            lo_b, hi_b = min(max(v + g, 0), H), min(max(v + g + nb, 0), H)
-            lo_a, hi_a = min(max(v - g - na, 0), H), min(max(v - g, 0), H)
-            hi_b, hi_a = max(hi_b, lo_b), max(hi_a, lo_a)
-            n_b, n_a = hi_b - lo_b, hi_a - lo_a
-            if n_b < nb // 4 or n_a < na // 4:
-                continue
-            below = (c[hi_b] - c[lo_b]) / max(n_b, 1)
-            above = max((c[hi_a] - c[lo_a]) / max(n_a, 1), 1.0)
+    c = np.zeros((H + 1, W))
+    for v in range(H):
+        for u in range(W):
+            c[v + 1, u] = c[v, u] + Is[v, u]
+    for v in range(H):
+        lo_b, hi_b = min(max(v + g, 0), H), min(max(v + g + nb, 0), H)
+        lo_a, hi_a = min(max(v - g - na, 0), H), min(max(v - g, 0), H)
+        hi_b, hi_a = max(hi_b, lo_b), max(hi_a, lo_a)
+        n_b, n_a = hi_b - lo_b, hi_a - lo_a
+        if n_b < nb // 4 or n_a < na // 4:
+            continue
+        lo_d, hi_d = min(max(v + g + nb, 0), H), min(max(v + g + nb + nd, 0), H)
+        hi_d = max(hi_d, lo_d)
+        use_deep = nd > 0 and hi_d - lo_d >= nd // 4
+        for u in range(W):
+            below = (c[hi_b, u] - c[lo_b, u]) / max(n_b, 1)
+            above = max((c[hi_a, u] - c[lo_a, u]) / max(n_a, 1), 1.0)
             sh = min(max(1.0 - below / above, 0.0), 1.0)
-            if nd > 0:
-                lo_d, hi_d = min(max(v + g + nb, 0), H), min(max(v + g + nb + nd, 0), H)
-                hi_d = max(hi_d, lo_d)
-                if hi_d - lo_d >= nd // 4:
-                    deep = (c[hi_d] - c[lo_d]) / max(hi_d - lo_d, 1)
-                    sh *= min(max(1.0 - deep / above, 0.0), 1.0)
+            if use_deep:
+                deep = (c[hi_d, u] - c[lo_d, u]) / max(hi_d - lo_d, 1)
+                sh *= min(max(1.0 - deep / above, 0.0), 1.0)
             out[v, u] = sh
     return out
 

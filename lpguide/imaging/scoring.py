@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["edge_scores", "edge_curve_mm"]
+__all__ = ["edge_scores", "edge_curve_mm", "surface_incidence_deg"]
 
 
 def edge_curve_mm(rows: np.ndarray, spacing_mm: tuple[float, float], *, max_link_mm: float = 2.0,
@@ -49,8 +49,23 @@ def edge_curve_mm(rows: np.ndarray, spacing_mm: tuple[float, float], *, max_link
     return pts, np.concatenate(parts)
 
 
+def surface_incidence_deg(rows: np.ndarray, spacing_mm: tuple[float, float]) -> np.ndarray:
+    """Per column, the angle (deg) between an edge and the image rows (0 = facing the probe,
+    90 = a wall along the beam), from its neighbouring columns; NaN where there is no edge or no
+    neighbour."""
+    rows = np.asarray(rows, float)
+    su, sv = (float(s) for s in spacing_mm)
+    left = np.full(len(rows), np.nan)
+    right = np.full(len(rows), np.nan)
+    left[1:] = np.abs(rows[1:] - rows[:-1])
+    right[:-1] = np.abs(rows[1:] - rows[:-1])
+    with np.errstate(invalid="ignore"):
+        step = np.fmax(left, right)  # the steeper side (NaN only when both sides are missing)
+    return np.degrees(np.arctan2(step * sv, su))
+
+
 def edge_scores(rows_est: np.ndarray, rows_true: np.ndarray, spacing_mm: tuple[float, float],
-                tol_mm: float = 1.0) -> dict[str, float]:
+                tol_mm: float = 1.0, facing_deg: float = 60.0) -> dict[str, float]:
     """Error, recall and precision of a per-column bone edge, in the image plane.
 
     Parameters
@@ -73,7 +88,10 @@ def edge_scores(rows_est: np.ndarray, rows_true: np.ndarray, spacing_mm: tuple[f
         bone (NaN if none); ``edge_recall``: fraction of the true surface points (one per bone
         column) with the detected curve within ``tol_mm``; ``edge_precision``: fraction of the
         detected points with the true surface within ``tol_mm`` (a detection in a frame without
-        bone counts as wrong); ``edge_error_mm_axial_mean``: the column-wise depth difference
+        bone counts as wrong); ``edge_recall_facing``: the recall over the true points whose
+        surface is within ``facing_deg`` of facing the probe (:func:`surface_incidence_deg`;
+        steeper walls return almost no echo); ``edge_error_mm_axial_mean``: the column-wise
+        depth difference
         over the columns where both exist; ``n_true``, ``n_detected`` (points).
     """
     est = np.atleast_2d(np.asarray(rows_est, float))
@@ -81,10 +99,12 @@ def edge_scores(rows_est: np.ndarray, rows_true: np.ndarray, spacing_mm: tuple[f
     if est.shape != true.shape:
         raise ValueError(f"rows_est {est.shape} and rows_true {true.shape} differ in shape")
     sv = float(spacing_mm[1])
-    err, rec, prec, axial = [], [], [], []
+    err, rec, prec, axial, facing = [], [], [], [], []
     for e_rows, t_rows in zip(est, true):
         e_pts, e_dense = edge_curve_mm(e_rows, spacing_mm)
         t_pts, t_dense = edge_curve_mm(t_rows, spacing_mm)
+        inc = surface_incidence_deg(t_rows, spacing_mm)[np.isfinite(t_rows)]
+        facing.append(~(inc > facing_deg))  # no neighbour: counted as facing
         if len(t_pts) and len(e_pts):
             d_est = cKDTree(t_dense).query(e_pts)[0]
             err.append(d_est)
@@ -98,6 +118,8 @@ def edge_scores(rows_est: np.ndarray, rows_true: np.ndarray, spacing_mm: tuple[f
         axial.append(np.abs(e_rows[both] - t_rows[both]) * sv)
     cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
     err, rec, prec, axial = cat(err), cat(rec), cat(prec), cat(axial)
+    facing = cat(facing).astype(bool)
+    rec_facing = rec[facing] if len(rec) == len(facing) else np.zeros(0)
     nan = float("nan")
     return {
         "edge_error_mm_mean": float(err.mean()) if len(err) else nan,
@@ -105,6 +127,7 @@ def edge_scores(rows_est: np.ndarray, rows_true: np.ndarray, spacing_mm: tuple[f
         "edge_error_mm_p95": float(np.percentile(err, 95)) if len(err) else nan,
         "edge_recall": float(rec.mean()) if len(rec) else nan,
         "edge_precision": float(prec.mean()) if len(prec) else nan,
+        "edge_recall_facing": float(rec_facing.mean()) if len(rec_facing) else nan,
         "edge_error_mm_axial_mean": float(axial.mean()) if len(axial) else nan,
         "n_true": int(np.isfinite(true).sum()),
         "n_detected": int(np.isfinite(est).sum()),

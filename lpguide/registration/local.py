@@ -235,7 +235,8 @@ class Local6DofTracker:
     the window but are counted once per fit for the same reason.
 
     An update whose change from the prior has a Mahalanobis norm above ``gate_chi2`` is rejected
-    (a jump: wrong edges, or a motion far beyond the model); after ``lost_after_rejections``
+    (a jump: wrong edges, or a motion far beyond the model) and its frame's points leave the
+    window; after ``lost_after_rejections``
     rejections in a row the tracker reports itself ``lost`` so that guidance is withheld.
 
     Parameters are in the mri frame: ``surface_points_mri`` (N, 3) and unit
@@ -335,6 +336,7 @@ class Local6DofTracker:
         D = T @ invert(self.T)
         if maha > c.gate_chi2:
             self.rejections += 1
+            self.window.pop()  # an outlier frame: its points do not join later fits
             return LocalResult(self.T, np.eye(4), msd0, msd, n_used, False,
                                f"update rejected (Mahalanobis {maha:.0f} > {c.gate_chi2:.0f})")
         self.rejections = 0
