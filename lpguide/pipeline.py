@@ -63,6 +63,7 @@ from lpguide.pointcloud import (
 from lpguide.progress import progress
 from lpguide.registration import register
 from lpguide.registration.local import Local6DofTracker, local_update
+from lpguide.registration.register import posterior_visible_cloud
 
 
 @dataclass
@@ -174,7 +175,9 @@ class DynamicGuidance:
         self.tracker = None
         if config.local_optimisation == "6dof":
             pivot = np.array(list(targets.values())).mean(0) if targets else bone.centroid
-            self.tracker = Local6DofTracker(self.T, bone.vertices, bone.vertex_normals, pivot,
+            # the surface the probe on the back can see (rocked by up to 25 deg), 0.5 mm apart
+            pts, nrm = posterior_visible_cloud(bone, spacing_mm=0.5, tilts_deg=(-25.0, 25.0))
+            self.tracker = Local6DofTracker(self.T, pts, nrm, pivot,
                                             registration_frames=registration_frames)
 
     def state(self) -> tuple:
