@@ -20,3 +20,4 @@ bench: venv
 	.venv/bin/python benchmarks/ultrasound_fps.py
 	.venv/bin/python benchmarks/edges.py --loop-frames 3
 	.venv/bin/python benchmarks/plus_reconstruction.py
+	.venv/bin/python benchmarks/process_memory.py

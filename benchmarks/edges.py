@@ -26,6 +26,7 @@ import numpy as np
 
 from lpguide.imaging.edges import METHODS, edges_thesis, thesis_debug_picture
 from lpguide.imaging.scoring import edge_scores
+from lpguide.io_utils import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["thesis", "dp", "canny", "threshold"]
@@ -271,7 +272,7 @@ def main() -> None:
         out["pictures_bytes"] = pics
         print("\npictures:", ", ".join(f"{k} ({v // 1024} KB)" for k, v in pics.items()))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(_no_nan(out), indent=2, allow_nan=False) + "\n")
+    atomic_write(Path(args.out), json.dumps(_no_nan(out), indent=2, allow_nan=False) + "\n")
     print(f"wrote {args.out}")
 
 

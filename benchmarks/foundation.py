@@ -17,6 +17,8 @@ import tempfile
 import textwrap
 from pathlib import Path
 
+from lpguide.io_utils import atomic_write
+
 STAGE = textwrap.dedent("""
     import json, resource, sys, time
     from pathlib import Path
@@ -73,7 +75,7 @@ def main() -> int:
         s, m = r.pop("seconds"), r.pop("peak_rss_mib")
         print(f"{stage:10s} {s:9.2f} {m:9.1f}  {', '.join(f'{k}={v}' for k, v in r.items())}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    atomic_write(args.out, json.dumps(results, indent=2) + "\n")
     print(f"written {args.out}")
     return 0
 

@@ -62,6 +62,7 @@ from skimage.filters import threshold_otsu
 
 from lpguide.geometry.transforms import apply, compose, invert
 from lpguide.imaging.edges import METHODS
+from lpguide.io_utils import atomic_write
 from lpguide.paths import shared_data_dir
 from lpguide.plus.device_set import image_to_probe, read_device_set
 from lpguide.plus.sequence import read_metaimage_header, read_plus_sequence, reorient_to_mf
@@ -524,7 +525,7 @@ def main() -> None:
         print(f"wrote {args.picture} ({Path(args.picture).stat().st_size // 1024} KB)")
     out["timing_s"]["total"] = time.perf_counter() - t0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2, allow_nan=False) + "\n")
+    atomic_write(Path(args.out), json.dumps(out, indent=2, allow_nan=False) + "\n")
     print(f"wrote {args.out}; {out['timing_s']['total']:.1f} s in all")
 
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lpguide.io_utils import atomic_write
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -73,7 +75,7 @@ def main() -> None:
            "load_average_1min": load, "python": platform.python_version(),
            "machine": platform.processor() or platform.machine()}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    atomic_write(Path(args.out), json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -26,6 +26,8 @@ import cv2
 import numpy as np
 import SimpleITK as sitk
 
+from lpguide.io_utils import atomic_write
+
 REAL_MM_PER_PX = 0.085
 REAL_DR_DB = 60.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,7 +133,7 @@ def main() -> None:
     for k in keys:
         fmt = lambda v: "-" if v is None else f"{v:10.3f}"  # noqa: E731
         print(f"{k:<36}{fmt(real_m.get(k)):>10}{fmt(sim_m.get(k)):>10}")
-    Path(args.out_json).write_text(json.dumps(table, indent=2) + "\n")
+    atomic_write(Path(args.out_json), json.dumps(table, indent=2) + "\n")
 
     # picture: real | sim, both at 0.1 mm per px over the top 50 mm, histograms below
     def panel(g: np.ndarray, mm_px: tuple[float, float], label: str) -> np.ndarray:

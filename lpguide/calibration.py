@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike
 
 from lpguide.errors import InputError, LpguideError
 from lpguide.geometry.transforms import NotRigidError, apply, check_rigid, invert, make_transform
+from lpguide.io_utils import atomic_write
 
 __all__ = [
     "CalibrationError",
@@ -376,9 +377,9 @@ class ProbeCalibration:
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix == ".json":
-            path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+            atomic_write(path, json.dumps(self.to_dict(), indent=2) + "\n")
         elif suffix in (".yaml", ".yml"):
-            path.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+            atomic_write(path, yaml.safe_dump(self.to_dict(), sort_keys=False))
         else:
             raise InputError(path, "calibration files must end in .json, .yaml or .yml")
 

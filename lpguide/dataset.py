@@ -52,7 +52,7 @@ import numpy as np
 
 from lpguide.errors import InputError, LpguideError
 from lpguide.hardware.types import ScreenFrame, TrackerSample
-from lpguide.io_utils import to_jsonable
+from lpguide.io_utils import OutputError, atomic_write, dumps_json, fsync_dir, new_output_dir
 
 __all__ = [
     "FORMAT_NAME",
@@ -89,34 +89,8 @@ def _fmt(x: float) -> str:
     return "" if math.isnan(x) else repr(x)
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _json_default(x: Any) -> Any:
-    """numpy values as plain numbers/lists; objects with ``to_dict`` (ProbeCalibration) as dicts."""
-    if hasattr(x, "to_dict"):
-        return x.to_dict()
-    return to_jsonable(x)
-
-
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(obj, indent=2, default=_json_default) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    atomic_write(path, dumps_json(obj))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -129,7 +103,8 @@ class DatasetWriter:
     Parameters
     ----------
     path : str or Path
-        Dataset folder; created, must not already hold a ``poses.csv``.
+        Dataset folder; created (with its parents), or an empty folder. A folder that holds
+        anything is refused: a recording never mixes with, or replaces, other files.
     marker_names : sequence of str
         Tracker marker names, in column order (``m1`` = first).
     session : dict
@@ -152,7 +127,7 @@ class DatasetWriter:
     Raises
     ------
     InputError
-        The folder already holds a dataset, or cannot be created.
+        The folder is not empty (e.g. holds a dataset), or cannot be created.
     """
 
     def __init__(
@@ -172,7 +147,10 @@ class DatasetWriter:
         if (self.path / POSES_CSV).exists():
             raise InputError(self.path, "already holds a recorded dataset; choose a new folder")
         try:
-            (self.path / IMAGES_DIR).mkdir(parents=True, exist_ok=True)
+            new_output_dir(self.path, "recording")
+            (self.path / IMAGES_DIR).mkdir()
+        except OutputError as err:
+            raise InputError(self.path, err.problem) from None
         except OSError as err:
             raise InputError(self.path, f"cannot create dataset folder ({err.strerror})") from None
         self.session = dict(session)
@@ -183,7 +161,7 @@ class DatasetWriter:
         self._csv = open(self.path / POSES_CSV, "w", newline="")
         self._csv.write(",".join(csv_columns(len(self.marker_names))) + "\n")
         self._sync_csv()
-        _fsync_dir(self.path)
+        fsync_dir(self.path)
         self._last_frame: int | None = None
         self._n_written = 0
         self._closed = False
@@ -278,17 +256,9 @@ class DatasetWriter:
         return buf
 
     def _commit(self, name: str, png: np.ndarray, row: str) -> None:
-        """PNG to a temporary name, fsync, rename; then the row, flushed and fsynced."""
-        images = self.path / IMAGES_DIR
-        tmp = images / f".{name}.tmp"
-        with open(tmp, "wb") as f:
-            f.write(png.tobytes())
-            f.flush()
-            if self._do_fsync:
-                os.fsync(f.fileno())
-        os.replace(tmp, images / name)
-        if self._do_fsync:
-            _fsync_dir(images)
+        """PNG to a temporary name, fsync, rename (:func:`~lpguide.io_utils.atomic_write`); then
+        the row, flushed and fsynced."""
+        atomic_write(self.path / IMAGES_DIR / name, png.tobytes(), fsync=self._do_fsync)
         self._csv.write(row)  # one write syscall on flush: a row is whole or absent
         self._sync_csv()
         self._n_written += 1
@@ -411,10 +381,13 @@ def _read_session(path: Path) -> dict:
 
 def _parse_float(text: str, where: str, csv_path: Path, *, allow_empty: bool) -> float:
     s = text.strip()
-    if s == "" or s.lower() == "nan":
+    if s == "":
         if allow_empty:
             return math.nan
         raise InputError(csv_path, f"{where}: empty, expected a number")
+    if s.lower() in ("nan", "+nan", "-nan"):
+        raise InputError(csv_path, f"{where}: {text!r} is not a number (leave the cell empty "
+                                   "for a missing value)")
     try:
         v = float(s)
     except ValueError:
@@ -586,7 +559,7 @@ def open_dataset(path: str | Path) -> Dataset:
             f"{len(orphans)} image(s) without a row ignored (frame in flight of an interrupted "
             f"recording?): {', '.join(orphans[:5])}"
         )
-    temps = sorted(p.name for p in images_dir.iterdir() if p.name.endswith(".tmp"))
+    temps = sorted(p.name for p in images_dir.iterdir() if p.name.startswith(".") and ".partial-" in p.name)
     if temps:
         warnings.append(
             f"{len(temps)} unfinished temporary image(s) ignored: {', '.join(temps[:5])}"

@@ -28,8 +28,8 @@ from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, invert, transform_error
 from lpguide.imaging.scoring import edge_scores
 from lpguide.landmarks import Landmarks
-from lpguide.pointcloud import session_calibration
 from lpguide.registration.local import mask_iou, shadow_mask_from_rows, virtual_probe_rows
+from lpguide.session import session_calibration
 
 
 def _truth(dataset: Path) -> tuple[dict, dict]:
@@ -63,9 +63,9 @@ def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict
     reg = json.loads((results / "registration.json").read_text())
     with np.load(results / "estimates.npz") as z:
         est = {k: z[k] for k in z.files}
-    mri_dir = Path(mri_dir)
-    lm = Landmarks.load(mri_dir / "landmarks.json" if (mri_dir / "landmarks.json").is_file()
-                        else mri_dir.parent / "landmarks.json")
+    from lpguide.pipeline import planning_paths
+
+    lm = Landmarks.load(planning_paths(mri_dir)[1])
     targets = lm.interspinous_targets
     calib = session_calibration(ds)
     spacing = calib.pixel_spacing_mm
@@ -177,7 +177,7 @@ def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: La
     bone = MeshScene(trimesh.load(results / "mri_bone.stl", force="mesh"))
     skin = MeshScene(trimesh.load(results / "mri_skin.stl", force="mesh"))
     regions = precompute_safe_regions(bone, skin, lm.interspinous_targets)
-    drawn = np.unpackbits(est["drawn_mask"], axis=-1, count=w).astype(bool)
+    packed = est["drawn_mask"]  # unpacked one frame at a time: 8x smaller than the bool masks
     dice = []
     for j, i in enumerate(est["dynamic_rows"]):
         if est["status"][j] != "valid" or ds.occluded[i].any():
@@ -187,8 +187,9 @@ def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: La
         true_mask = np.zeros((h, w), bool)
         for m in masks.values():
             true_mask |= m
-        total = drawn[j].sum() + true_mask.sum()
-        dice.append(1.0 if total == 0 else 2.0 * np.logical_and(drawn[j], true_mask).sum() / total)
+        drawn = np.unpackbits(packed[j], axis=-1, count=w).astype(bool)
+        total = drawn.sum() + true_mask.sum()
+        dice.append(1.0 if total == 0 else 2.0 * np.logical_and(drawn, true_mask).sum() / total)
     # the recommended path of each level as the last frame that showed guidance placed it,
     # against the true anatomy: the path is shown relative to the probe, so it is carried into
     # the true mri frame through that frame's tracked and true poses (the frame's refinement

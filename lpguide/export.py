@@ -6,11 +6,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lpguide.calibration import ProbeCalibration, world_T_probetip
+import lpguide
+from lpguide.calibration import world_T_probetip
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
-from lpguide.hardware.screen_layout import LOGIQ_E9, crop_bmode
-from lpguide.plus.sequence import write_plus_sequence
+from lpguide.io_utils import check_output_file
+from lpguide.plus.sequence import write_plus_sequence, written_by_lpguide
+from lpguide.session import bmode_image, session_calibration, session_layout
+
+SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".seq.nrrd", ".nrrd")
 
 
 def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
@@ -20,24 +24,21 @@ def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
     are screen captures), ``ProbeToTrackerTransform`` (``world_T_probetip`` from the markers and
     the session's calibration; INVALID when a marker is occluded), ``ImageToProbeTransform`` (the
     calibration with its mm/px scaling, as PLUS stores it) and ``ImageToTrackerTransform``.
+
+    ``out`` is checked before anything is read: an existing file is replaced only when lpguide
+    wrote it (its header's ``lpguideWriter`` field); the file appears complete or not at all.
     """
+    out = Path(out)
+    if not out.name.lower().endswith(SUFFIXES):
+        raise InputError(out, f"a PLUS sequence file must end in {', '.join(SUFFIXES)}")
+    check_output_file(out, inputs=[dataset], owned=written_by_lpguide)
     ds = open_dataset(dataset)
     if len(ds) == 0:
         raise InputError(ds.path, "dataset holds no frames")
-    cal = ds.session.get("calibration")
-    if not cal:
-        raise InputError(ds.path / "session.json", "no calibration: cannot place the images (record with --calibration)")
-    calib = ProbeCalibration.from_dict(cal)
-    settings = ds.session.get("settings") or {}
-    layout = LOGIQ_E9.get(int(settings["depth_in"])) if settings.get("screen_layout") == "LOGIQ_E9" else None
-    images = []
-    for i in range(len(ds)):
-        img = ds.load_image(i)
-        images.append(crop_bmode(img, layout) if layout is not None else (img[..., 1] if img.ndim == 3 else img))
-    images = np.stack(images)
+    calib = session_calibration(ds)
+    layout = session_layout(ds)
+    images = np.stack([bmode_image(ds, i, layout, calib.image_size_px) for i in range(len(ds))])
     h, w = images.shape[1:3]
-    if (w, h) != tuple(calib.image_size_px):
-        raise InputError(ds.path / "session.json", f"calibration image_size_px {tuple(calib.image_size_px)} does not match the images ({w}, {h})")
     su, sv = calib.pixel_spacing_mm
     probe_T_image = calib.probetip_T_image @ np.diag([su, sv, 1.0, 1.0])
     tracker_T_probe = world_T_probetip(ds.positions_mm, calib, allow_nan=True) if ds.positions_mm.shape[1] == 3 \
@@ -47,6 +48,7 @@ def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
         "ImageToProbe": np.broadcast_to(probe_T_image, (len(ds), 4, 4)).copy(),
         "ImageToTracker": tracker_T_probe @ probe_T_image,
     }
-    write_plus_sequence(out, images, ds.image_time_s, transforms, orientation="MF")
+    write_plus_sequence(out, images, ds.image_time_s, transforms, orientation="MF",
+                        writer_tag=f"lpguide {lpguide.__version__} export-plus")
     invalid = int(np.isnan(tracker_T_probe).any(axis=(1, 2)).sum())
     return {"n_frames": len(ds), "size_px": (w, h), "n_frames_invalid": invalid, "path": str(out)}

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lpguide.errors import InputError
+from lpguide.io_utils import atomic_write
 
 LEVELS = ("T12", "L1", "L2", "L3", "L4", "L5", "S1")
 
@@ -62,7 +63,7 @@ class Landmarks:
 
     def save(self, path: str | Path) -> None:
         """Write the landmarks JSON file."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        atomic_write(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> Landmarks:

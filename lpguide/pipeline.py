@@ -2,6 +2,10 @@
 
 Stages, each from its own module:
 
+0. Checks, before any work: the settings, the output folder (:mod:`lpguide.io_utils`),
+   ``session.json`` (:mod:`lpguide.session`) and every frame's tracked pose
+   (:mod:`lpguide.integrity.tracking`); a frame whose pose fails is used nowhere and its
+   guidance is withheld with the reason.
 1. MRI: bone surface segmented from the DICOM series (:mod:`lpguide.mri.segment`) and the
    landmarks marked on it (``landmarks.json`` beside the series, mri frame).
 2. Registration sweep: bone edges in every registration frame (:mod:`lpguide.imaging`), placed in
@@ -22,16 +26,18 @@ Outputs in ``out``: ``us_cloud.pcd``, ``mri_bone.stl``, ``mri_skin.stl``, ``regi
 ``safe_regions.json``, ``overlay/NNNNNN.png`` and ``estimates.npz`` (per dynamic frame:
 ``world_T_mri_before`` / ``_tracked`` / ``_after`` = the maintained estimate as the frame
 arrived / after it / what the frame's guidance used, detected edge rows, gate status and reason,
-the drawn region mask, milliseconds in all and per stage). Nothing
-here reads the twin's truth; :mod:`lpguide.evaluation` scores the outputs against it.
+the drawn region mask, milliseconds in all and per stage). Overlays and masks are written to
+disk as each frame is made, so memory does not grow with the session. The folder appears
+complete or not at all. Nothing here reads the twin's truth; :mod:`lpguide.evaluation` scores
+the outputs against it.
 """
 
 from __future__ import annotations
 
 import copy
-import json
+import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -40,7 +46,7 @@ import trimesh
 
 from lpguide.calibration import world_T_image
 from lpguide.dataset import open_dataset
-from lpguide.errors import InputError
+from lpguide.errors import InputError, UsageError
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import invert
 from lpguide.guidance.safe_region import (
@@ -50,29 +56,54 @@ from lpguide.guidance.safe_region import (
     project_regions,
 )
 from lpguide.imaging.edges import detect_edges
-from lpguide.io_utils import atomic_output_dir, to_jsonable
-from lpguide.landmarks import Landmarks
-from lpguide.pointcloud import (
-    accumulate,
-    bmode_image,
-    frame_edges,
-    save_pcd,
-    session_calibration,
-    session_layout,
+from lpguide.integrity.tracking import (
+    TrackingGuard,
+    TrackingLimits,
+    check_dataset_tracking,
+    reason_group,
 )
+from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
+from lpguide.landmarks import Landmarks
+from lpguide.pointcloud import accumulate, frame_edges, save_pcd
 from lpguide.progress import progress
 from lpguide.registration import register
 from lpguide.registration.local import Local6DofTracker, local_update
 from lpguide.registration.register import posterior_visible_cloud
+from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
+
+LOCAL_MODES = ("off", "in-plane", "6dof")
 
 
 @dataclass
 class PipelineConfig:
-    """Pipeline settings (the scenario's ``pipeline`` section maps onto these)."""
+    """Pipeline settings (the scenario's ``pipeline`` section maps onto these).
+
+    Checked on construction (:class:`~lpguide.errors.UsageError` naming the setting), so that a
+    bad option stops a command before any work. ``tracking`` holds the limits of the tracking
+    checks (:class:`lpguide.integrity.TrackingLimits`).
+    """
 
     edge_method: str = "dp"
     registration: str = "robust"  # thesis | robust | landmark-free
     local_optimisation: str = "6dof"  # off | in-plane (thesis Algorithm 1) | 6dof (windowed filter)
+    tracking: TrackingLimits = field(default_factory=TrackingLimits)
+
+    def __post_init__(self) -> None:
+        from lpguide.imaging.edges import METHODS
+        from lpguide.registration.register import VARIANTS
+
+        for name, value, allowed in (("edge_method", self.edge_method, tuple(METHODS)),
+                                     ("registration", self.registration, VARIANTS),
+                                     ("local_optimisation", self.local_optimisation, LOCAL_MODES)):
+            if value not in allowed:
+                raise UsageError(f"pipeline {name} {value!r}: unknown (choose one of "
+                                 f"{', '.join(allowed)})")
+        if not isinstance(self.tracking, TrackingLimits):
+            raise UsageError("pipeline tracking: expected TrackingLimits")
+
+    def to_dict(self) -> dict:
+        """JSON-ready settings."""
+        return asdict(self)
 
 
 def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
@@ -100,26 +131,45 @@ def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
     return trimesh.Trimesh(xyz, faces[:, ::-1], process=True)
 
 
-def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
-    """Bone and skin surfaces and landmarks from a folder with ``mri/`` (DICOM) + ``landmarks.json``.
+def planning_paths(mri_dir: str | Path) -> tuple[Path, Path]:
+    """The DICOM series folder and ``landmarks.json`` of the planning data in ``mri_dir``.
 
-    ``mri_dir`` may also be the DICOM folder itself, with ``landmarks.json`` in its parent.
+    ``mri_dir`` holds ``mri/`` (DICOM) and ``landmarks.json``, or is the DICOM folder itself with
+    ``landmarks.json`` in its parent.
+
+    Raises
+    ------
+    InputError
+        ``mri_dir`` is missing or not a folder, or there is no ``landmarks.json``.
     """
+    mri_dir = Path(mri_dir)
+    if not mri_dir.exists():
+        raise InputError(mri_dir, "no such MRI folder (expected a folder with mri/ and landmarks.json)")
+    if not mri_dir.is_dir():
+        raise InputError(mri_dir, "not a folder (expected a folder with mri/ and landmarks.json)")
+    series = mri_dir / "mri" if (mri_dir / "mri").is_dir() else mri_dir
+    lm_path = next((p for p in (mri_dir / "landmarks.json", series.parent / "landmarks.json")
+                    if p.is_file()), None)
+    if lm_path is None:
+        raise InputError(mri_dir, "no landmarks.json beside the MRI series (the planning landmarks are needed)")
+    return series, lm_path
+
+
+def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
+    """Bone and skin surfaces and landmarks from a folder with ``mri/`` (DICOM) + ``landmarks.json``
+    (see :func:`planning_paths`)."""
     from lpguide.mri.dicom_io import read_dicom_series
     from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto
 
-    mri_dir = Path(mri_dir)
-    series = mri_dir / "mri" if (mri_dir / "mri").is_dir() else mri_dir
-    lm_path = next((p for p in (mri_dir / "landmarks.json", series.parent / "landmarks.json") if p.is_file()), None)
-    if lm_path is None:
-        raise InputError(mri_dir, "no landmarks.json beside the MRI series (the planning landmarks are needed)")
+    series, lm_path = planning_paths(mri_dir)
+    landmarks = Landmarks.load(lm_path)
     t0 = time.perf_counter()
     vol = read_dicom_series(series)
     thr = bone_threshold_auto(vol)
     mesh = bone_surface_mesh(vol, threshold=thr)
     skin = skin_surface_mesh(vol)
     info = {"threshold": thr, "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
-    return mesh, skin, Landmarks.load(lm_path), info
+    return mesh, skin, landmarks, info
 
 
 @dataclass
@@ -143,10 +193,11 @@ class FrameGuidance:
 class DynamicGuidance:
     """Per-frame work of the dynamic phase (the thesis' Algorithms 1 and 2), one frame at a time.
 
-    Built once after the registration; :meth:`frame` takes a B-mode image with its tracked
-    markers and returns the edges, the refined ``world_T_mri``, the trust decision and the
-    overlay. :func:`process` runs it over a dataset; a live loop or a benchmark can call it on
-    frames as they come.
+    Built once after the registration; :meth:`frame_markers` takes a B-mode image with its tracked
+    markers and times, checks the tracking (:class:`~lpguide.integrity.TrackingGuard`) and
+    returns the edges, the refined ``world_T_mri``, the trust decision and the overlay.
+    :func:`process` runs it over a dataset; a live loop or a benchmark calls it on frames as
+    they come. :meth:`frame` is the same step for a pose already checked.
 
     Parameters
     ----------
@@ -156,15 +207,17 @@ class DynamicGuidance:
     calib : the probe calibration (markers -> probetip -> image).
     config : the pipeline settings (edge method, local optimisation mode).
     registration_frames : frames in the registration sweep (sets the 6-DoF filter's prior).
+    tracking : the tracking check with its limits (e.g. from the registration sweep's data,
+        :func:`~lpguide.integrity.check_dataset_tracking`); default: the calibration's cuff with
+        a 1 mm tolerance and a 100 Hz tracker.
     """
 
     def __init__(self, world_T_mri: np.ndarray, fitness: float, rmse_mm: float,
                  bone: trimesh.Trimesh, skin: trimesh.Trimesh, targets: dict, calib,
-                 config: PipelineConfig, *, registration_frames: int | None = None):
-        if config.local_optimisation not in ("off", "in-plane", "6dof"):
-            raise ValueError(f"unknown local optimisation {config.local_optimisation!r}; "
-                             "choose off, in-plane or 6dof")
+                 config: PipelineConfig, *, registration_frames: int | None = None,
+                 tracking: TrackingGuard | None = None):
         self.config, self.calib = config, calib
+        self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         self.bone = MeshScene(bone)
         self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
@@ -197,9 +250,24 @@ class DynamicGuidance:
                 tracker_state[0].copy(), tracker_state[1].copy(), list(tracker_state[2]),
                 tracker_state[3], tracker_state[4])
 
-    def frame(self, img: np.ndarray, world_T_image: np.ndarray | None, t_s: float) -> FrameGuidance:
-        """One dynamic frame: ``img`` (H, W) gray B-mode, ``world_T_image`` its tracked pose
-        (None when a marker is occluded: nothing is refined or drawn), ``t_s`` its time (s)."""
+    def frame_markers(self, img: np.ndarray, markers_mm: np.ndarray, occluded: np.ndarray | None,
+                      image_time_s: float, pose_time_s: float | None) -> FrameGuidance:
+        """One dynamic frame as the tracker gave it: ``markers_mm`` (3, 3) in ``world`` (NaN where
+        occluded), ``occluded`` (3,), the image's and the pose's times (s; pose None: no pose).
+
+        The pose is checked first (cuff geometry, time offset, visibility); a frame that fails
+        is withheld with the reason and does not touch the estimate."""
+        if self.tracking is None:
+            self.tracking = TrackingGuard.for_calibration(self.calib)
+        fault = self.tracking.check(markers_mm, occluded, image_time_s, pose_time_s)
+        wTi = None if fault else world_T_image(np.asarray(markers_mm, float), self.calib)
+        return self.frame(img, wTi, image_time_s, tracking_fault=fault)
+
+    def frame(self, img: np.ndarray, world_T_image: np.ndarray | None, t_s: float, *,
+              tracking_fault: str = "") -> FrameGuidance:
+        """One dynamic frame: ``img`` (H, W) gray B-mode, ``world_T_image`` its tracked pose,
+        already checked (None: no usable pose, nothing is refined or drawn; ``tracking_fault``
+        says why), ``t_s`` its time (s)."""
         cfg = self.config
         spacing = self.calib.pixel_spacing_mm
         t0 = time.perf_counter()
@@ -208,7 +276,7 @@ class DynamicGuidance:
         T_before = self.T
         T_frame = self.T
         updated = False
-        wTi = world_T_image
+        wTi = None if tracking_fault else world_T_image
         if cfg.local_optimisation != "off" and wTi is not None:
             if self.tracker is not None:
                 # the maintained estimate follows the patient (6 DoF, filtered over a window of
@@ -225,10 +293,11 @@ class DynamicGuidance:
                 updated = lr.updated
         t2 = time.perf_counter()
         # guidance (Algorithm 2): the safe regions in this image plane, only when trusted
-        lost = ("local refinement lost the registration (updates rejected)"
-                if self.tracker is not None and self.tracker.lost else "")
+        problem = tracking_fault or ("no pose" if wTi is None else "")
+        if not problem and self.tracker is not None and self.tracker.lost:
+            problem = "local refinement lost the registration (updates rejected)"
         st, why = self.gate.update(t_s, None if wTi is None else T_frame, self.fitness,
-                                   self.rmse_mm, len(res.points_uv) > 0, lost)
+                                   self.rmse_mm, len(res.points_uv) > 0, problem)
         masks, paths = {}, {}
         if st == "valid":
             masks, paths = project_regions(self.regions, invert(T_frame) @ wTi, spacing, img.shape)
@@ -240,104 +309,189 @@ class DynamicGuidance:
                               "guidance": (t3 - t2) * 1e3})
 
 
+def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray,
+                       reasons: tuple[str, ...]) -> tuple[dict, list[str]]:
+    """Each level's captured landmark (centroid of its frames' bone points) and what was lost."""
+    us_landmarks, warnings = {}, []
+    for level, rows in protocol.landmark_frames.items():
+        good = [r for r in rows if usable[r] and r in edges_by_row and len(edges_by_row[r].points_world)]
+        if good:
+            us_landmarks[level] = np.vstack([edges_by_row[r].points_world for r in good]).mean(axis=0)
+            continue
+        why = sorted({reason_group(reasons[r]) for r in rows if not usable[r]}) or ["no bone edges found"]
+        warnings.append(f"landmark capture {level} lost: none of its {len(rows)} frame(s) usable "
+                        f"({'; '.join(why)})")
+    return us_landmarks, warnings
+
+
+class _FrameLog:
+    """Per-dynamic-frame outputs, written to disk as they are made (memory does not grow)."""
+
+    def __init__(self, folder: Path, n: int, width: int, height: int):
+        self.overlay_dir = folder / "overlay"
+        self.overlay_dir.mkdir()
+        self.before = np.full((n, 4, 4), np.nan)
+        self.after = np.full((n, 4, 4), np.nan)
+        self.tracked = np.full((n, 4, 4), np.nan)
+        self.rows = np.full((n, width), np.nan)
+        self.ms = np.full(n, np.nan)
+        self.stage_ms = {k: np.full(n, np.nan) for k in ("edges", "local", "guidance")}
+        self.updated = np.zeros(n, bool)
+        self.status = np.zeros(n, dtype="U8")
+        self.reasons: list[str] = []
+        # the drawn masks, bit-packed, straight into a file: 1/8 byte per pixel, never all in RAM
+        self._mask_path = folder / ".drawn_mask.npy"
+        shape = (n, height, (width + 7) // 8)
+        self.drawn = (np.lib.format.open_memmap(self._mask_path, mode="w+", dtype=np.uint8, shape=shape)
+                      if n else np.zeros(shape, np.uint8))
+
+    def add(self, j: int, row: int, f: FrameGuidance) -> None:
+        self.rows[j] = f.edge_rows
+        self.before[j], self.tracked[j], self.after[j] = (f.world_T_mri_before, f.world_T_mri_tracked,
+                                                          f.world_T_mri_frame)
+        self.updated[j], self.status[j] = f.updated, f.status
+        self.reasons.append(f.reason)
+        if f.masks:
+            drawn = np.zeros(f.overlay.shape[:2], bool)
+            for m in f.masks.values():
+                drawn |= m
+            self.drawn[j] = np.packbits(drawn, axis=-1)
+        cv2.imwrite(str(self.overlay_dir / f"{row:06d}.png"), f.overlay)
+        self.ms[j] = f.ms
+        for k, v in f.stage_ms.items():
+            self.stage_ms[k][j] = v
+
+    def save(self, path: Path, **extra) -> None:
+        """``estimates.npz`` (compressed); the packed masks are streamed into it in chunks."""
+        import zipfile
+
+        reasons = np.array(self.reasons, dtype=f"U{max([1] + [len(r) for r in self.reasons])}")
+        np.savez_compressed(path, world_T_mri_before=self.before, world_T_mri_after=self.after,
+                            world_T_mri_tracked=self.tracked, edge_rows=self.rows, frame_ms=self.ms,
+                            **{f"frame_ms_{k}": v for k, v in self.stage_ms.items()},
+                            updated=self.updated, status=self.status, reasons=reasons, **extra)
+        if isinstance(self.drawn, np.memmap):
+            self.drawn.flush()
+        with zipfile.ZipFile(path, mode="a", compression=zipfile.ZIP_DEFLATED) as zf, \
+                zf.open("drawn_mask.npy", mode="w", force_zip64=True) as fh:
+            np.lib.format.write_array(fh, self.drawn, allow_pickle=False)
+        del self.drawn
+        self._mask_path.unlink(missing_ok=True)
+
+
+def _withheld_summary(status: np.ndarray, reasons: list[str]) -> dict[str, int]:
+    """Counts of the withheld frames by reason group."""
+    counts: dict[str, int] = {}
+    for st, r in zip(status, reasons):
+        if st != "valid":
+            g = reason_group(r) if r else "withheld"
+            counts[g] = counts.get(g, 0) + 1
+    return counts
+
+
 def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             config: PipelineConfig | None = None, *, show_progress: bool = True) -> dict:
-    """Run the pipeline on ``dataset`` with the MRI in ``mri_dir``; write the results into ``out``."""
+    """Run the pipeline on ``dataset`` with the MRI in ``mri_dir``; write the results into ``out``.
+
+    Everything that can be checked is checked before the work starts: the settings, the output
+    folder (never an existing folder that is not a previous ``process`` output, never inside or
+    around an input), ``session.json`` (layout, calibration, protocol), the planning files, and
+    every frame's tracking (:func:`~lpguide.integrity.check_dataset_tracking`): frames that fail
+    are left out of the registration and withheld from guidance, with the reason. The summary
+    (returned, and ``registration.json``) lists every warning; ``warnings`` is empty only for a
+    clean dataset.
+    """
     config = config or PipelineConfig()
+    out = check_output_dir(out, "results", inputs=[dataset, mri_dir])
     ds = open_dataset(dataset)
     layout = session_layout(ds)
     calib = session_calibration(ds)
-    if config.local_optimisation not in ("off", "in-plane", "6dof"):
-        raise ValueError(f"unknown local optimisation {config.local_optimisation!r}; "
-                         "choose off, in-plane or 6dof")
-    protocol = ds.session.get("protocol") or {}
-    phase = protocol.get("phase") or ["registration"] * len(ds)
-    if len(phase) != len(ds):
-        raise InputError(ds.path / "session.json", f"protocol.phase has {len(phase)} entries for {len(ds)} frames")
-    reg_rows = [i for i in range(len(ds)) if phase[i] == "registration"]
-    dyn_rows = [i for i in range(len(ds)) if phase[i] == "dynamic"]
+    protocol = session_protocol(ds)
+    planning_paths(mri_dir)
+    warnings = list(ds.warnings) + list(protocol.warnings)
+    if not protocol.declared:
+        warnings.append("session.json has no protocol: every frame is taken as a registration frame")
+    reg_rows, dyn_rows = protocol.registration_rows, protocol.dynamic_rows
     if not reg_rows:
         raise InputError(ds.path / "session.json", "no registration frames: nothing to register the MRI to")
+    tracking = check_dataset_tracking(ds, calib, config.tracking)
+    warnings += tracking.warnings
+    usable = tracking.usable
+    reg_usable = [i for i in reg_rows if usable[i]]
+    if len(reg_usable) < max(3, len(reg_rows) // 10):
+        groups = tracking.groups(reg_rows)
+        first = next((tracking.reasons[i] for i in reg_rows if tracking.reasons[i]), "")
+        raise InputError(ds.path / "poses.csv",
+                         f"only {len(reg_usable)} of {len(reg_rows)} registration frames have a usable "
+                         f"pose ({', '.join(f'{v} {k}' for k, v in groups.items())}; first: {first}): "
+                         "too few to register")
+    if len(reg_usable) < len(reg_rows):
+        lost = tracking.groups(reg_rows)
+        warnings.append(f"registration sweep: {len(reg_rows) - len(reg_usable)} of {len(reg_rows)} frames "
+                        f"unusable ({', '.join(f'{v} {k}' for k, v in lost.items())})")
 
-    mesh, skin, landmarks, mri_info = load_mri(mri_dir)
+    with atomic_output_dir(out, "results", inputs=[dataset, mri_dir]) as tmp:
+        mesh, skin, landmarks, mri_info = load_mri(mri_dir)
 
-    def detector(img, sp):
-        return detect_edges(img, sp, method=config.edge_method).points_uv
+        def detector(img, sp):
+            return detect_edges(img, sp, method=config.edge_method).points_uv
 
-    t0 = time.perf_counter()
-    edges = frame_edges(ds, reg_rows, detector)
-    cloud = accumulate(edges)
-    by_row = {e.index: e for e in edges}
-    us_landmarks = {}
-    for level, rows in (protocol.get("landmark_frames") or {}).items():
-        pts = [by_row[r].points_world for r in rows if r in by_row and len(by_row[r].points_world)]
-        if pts:
-            us_landmarks[level] = np.vstack(pts).mean(axis=0)
-    if len(cloud) < 50:
-        raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
-    t_edges = time.perf_counter() - t0
-    mri_lm = landmarks.alignment_centres
-    reg = register(cloud, mesh, us_landmarks or None, mri_lm if us_landmarks else None, variant=config.registration)
-    t_reg = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        edges = frame_edges(ds, reg_rows, detector, tracking.reasons)
+        cloud = accumulate(edges)
+        us_landmarks, lm_warnings = _landmark_captures(protocol, {e.index: e for e in edges}, usable,
+                                                       tracking.reasons)
+        warnings += lm_warnings
+        if len(cloud) < 50:
+            raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
+        t_edges = time.perf_counter() - t0
+        mri_lm = landmarks.alignment_centres
+        reg = register(cloud, mesh, us_landmarks or None, mri_lm if us_landmarks else None,
+                       variant=config.registration)
+        t_reg = time.perf_counter() - t0
+        resid = reg.history.get("landmark_residuals_mm") or {}
+        for level in reg.history.get("landmark_outliers") or []:
+            warnings.append(f"landmark capture {level} lies {resid[level]:.1f} mm from its MRI landmark "
+                            "after registration (captured over the wrong level?)")
+        if reg.history.get("init_error"):
+            got = ", ".join(sorted(us_landmarks)) or "none"
+            why = (f"only {got} usable, 3 levels needed" if len(us_landmarks) < 3
+                   else reg.history["init_error"])
+            warnings.append(f"landmark alignment not possible ({why}): the landmark-free "
+                            "initialisation was used")
 
-    guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, mesh, skin,
-                            landmarks.interspinous_targets, calib, config,
-                            registration_frames=len(reg_rows))
-    n = len(dyn_rows)
-    before = np.full((n, 4, 4), np.nan)
-    after = np.full((n, 4, 4), np.nan)
-    tracked = np.full((n, 4, 4), np.nan)
-    rows_est = np.full((n, calib.image_size_px[0]), np.nan)
-    frame_ms = np.full(n, np.nan)
-    stage_ms = {k: np.full(n, np.nan) for k in ("edges", "local", "guidance")}
-    updated = np.zeros(n, bool)
-    status = np.zeros(n, dtype="U8")
-    reasons: list[str] = []
-    drawn = np.zeros((n, calib.image_size_px[1], calib.image_size_px[0]), bool)
-    overlays = []
-    it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
-    for j in it:
-        i = dyn_rows[j]
-        img = bmode_image(ds, i, layout)
-        wTi = None if ds.occluded[i].any() else world_T_image(ds.positions_mm[i], calib)
-        f = guide.frame(img, wTi, float(ds.image_time_s[i]))
-        rows_est[j] = f.edge_rows
-        before[j], tracked[j], after[j] = f.world_T_mri_before, f.world_T_mri_tracked, f.world_T_mri_frame
-        updated[j], status[j] = f.updated, f.status
-        reasons.append(f.reason)
-        for m in f.masks.values():
-            drawn[j] |= m
-        overlays.append(f.overlay)
-        frame_ms[j] = f.ms
-        for k, v in f.stage_ms.items():
-            stage_ms[k][j] = v
-    regions = guide.regions
+        guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, mesh, skin,
+                                landmarks.interspinous_targets, calib, config,
+                                registration_frames=len(reg_usable), tracking=tracking.guard)
+        n = len(dyn_rows)
+        log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1])
+        it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
+        for j in it:
+            i = dyn_rows[j]
+            img = bmode_image(ds, i, layout, calib.image_size_px)
+            f = guide.frame_markers(img, ds.positions_mm[i], ds.occluded[i], float(ds.image_time_s[i]),
+                                    float(ds.pose_time_s[i]) if ds.has_pose[i] else None)
+            log.add(j, i, f)
+        withheld = _withheld_summary(log.status, log.reasons)
 
-    out = Path(out)
-    with atomic_output_dir(out) as tmp:
         save_pcd(cloud, tmp / "us_cloud.pcd")
         mesh.export(tmp / "mri_bone.stl")
         skin.export(tmp / "mri_skin.stl")
-        (tmp / "overlay").mkdir()
-        for j, img in enumerate(overlays):
-            cv2.imwrite(str(tmp / "overlay" / f"{dyn_rows[j]:06d}.png"), img)
-        (tmp / "safe_regions.json").write_text(json.dumps({k: r.summary() for k, r in regions.items()},
-                                                          indent=2, default=to_jsonable) + "\n")
+        (tmp / "safe_regions.json").write_text(
+            dumps_json({k: r.summary() for k, r in guide.regions.items()}))
         summary = {
-            "dataset": str(ds.path), "mri": str(mri_dir), "config": asdict(config),
+            # relative to this folder, so that a run stays readable when moved as a whole
+            "dataset": os.path.relpath(Path(dataset).resolve(), out),
+            "mri": os.path.relpath(Path(mri_dir).resolve(), out), "config": config.to_dict(),
             "world_T_mri": reg.world_T_mri, "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
             "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
             "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),
-            "n_frames_registration": len(reg_rows), "n_frames_dynamic": n,
-            "n_frames_updated": int(updated.sum()), "mri_segmentation": mri_info,
-            "n_frames_withheld": int((status != "valid").sum()),
+            "n_frames_registration": len(reg_rows), "n_frames_registration_used": len(reg_usable),
+            "n_frames_dynamic": n, "n_frames_updated": int(log.updated.sum()), "mri_segmentation": mri_info,
+            "n_frames_withheld": int((log.status != "valid").sum()), "withheld_by_reason": withheld,
+            "tracking": tracking.to_dict(), "warnings": warnings,
         }
-        (tmp / "registration.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
-        np.savez_compressed(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
-                            registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri,
-                            world_T_mri_before=before, world_T_mri_after=after,
-                            world_T_mri_tracked=tracked, edge_rows=rows_est,
-                            frame_ms=frame_ms, **{f"frame_ms_{k}": v for k, v in stage_ms.items()},
-                            updated=updated, status=status,
-                            reasons=np.array(reasons, dtype="U120"), drawn_mask=np.packbits(drawn, axis=-1))
+        (tmp / "registration.json").write_text(dumps_json(summary))
+        log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
+                 registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri)
     return summary

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lpguide.calibration import ProbeCalibration, pixels_to_world, world_T_image
+from lpguide.calibration import pixels_to_world, world_T_image
 from lpguide.dataset import Dataset
 from lpguide.errors import InputError
-from lpguide.hardware.screen_layout import LOGIQ_E9, ScreenLayout, crop_bmode
+from lpguide.session import bmode_image, session_calibration, session_layout
 
 #: A bone edge detector: (gray image (H, W) uint8, pixel spacing (su, sv) mm) -> (N, 2) (u, v) px.
 EdgeDetector = Callable[[np.ndarray, tuple[float, float]], np.ndarray]
@@ -33,43 +33,24 @@ class FrameEdges:
     world_T_image: np.ndarray  # (4, 4), NaN when the pose is unknown
 
 
-def session_layout(ds: Dataset) -> ScreenLayout | None:
-    """The screen layout the session's frames were captured with (None: frames are B-mode already)."""
-    settings = ds.session.get("settings") or {}
-    if settings.get("screen_layout") == "LOGIQ_E9":
-        return LOGIQ_E9[int(settings["depth_in"])]
-    return None
+def frame_edges(ds: Dataset, rows: Sequence[int], detector: EdgeDetector,
+                faults: Sequence[str] | None = None) -> list[FrameEdges]:
+    """Detect edges in the given dataset rows and place them in the world frame.
 
-
-def session_calibration(ds: Dataset) -> ProbeCalibration:
-    """The probe calibration stored with the session."""
-    cal = ds.session.get("calibration")
-    if not cal:
-        raise InputError(ds.path / "session.json", "no calibration: the frames cannot be placed in 3D")
-    return ProbeCalibration.from_dict(cal)
-
-
-def bmode_image(ds: Dataset, i: int, layout: ScreenLayout | None) -> np.ndarray:
-    """The gray B-mode image of row ``i`` (cropped from the screen when there is a layout)."""
-    img = ds.load_image(i)
-    if layout is not None:
-        return crop_bmode(img, layout)
-    return img[..., 1] if img.ndim == 3 else img
-
-
-def frame_edges(ds: Dataset, rows: Sequence[int], detector: EdgeDetector) -> list[FrameEdges]:
-    """Detect edges in the given dataset rows and place them in the world frame."""
+    ``faults`` (one entry per dataset row, '' = usable; :mod:`lpguide.integrity.tracking`) marks
+    rows whose pose must not be used: they keep their pixels but get no world points. Without
+    it, rows with an occluded marker get none.
+    """
     layout = session_layout(ds)
     calib = session_calibration(ds)
     spacing = calib.pixel_spacing_mm
     out = []
     for i in rows:
-        img = bmode_image(ds, i, layout)
-        if (img.shape[1], img.shape[0]) != tuple(calib.image_size_px):
-            raise InputError(ds.path / "session.json",
-                             f"calibration image_size_px {tuple(calib.image_size_px)} does not match frame {i} ({img.shape[1]}, {img.shape[0]})")
+        img = bmode_image(ds, i, layout, calib.image_size_px)
         uv = np.asarray(detector(img, spacing), float).reshape(-1, 2)
-        if ds.occluded[i].any() or not np.isfinite(ds.positions_mm[i]).all():
+        bad = (ds.occluded[i].any() or not np.isfinite(ds.positions_mm[i]).all()
+               or (faults is not None and bool(faults[i])))
+        if bad:
             T = np.full((4, 4), np.nan)
             pts = np.zeros((0, 3))
         else:

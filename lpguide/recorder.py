@@ -33,6 +33,7 @@ __all__ = [
     "PAIRING_RULES",
     "format_inspection",
     "inspect_dataset",
+    "inspect_plus",
     "interpolate_sample",
     "record",
     "software_versions",
@@ -305,6 +306,67 @@ def _gaps(t: np.ndarray, ids: np.ndarray) -> tuple[float | None, list[dict]]:
     return med, [{"after": int(ids[i]), "interval_s": float(d[i])} for i in big]
 
 
+def _tracking_check(ds) -> tuple[dict | None, list[str]]:
+    """The pipeline's tracking checks on every row (None when the session has no calibration)."""
+    from lpguide.integrity import check_dataset_tracking
+    from lpguide.session import session_calibration
+
+    if not ds.session.get("calibration"):
+        return None, ["no calibration in session.json: the cuff geometry was not checked"]
+    try:
+        report = check_dataset_tracking(ds, session_calibration(ds))
+    except LpguideError as err:  # units or marker count: say it, as process would refuse it
+        return None, [str(err)]
+    return report.to_dict(), list(report.warnings)
+
+
+def inspect_plus(path: str | Path) -> dict:
+    """Summarise a PLUS sequence file (``.igs.mha``, ``.seq.mha``, ``.seq.nrrd``) like a dataset.
+
+    Returns
+    -------
+    dict
+        ``kind`` ("plus"), ``path``, ``n_frames``, ``size_px`` (W, H), ``channels``,
+        ``orientation``, ``duration_s``, ``frame_rate_hz`` (1 / median interval), ``frame_gaps``
+        (intervals > 1.5x the median), ``timestamps_s`` (first, last), ``timestamps_increasing``,
+        ``image_status`` (``ok``, ``invalid`` counts), ``transforms`` (name -> ``ok``,
+        ``invalid`` counts), ``warnings``.
+    """
+    from lpguide.plus.sequence import read_plus_sequence
+
+    seq = read_plus_sequence(path)
+    n = len(seq)
+    t = np.asarray(seq.timestamps_s, float)
+    med, gaps = _gaps(t, np.arange(n))
+    warnings = []
+    increasing = bool(np.all(np.diff(t) > 0)) if n > 1 else True
+    if not increasing:
+        warnings.append("timestamps do not increase")
+    transforms = {}
+    for name, ok in sorted(seq.statuses.items()):
+        transforms[name] = {"ok": int(np.sum(ok)), "invalid": int(n - np.sum(ok))}
+        if n and not np.any(ok):
+            warnings.append(f"{name}Transform is INVALID in every frame")
+    if not transforms:
+        warnings.append("no transforms: the frames cannot be placed in 3D")
+    return {
+        "kind": "plus",
+        "path": str(seq.path),
+        "n_frames": n,
+        "size_px": list(seq.size_px),
+        "channels": int(seq.images.shape[3]) if seq.images.ndim == 4 else 1,
+        "orientation": seq.orientation,
+        "duration_s": float(t[-1] - t[0]) if n else 0.0,
+        "frame_rate_hz": None if not med else 1.0 / med,
+        "frame_gaps": gaps,
+        "timestamps_s": [float(t[0]), float(t[-1])] if n else [],
+        "timestamps_increasing": increasing,
+        "image_status": {"ok": int(seq.image_status.sum()), "invalid": int(n - seq.image_status.sum())},
+        "transforms": transforms,
+        "warnings": warnings,
+    }
+
+
 def inspect_dataset(path: str | Path) -> dict:
     """Summarise a recorded dataset: counts, rates, gaps, occlusions, frame-pose offsets.
 
@@ -322,6 +384,7 @@ def inspect_dataset(path: str | Path) -> dict:
         pose: ``mean``, ``max``, ``min``, ms), ``pairing``, ``warnings``.
     """
     ds = open_dataset(path)
+    tracking, tracking_warnings = _tracking_check(ds)
     posed = ds.has_pose
     n = len(ds)
     t = ds.image_time_s
@@ -348,6 +411,7 @@ def inspect_dataset(path: str | Path) -> dict:
     )
     pairing = ds.session.get("pairing", {})
     return {
+        "kind": "dataset",
         "path": str(ds.path),
         "n_frames": n,
         "n_frames_with_pose": int(posed.sum()),
@@ -362,7 +426,8 @@ def inspect_dataset(path: str | Path) -> dict:
         "occlusion_fraction": occlusion,
         "offset_ms": offset,
         "pairing": pairing.get("rule") if isinstance(pairing, dict) else pairing,
-        "warnings": list(ds.warnings),
+        "tracking_check": tracking,
+        "warnings": list(ds.warnings) + tracking_warnings,
     }
 
 
@@ -378,6 +443,8 @@ def format_inspection(d: Mapping[str, Any]) -> str:
         worst = max(x["interval_s"] for x in g)
         return f"{len(g)} (longest {worst * 1e3:.1f} ms, first after {what} {g[0]['after']})"
 
+    if d.get("kind") == "plus":
+        return _format_rows(_plus_rows(d, num, gaps))
     off = d["offset_ms"]
     rows = [
         ("dataset", d["path"]),
@@ -400,6 +467,41 @@ def format_inspection(d: Mapping[str, Any]) -> str:
         (f"occluded {name}", "-" if frac is None else f"{100 * frac:.1f} %")
         for name, frac in d["occlusion_fraction"].items()
     ]
+    tc = d.get("tracking_check")
+    if tc:
+        faults = ", ".join(f"{v} {k}" for k, v in tc["faults"].items()) or "none"
+        lo, hi = tc["pose_offset_window_ms"]
+        rows += [
+            ("tracking check", f"{tc['n_frames_usable']} of {tc['n_frames']} frames usable; faults: {faults}"),
+            ("  marker tolerance", f"{tc['marker_tolerance_mm']:.2f} mm (distance noise "
+                                   f"{num(tc['marker_distance_noise_mm'], '.3f', ' mm')})"),
+            ("  pose offset window", f"{num(lo, '.1f')} to {num(hi, '.1f')} ms (tracker period "
+                                     f"{num(tc['tracker_period_ms'], '.2f', ' ms')})"),
+        ]
     rows += [("warning", w) for w in d.get("warnings", [])]
+    return _format_rows(rows)
+
+
+def _plus_rows(d: Mapping[str, Any], num, gaps) -> list[tuple[str, str]]:
+    st = d["image_status"]
+    ts = d["timestamps_s"]
+    rows = [
+        ("PLUS sequence", d["path"]),
+        ("frames", f"{d['n_frames']} ({st['invalid']} with an INVALID image)"),
+        ("image size", f"{d['size_px'][0]} x {d['size_px'][1]} px, {d['channels']} channel(s), "
+                       f"orientation {d['orientation']}"),
+        ("timestamps", "-" if not ts else f"{ts[0]:.3f} to {ts[1]:.3f} s"
+                       + ("" if d["timestamps_increasing"] else " (NOT increasing)")),
+        ("duration", num(d["duration_s"], ".2f", " s")),
+        ("frame rate", num(d["frame_rate_hz"], ".2f", " Hz")),
+        ("frame gaps > 1.5x median", gaps(d["frame_gaps"], "frame")),
+    ]
+    rows += [(f"{name}Transform", f"{c['ok']} OK, {c['invalid']} INVALID")
+             for name, c in d["transforms"].items()]
+    rows += [("warning", w) for w in d.get("warnings", [])]
+    return rows
+
+
+def _format_rows(rows: list[tuple[str, str]]) -> str:
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)

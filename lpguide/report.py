@@ -41,7 +41,8 @@ from lpguide.dataset import Dataset, open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.transforms import apply, invert
 from lpguide.imaging.edges import draw_rows
-from lpguide.pointcloud import bmode_image, session_calibration, session_layout
+from lpguide.io_utils import atomic_write, output_kind
+from lpguide.session import bmode_image, session_calibration, session_layout
 
 #: At most this many dynamic frames in the montage.
 MONTAGE_FRAMES = 8
@@ -81,7 +82,12 @@ class _Run:
     ds: Dataset | None = None
     est: dict | None = None
     reg: dict | None = None
+    base: Path | None = None  # paths are shown relative to this folder (the report's)
     _cache: dict = field(default_factory=dict)
+
+    def shown(self, p: Path) -> str:
+        """``p`` as the report names it: relative to the report's folder when it has one."""
+        return os.path.relpath(p, self.base) if self.base is not None else str(p)
 
     def cached(self, key: str, make: Callable[[], Any]) -> Any:
         if key not in self._cache:
@@ -652,8 +658,8 @@ def _versions(run: _Run) -> list[tuple[str, str]]:
 def _header(run: _Run) -> str:
     parts = []
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
-    facts = [("report built", now), ("dataset", str(run.dataset)), ("results", str(run.results)),
-             ("MRI", str(run.mri_dir))]
+    facts = [("report built", now), ("dataset", run.shown(run.dataset)),
+             ("results", run.shown(run.results)), ("MRI", run.shown(run.mri_dir))]
     if run.ds is not None:
         s = run.ds.session
         facts.append(("recorded", str(s.get("created_utc", "?"))))
@@ -707,9 +713,11 @@ SECTIONS: list[tuple[str, Callable[[_Run], str]]] = [
 
 
 def build_html(dataset_dir: str | Path, results_dir: str | Path, mri_dir: str | Path,
-               metrics: dict | None) -> tuple[str, dict[str, float]]:
-    """The report's html text, and the seconds each section took."""
-    run = _Run(Path(dataset_dir), Path(results_dir), Path(mri_dir), dict(metrics or {}))
+               metrics: dict | None, *, relative_to: str | Path | None = None) -> tuple[str, dict[str, float]]:
+    """The report's html text, and the seconds each section took (paths shown relative to
+    ``relative_to`` when given)."""
+    run = _Run(Path(dataset_dir), Path(results_dir), Path(mri_dir), dict(metrics or {}),
+               base=None if relative_to is None else Path(relative_to))
     try:
         run.ds = open_dataset(run.dataset)
     except InputError:
@@ -754,22 +762,19 @@ def write_report(dataset_dir: str | Path, results_dir: str | Path, mri_dir: str 
     metrics : the run's scores (:func:`lpguide.evaluation.score`), or None / {} when unscored.
     out_html : where to write; written to a temporary file beside it, then renamed.
     """
-    doc, _ = build_html(dataset_dir, results_dir, mri_dir, metrics)
     out = Path(out_html)
+    doc, _ = build_html(dataset_dir, results_dir, mri_dir, metrics, relative_to=out.parent)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    try:
-        tmp.write_text(doc, encoding="utf-8")
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
+    return atomic_write(out, doc)
 
 
 def report_run_dir(run_dir: str | Path) -> Path:
     """``RUN_DIR/report.html`` from ``RUN_DIR/{dataset,results,metrics.json}`` (``lpguide run``)."""
     run_dir = Path(run_dir)
     dataset = run_dir / "dataset"
+    if dataset.is_dir() and output_kind(run_dir) != "run":
+        raise InputError(run_dir, "not a folder written by `lpguide run` (no run marker): its "
+                                  "report.html is not replaced")
     if not dataset.is_dir():
         raise InputError(run_dir, "no dataset/ folder (expected a folder written by `lpguide run`)")
     mri_dir = dataset / "phantom"

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from lpguide.errors import UsageError
+from lpguide.io_utils import atomic_write, check_output_file
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = Path("benchmarks") / "results" / "bench.json"
@@ -712,6 +713,14 @@ def add_parser(sub) -> None:
     b.add_argument("--seed", type=int, default=0, help="seed of the simulated frames (default 0)")
 
 
+def _is_bench_json(path: Path) -> bool:
+    """An earlier ``lpguide bench`` result (which may be replaced), not someone else's file."""
+    try:
+        return json.loads(path.read_text()).get("benchmark") == "lpguide bench"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     names = list(BENCHMARKS)
     if args.only:
@@ -723,12 +732,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     out = args.out
     if out is None:
         out = (ROOT / DEFAULT_OUT) if (ROOT / "benchmarks").is_dir() else DEFAULT_OUT
+    check_output_file(out, owned=_is_bench_json)
     rows, doc = run_benchmarks(names, args.quick, args.seed,
                                say=lambda m: print(m, file=sys.stderr, flush=True))
     print(format_table(rows))
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    tmp.write_text(json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n")
-    tmp.replace(out)
+    atomic_write(out, json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n")
     print(f"written {out} ({doc['total_s']:.0f} s)")
     return 0

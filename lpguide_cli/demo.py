@@ -8,7 +8,6 @@ truth sidecar; the segmented MRI bone surface is also scored against the phantom
 
 from __future__ import annotations
 
-import json
 import resource
 import time
 from pathlib import Path
@@ -52,25 +51,28 @@ ROWS = [
 def run_demo(out: Path, scenario: Path | None = None) -> int:
     """Run the demo into ``out``; prints a summary table and writes ``out/metrics.json``."""
     from lpguide.geometry.surface_distance import surface_distances
-    from lpguide_cli.main import run_scenario
+    from lpguide_cli.main import print_run_warnings, run_scenario
 
     t0 = time.perf_counter()
     scenario = scenario or SCENARIOS_DIR / "default.yaml"
-    metrics = run_scenario(scenario, out)
-    est = trimesh.load(out / "results" / "mri_bone.stl", force="mesh")
-    truth = trimesh.load(out / "dataset" / "phantom" / "bone.stl", force="mesh")
-    d = surface_distances(est, truth)
-    metrics.update({"surface_assd_mm": round(d["assd_mm"], 4), "surface_p95_mm": round(d["p95_mm"], 4),
-                    "total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)})
-    tmp = out / ".metrics.json.partial"
-    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
-    tmp.replace(out / "metrics.json")
+
+    def surface_and_cost(run: Path) -> dict:
+        """The segmented MRI bone against the phantom's true bone; wall time and memory so far."""
+        est = trimesh.load(run / "results" / "mri_bone.stl", force="mesh")
+        truth = trimesh.load(run / "dataset" / "phantom" / "bone.stl", force="mesh")
+        d = surface_distances(est, truth)
+        return {"surface_assd_mm": round(d["assd_mm"], 4), "surface_p95_mm": round(d["p95_mm"], 4),
+                "total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)}
+
+    # one unit: out/ holds this demo's dataset, results, metrics and report, or the previous ones
+    metrics = run_scenario(scenario, out, extra_metrics=surface_and_cost)
     w = max(len(r[1]) for r in ROWS)
     print(f"\nlpguide demo: {scenario.name} -> {out}")
     for key, label, unit in ROWS:
         v = metrics.get(key)
         text = "n/a" if v is None else (f"{100 * v:.1f} %" if unit == "" and isinstance(v, float) and v <= 1 else f"{v} {unit}")
         print(f"  {label:<{w}}  {text}")
+    print_run_warnings(out)
     print(f"  all metrics: {out / 'metrics.json'}")
     print(f"  report:      {out / 'report.html'}")
     return 0

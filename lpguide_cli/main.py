@@ -7,13 +7,14 @@ Every subcommand prints a one-line error and exits non-zero on bad input, never 
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import sys
 import time
 from pathlib import Path
 
 from lpguide import __version__
 from lpguide.errors import LpguideError
+from lpguide.io_utils import dumps_json
 
 
 def _voxel(text: str) -> tuple[float, float, float]:
@@ -24,6 +25,26 @@ def _voxel(text: str) -> tuple[float, float, float]:
     if len(v) != 3 or min(v) <= 0:
         raise argparse.ArgumentTypeError(f"voxel size '{text}': expected three positive numbers in mm")
     return v  # type: ignore[return-value]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': expected a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v}: must be at least 1")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': expected a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be a positive number")
+    return v
 
 
 def _levels(text: str) -> list[str]:
@@ -58,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "islands, marching cubes -> bone.stl (LPS mm), point cloud with normals -> bone.pcd.")
     s.add_argument("dicom_dir", type=Path, help="folder holding one DICOM series")
     s.add_argument("--out", required=True, type=Path, help="output folder (replaced only on success)")
-    s.add_argument("--threshold", type=float, default=None, help="bone intensity threshold (default: automatic)")
+    s.add_argument("--threshold", type=_positive_float, default=None, help="bone intensity threshold (default: automatic)")
 
     sm = sub.add_parser("simulate", help="simulate a scenario into a dataset (the twin through the real recorder)",
                         description="Simulate SCENARIO (YAML; see scenarios/ and 'lpguide scenario defaults') into "
@@ -77,13 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--out", required=True, type=Path, help="new dataset folder")
     rc.add_argument("--pairing", choices=("latest", "interpolate"), default="latest",
                     help="latest: the newest pose at each frame (the thesis' rule); interpolate: between the bracketing samples")
-    rc.add_argument("--max-frames", type=int, default=None, help="stop after N frames (default: until the source ends or Ctrl-C)")
+    rc.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N frames (default: until the source ends or Ctrl-C)")
     rc.add_argument("--calibration", type=Path, default=None, help="probe calibration file (JSON/YAML) stored in session.json")
 
-    ins = sub.add_parser("inspect", help="counts, rates, gaps, occlusions and time offsets of a dataset",
-                         description="Summarise a recorded dataset: counts, frame and tracker rates, gaps, "
-                                     "occlusions per marker, frame-pose time offsets.")
-    ins.add_argument("dataset", type=Path)
+    ins = sub.add_parser("inspect", help="counts, rates, gaps, occlusions and time offsets of a dataset or PLUS file",
+                         description="Summarise a recorded dataset (counts, frame and tracker rates, gaps, "
+                                     "occlusions per marker, frame-pose time offsets, tracking checks) or a PLUS "
+                                     "sequence file (.igs.mha, .seq.mha, .seq.nrrd: frames, rate, image size, "
+                                     "transforms with their OK/INVALID counts, timestamps).")
+    ins.add_argument("dataset", type=Path, help="dataset folder or PLUS sequence file")
     ins.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     ex = sub.add_parser("export-plus", help="export a dataset as a PLUS sequence file (3D Slicer opens it)",
@@ -99,10 +122,16 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("dataset", type=Path)
     pr.add_argument("--mri", required=True, type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom")
     pr.add_argument("--out", required=True, type=Path)
-    pr.add_argument("--edge-method", default="dp", help="dp | thesis | canny | threshold (default dp)")
+    pr.add_argument("--edge-method", default="dp", help="dp | thesis | thesis_loop | canny | threshold (default dp)")
     pr.add_argument("--registration", default="robust", choices=("thesis", "robust", "landmark-free"))
     pr.add_argument("--local", default="6dof", choices=("off", "in-plane", "6dof"),
                     help="per-frame refinement: off, in-plane (thesis Algorithm 1) or 6dof (default)")
+    pr.add_argument("--marker-tolerance", type=_positive_float, default=None, metavar="MM",
+                    help="allowed error of each cuff marker distance, mm (default: 5x the tracker noise "
+                         "measured in the data, 1-5 mm)")
+    pr.add_argument("--max-pose-offset", type=_positive_float, default=None, metavar="MS",
+                    help="largest image time minus pose time, ms (default: one tracker period + the "
+                         "stated latency + 2 ms)")
 
     rn = sub.add_parser("run", help="simulate a scenario, process it and score it against the truth",
                         description="simulate SCENARIO into OUT/dataset, process it into OUT/results and write "
@@ -142,10 +171,16 @@ def cmd_phantom_list(args: argparse.Namespace) -> int:
 def build_phantom_dir(name: str, out: Path, *, seed=None, skin_depth=None, levels=None,
                       voxel=(0.293, 0.293, 1.0), with_mri=True, mri_seed=0) -> dict:
     """Build a phantom into ``out`` atomically; returns a summary (timings in s)."""
-    from lpguide.io_utils import atomic_output_dir
+    from lpguide.io_utils import atomic_output_dir, check_output_dir
     from sim.phantom.export import export_phantom
     from sim.phantom.library import build_phantom
+    from sim.scenario import check_memory
 
+    inputs = [name] if Path(name).suffix else []
+    check_output_dir(out, "phantom", inputs=inputs)
+    if with_mri:
+        check_memory({"phantom": {"name": name, "skin_depth_mm": skin_depth or 20.0},
+                      "mri": {"voxel_mm": list(voxel)}}, "phantom build", key="--voxel")
     overrides = {"tissue": {"skin_depth_mm": skin_depth}} if skin_depth is not None else None
     t0 = time.perf_counter()
     _say(f"building phantom {name} ...")
@@ -153,9 +188,9 @@ def build_phantom_dir(name: str, out: Path, *, seed=None, skin_depth=None, level
     summary = {"phantom": phantom.name, "levels": phantom.levels,
                "build_s": round(time.perf_counter() - t0, 2),
                "target_cone_half_angle_deg": phantom.params.get("target_cone_half_angle_deg")}
-    with atomic_output_dir(out) as tmp:
+    with atomic_output_dir(out, "phantom", inputs=inputs) as tmp:
         summary.update(export_phantom(phantom, tmp, voxel=voxel, mri_seed=mri_seed, with_mri=with_mri))
-        (tmp / "build.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (tmp / "build.json").write_text(dumps_json(summary))
     return summary
 
 
@@ -191,9 +226,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from lpguide.calibration import ProbeCalibration
+    from lpguide.io_utils import check_output_dir
     from lpguide.recorder import record
-    from lpguide_cli.sources import frame_source, pose_source
+    from lpguide_cli.sources import frame_source, pose_source, source_paths
 
+    check_output_dir(args.out, "recording", inputs=source_paths(args.frames, args.poses) + [args.calibration])
     session = {}
     if args.calibration is not None:
         session["calibration"] = ProbeCalibration.load(args.calibration)
@@ -215,10 +252,11 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from lpguide.recorder import format_inspection, inspect_dataset
+    from lpguide.recorder import format_inspection, inspect_dataset, inspect_plus
 
-    info = inspect_dataset(args.dataset)
-    print(json.dumps(info, indent=2, default=str) if args.json else format_inspection(info))
+    is_plus = args.dataset.name.lower().endswith((".mha", ".mhd", ".nrrd", ".nhdr"))
+    info = inspect_plus(args.dataset) if is_plus else inspect_dataset(args.dataset)
+    print(dumps_json(info).rstrip() if args.json else format_inspection(info))
     return 0
 
 
@@ -231,46 +269,103 @@ def cmd_export_plus(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_process(args: argparse.Namespace) -> int:
-    from lpguide.pipeline import PipelineConfig, process
+def _pipeline_config(edge_method: str, registration: str, local: str, *,
+                     marker_tolerance_mm: float | None = None, max_pose_offset_ms: float | None = None):
+    from lpguide.integrity import TrackingLimits
+    from lpguide.pipeline import PipelineConfig
 
-    cfg = PipelineConfig(edge_method=args.edge_method, registration=args.registration, local_optimisation=args.local)
-    summary = process(args.dataset, args.mri, args.out, cfg)
+    return PipelineConfig(edge_method="dp" if edge_method == "auto" else edge_method,
+                          registration=registration, local_optimisation=local,
+                          tracking=TrackingLimits(marker_tolerance_mm=marker_tolerance_mm,
+                                                  max_pose_offset_ms=max_pose_offset_ms))
+
+
+def print_process_summary(summary: dict, out: Path) -> None:
+    """What ``process`` did, every withheld frame's reason group and every warning (stderr)."""
     print(f"registered ({summary['registration_method']}): fitness {summary['fitness']:.3f}, inlier RMSE "
-          f"{summary['inlier_rmse_mm']:.2f} mm, {summary['n_cloud_points']} US points; "
-          f"{summary['n_frames_dynamic']} dynamic frames -> {args.out}")
+          f"{summary['inlier_rmse_mm']:.2f} mm, {summary['n_cloud_points']} US points from "
+          f"{summary['n_frames_registration_used']} of {summary['n_frames_registration']} sweep frames; "
+          f"{summary['n_frames_dynamic']} dynamic frames -> {out}")
+    withheld = summary.get("withheld_by_reason") or {}
+    n = summary["n_frames_dynamic"]
+    if withheld:
+        print(f"guidance withheld on {sum(withheld.values())} of {n} dynamic frames: "
+              + "; ".join(f"{v} {k}" for k, v in sorted(withheld.items(), key=lambda kv: -kv[1])))
+    else:
+        print(f"guidance shown on all {n} dynamic frames")
+    warnings = summary.get("warnings") or []
+    for w in warnings:
+        print(f"lpguide: warning: {w}", file=sys.stderr)
+    if warnings:
+        print(f"{len(warnings)} warning(s): the dataset is not clean; see above and {out / 'registration.json'}")
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from lpguide.pipeline import process
+
+    cfg = _pipeline_config(args.edge_method, args.registration, args.local,
+                           marker_tolerance_mm=args.marker_tolerance, max_pose_offset_ms=args.max_pose_offset)
+    summary = process(args.dataset, args.mri, args.out, cfg)
+    print_process_summary(summary, args.out)
     return 0
 
 
-def run_scenario(scenario_path: Path, out: Path, *, report: bool = True) -> dict:
-    """simulate + process + score one scenario into ``out`` (``metrics.json``, and
-    ``report.html`` unless ``report`` is False); returns the metrics."""
+RUN_KIND = "run"
+
+
+def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
+                 extra_metrics=None) -> dict:
+    """simulate + process + score one scenario into ``out``, as one unit; returns the metrics.
+
+    ``out`` receives ``scenario.yaml`` (the scenario with every default filled in), ``dataset/``,
+    ``results/``, ``metrics.json`` and (unless ``report`` is False) ``report.html`` together: all
+    are built in a partial folder beside ``out`` and swapped in at the end
+    (:func:`lpguide.io_utils.atomic_output_dir`), so an interrupted run leaves the previous run
+    whole, and a folder that is not a previous run is never touched. ``scenario`` is a file or an
+    already validated dict; ``extra_metrics(folder)`` may add keys from the finished run's files.
+    """
     from lpguide.evaluation import score
-    from lpguide.pipeline import PipelineConfig, process
-    from sim.scenario import load_scenario
-    from sim.session import simulate_scenario
+    from lpguide.io_utils import atomic_output_dir, check_output_dir
+    from lpguide.pipeline import process
+    from sim.scenario import load_scenario, render_yaml
+    from sim.session import scenario_inputs, simulate_scenario
 
-    s = load_scenario(scenario_path)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").unlink(missing_ok=True)  # never leave an old run's metrics beside new data
-    sim = simulate_scenario(s, out / "dataset")
+    s = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
+    inputs = ([scenario] if isinstance(scenario, (str, Path)) else []) + scenario_inputs(s)
     p = s["pipeline"]
-    cfg = PipelineConfig(edge_method="dp" if p["edge_method"] == "auto" else p["edge_method"],
-                         registration=p["registration"],
-                         local_optimisation=p["local_optimisation"])
-    process(out / "dataset", out / "dataset" / "phantom", out / "results", cfg)
-    metrics = score(out / "dataset", out / "results", out / "dataset" / "phantom")
-    metrics["simulate_s"] = sim["total_s"]
-    (out / "report.html").unlink(missing_ok=True)
-    tmp = out / ".metrics.json.partial"
-    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
-    tmp.replace(out / "metrics.json")
-    if report:
-        from lpguide.report import write_report
+    cfg = _pipeline_config(p["edge_method"], p["registration"], p["local_optimisation"])
+    check_output_dir(out, RUN_KIND, inputs=inputs)
+    with atomic_output_dir(out, RUN_KIND, inputs=inputs) as tmp:
+        (tmp / "scenario.yaml").write_text(render_yaml(s))
+        sim = simulate_scenario(s, tmp / "dataset")
+        summary = process(tmp / "dataset", tmp / "dataset" / "phantom", tmp / "results", cfg)
+        metrics = score(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom")
+        metrics["simulate_s"] = sim["total_s"]
+        metrics["n_warnings"] = len(summary.get("warnings") or [])
+        if extra_metrics is not None:
+            metrics.update(extra_metrics(tmp))
+        (tmp / "metrics.json").write_text(dumps_json(metrics))
+        if report:
+            from lpguide.report import write_report
 
-        write_report(out / "dataset", out / "results", out / "dataset" / "phantom", metrics,
-                     out / "report.html")
+            write_report(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom", metrics,
+                         tmp / "report.html")
     return metrics
+
+
+def print_run_warnings(out: Path) -> None:
+    """The warnings ``process`` raised in a run (stderr), so that a run is never shown as clean
+    when its dataset was not."""
+    import json
+
+    try:
+        warnings = json.loads((out / "results" / "registration.json").read_text()).get("warnings") or []
+    except (OSError, ValueError):
+        return
+    for w in warnings:
+        print(f"lpguide: warning: {w}", file=sys.stderr)
+    if warnings:
+        print(f"  {len(warnings)} warning(s): the dataset is not clean (results/registration.json)")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -278,6 +373,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for k, v in metrics.items():
         if not isinstance(v, dict):
             print(f"  {k:36s} {v}")
+    print_run_warnings(args.out)
     print(f"  metrics: {args.out / 'metrics.json'}")
     print(f"  report:  {args.out / 'report.html'}")
     return 0
@@ -304,9 +400,29 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args.out, args.scenario)
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from lpguide_cli.sweep import cmd_sweep as run
+
+    return run(args)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from lpguide_cli.bench import cmd_bench as run
+
+    return run(args)
+
+
 def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
+
+MEMORY_HINTS = {
+    ("phantom", "build"): "try a coarser --voxel",
+    ("simulate", None): "try a coarser mri.voxel_mm in the scenario",
+    ("run", None): "try a coarser mri.voxel_mm in the scenario",
+    ("demo", None): "try a coarser mri.voxel_mm in the scenario",
+    ("sweep", None): "try a coarser mri.voxel_mm in the sweep's base scenario, or fewer --workers",
+}
 
 COMMANDS = {
     ("phantom", "list"): cmd_phantom_list,
@@ -321,8 +437,8 @@ COMMANDS = {
     ("scenario", "defaults"): cmd_scenario_defaults,
     ("scenario", "check"): cmd_scenario_check,
     ("demo", None): cmd_demo,
-    ("sweep", None): lambda a: __import__("lpguide_cli.sweep", fromlist=["cmd_sweep"]).cmd_sweep(a),
-    ("bench", None): lambda a: __import__("lpguide_cli.bench", fromlist=["cmd_bench"]).cmd_bench(a),
+    ("sweep", None): cmd_sweep,
+    ("bench", None): cmd_bench,
 }
 
 
@@ -339,7 +455,8 @@ def main(argv: list[str] | None = None) -> int:
         print("lpguide: interrupted", file=sys.stderr)
         return 130
     except MemoryError:
-        print("lpguide: error: out of memory (try a coarser --voxel)", file=sys.stderr)
+        print(f"lpguide: error: out of memory ({MEMORY_HINTS.get(key, 'try a smaller input')})",
+              file=sys.stderr)
         return 1
 
 

@@ -26,6 +26,16 @@ def _split(spec: str, what: str) -> tuple[str, str | None]:
     return kind, arg or None
 
 
+def source_paths(*specs: str) -> list[Path]:
+    """The files and folders the ``--frames`` / ``--poses`` specifications read (replays, scenarios)."""
+    paths = []
+    for spec in specs:
+        kind, _, arg = spec.partition(":")
+        if kind in ("replay", "sim") and arg:
+            paths.append(Path(arg))
+    return paths
+
+
 _SIM_CACHE: dict[str, tuple] = {}
 
 

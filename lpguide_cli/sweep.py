@@ -47,6 +47,14 @@ from pathlib import Path
 from typing import Any
 
 from lpguide.errors import InputError, LpguideError, UsageError
+from lpguide.io_utils import (
+    atomic_output_dir,
+    atomic_write,
+    check_output_dir,
+    dumps_json,
+    output_kind,
+    resumable_output_dir,
+)
 
 SWEEP_KEYS = ("description", "base", "mode", "axes", "seeds", "n", "sweep_seed")
 MODES = ("grid", "random")
@@ -71,6 +79,7 @@ MAIN_METRICS = (
 """Metrics plotted against each axis (those absent from every run are left out)."""
 
 RUN_FILES = ("scenario.yaml", "metrics.json", "error.txt", "traceback.txt")
+SWEEP_KIND = "sweep"  # the output kind of the sweep folder (lpguide.io_utils markers)
 
 
 def is_timing_key(name: str) -> bool:
@@ -106,6 +115,7 @@ class Sweep:
     base: dict
     runs: list[Run] = field(default_factory=list)
     text: str = ""
+    base_path: Path | None = None  # the base scenario file, when the sweep names one
 
     @property
     def axis_keys(self) -> list[str]:
@@ -304,7 +314,10 @@ def parse_sweep(raw: Any, *, sweep_dir: Path, where: str = "sweep") -> Sweep:
             for k, v in values.items():
                 scenario = _set_key(scenario, k, v)
             runs.append(Run(run_id, values, validate(scenario, where=f"{where}: run {run_id}")))
-    return Sweep(None, description.strip(), mode, axes, seeds, n, sweep_seed, base, runs)
+    base_raw = raw.get("base")
+    base_path = sweep_dir / base_raw if isinstance(base_raw, str) else None
+    return Sweep(None, description.strip(), mode, axes, seeds, n, sweep_seed, base, runs,
+                 base_path=base_path)
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -330,23 +343,30 @@ def load_sweep(path: str | Path) -> Sweep:
 # running: one task per run, the same function everywhere
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _one_line(err: BaseException) -> str:
     msg = " ".join(str(err).split())
     return f"{type(err).__name__}: {msg}" if msg else type(err).__name__
 
 
+def _write_failure(run_dir: Path, scenario_yaml: str, error: str, tb: str | None) -> None:
+    """A failed run's record (``scenario.yaml``, ``error.txt``, ``traceback.txt``), written as
+    one unit in place of the run folder (which holds only a previous run, if anything)."""
+    from lpguide_cli.main import RUN_KIND
+
+    with atomic_output_dir(run_dir, RUN_KIND) as tmp:
+        (tmp / "scenario.yaml").write_text(scenario_yaml)
+        (tmp / "error.txt").write_text(error + "\n")
+        if tb:
+            (tmp / "traceback.txt").write_text(tb)
+
+
 def run_task(run_id: str, run_dir: str, scenario_yaml: str) -> dict:
     """Run one scenario into ``run_dir``: the task the sweep submits, locally and on a cluster.
 
-    Writes ``scenario.yaml``, calls :func:`lpguide_cli.main.run_scenario` (which writes
-    ``metrics.json`` atomically) and never raises for a failed run: the error is written to
-    ``error.txt`` (one line) and ``traceback.txt`` and returned.
+    Calls :func:`lpguide_cli.main.run_scenario`, which writes the whole run (``scenario.yaml``,
+    ``dataset/``, ``results/``, ``metrics.json``, ``report.html``) as one unit, and never raises
+    for a failed run: the folder then holds the failure's record instead (``scenario.yaml``,
+    ``error.txt`` (one line), ``traceback.txt``), and the error is returned.
 
     Returns
     -------
@@ -355,22 +375,21 @@ def run_task(run_id: str, run_dir: str, scenario_yaml: str) -> dict:
     """
     import socket
 
+    import yaml
+
     from lpguide_cli import main  # looked up at call time: tests replace main.run_scenario
+    from sim.scenario import validate
 
     out = Path(run_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    for name in ("error.txt", "traceback.txt"):
-        (out / name).unlink(missing_ok=True)
-    _write_atomic(out / "scenario.yaml", scenario_yaml)
     t0 = time.monotonic()
     result = {"run_id": run_id, "status": "ok", "error": None, "metrics": None, "traceback": None,
               "host": socket.gethostname()}
     try:
-        result["metrics"] = main.run_scenario(out / "scenario.yaml", out)
+        scenario = validate(yaml.safe_load(scenario_yaml), where=run_id)
+        result["metrics"] = main.run_scenario(scenario, out)
     except Exception as err:  # a failed run is recorded, the sweep goes on
         result.update(status="failed", error=_one_line(err), traceback=traceback.format_exc())
-        _write_atomic(out / "error.txt", result["error"] + "\n")
-        _write_atomic(out / "traceback.txt", result["traceback"])
+        _write_failure(out, scenario_yaml, result["error"], result["traceback"])
     result["wall_s"] = round(time.monotonic() - t0, 2)
     return result
 
@@ -404,16 +423,23 @@ def existing_result(run: Run, run_dir: Path) -> dict | None:
 
 
 def _record_locally(result: dict, run_dir: Path, scenario_yaml: str) -> None:
-    """Keep a copy of a remote run's files here when the workers do not share this file system."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not (run_dir / "scenario.yaml").exists():
-        _write_atomic(run_dir / "scenario.yaml", scenario_yaml)
-    if result["status"] == "ok" and result["metrics"] is not None and not (run_dir / "metrics.json").exists():
-        _write_atomic(run_dir / "metrics.json", json.dumps(result["metrics"], indent=2) + "\n")
-    if result["status"] == "failed" and not (run_dir / "error.txt").exists():
-        _write_atomic(run_dir / "error.txt", (result["error"] or "failed") + "\n")
-        if result.get("traceback"):
-            _write_atomic(run_dir / "traceback.txt", result["traceback"])
+    """Keep a record of a remote run here when the workers do not share this file system."""
+    if existing_result_files(run_dir, result):
+        return
+    if result["status"] == "ok" and result["metrics"] is not None:
+        from lpguide_cli.main import RUN_KIND
+
+        with atomic_output_dir(run_dir, RUN_KIND) as tmp:
+            (tmp / "scenario.yaml").write_text(scenario_yaml)
+            (tmp / "metrics.json").write_text(dumps_json(result["metrics"]))
+    elif result["status"] == "failed":
+        _write_failure(run_dir, scenario_yaml, result["error"] or "failed", result.get("traceback"))
+
+
+def existing_result_files(run_dir: Path, result: dict) -> bool:
+    """The run folder already holds this result's files (a worker on a shared file system)."""
+    name = "metrics.json" if result["status"] == "ok" else "error.txt"
+    return (run_dir / name).is_file() and (run_dir / "scenario.yaml").is_file()
 
 
 def _local_cluster(workers: int):
@@ -453,6 +479,8 @@ def run_sweep(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler:
     from lpguide.progress import progress
     from sim.scenario import render_yaml
 
+    inputs = [sweep.path, sweep.base_path]
+    check_output_dir(out, SWEEP_KIND, inputs=inputs)
     runs_dir = out / "runs"
     results: dict[str, dict] = {}
     todo: list[Run] = []
@@ -483,9 +511,10 @@ def run_sweep(sweep: Sweep, out: Path, *, workers: int | None = None, scheduler:
 
             n = min(workers or os.cpu_count() or 1, len(todo))
             client = stack.enter_context(Client(stack.enter_context(_local_cluster(n))))
-        runs_dir.mkdir(parents=True, exist_ok=True)
+        resumable_output_dir(out, SWEEP_KIND, inputs=inputs)  # after connecting: nothing written before
+        runs_dir.mkdir(exist_ok=True)
         if sweep.text:
-            _write_atomic(out / "sweep.yaml", sweep.text)
+            atomic_write(out / "sweep.yaml", sweep.text)
         if client is None:
             for i, run in enumerate(progress(todo, desc="sweep", total=len(todo), unit="run"), 1):
                 finished(run_task(run.run_id, str(runs_dir / run.run_id), texts[run.run_id]), i)
@@ -573,12 +602,9 @@ def results_table(sweep: Sweep, results: list[dict]):
 
 
 def write_table(df, out: Path) -> None:
-    """``out/results.csv`` and ``out/results.parquet``, each written to a temporary file then renamed."""
-    for name, write in (("results.csv", lambda p: df.to_csv(p, index=False)),
-                        ("results.parquet", lambda p: df.to_parquet(p, index=False))):
-        tmp = out / f".{name}.partial-{os.getpid()}"
-        write(tmp)
-        os.replace(tmp, out / name)
+    """``out/results.csv`` and ``out/results.parquet``, each written completely or not at all."""
+    atomic_write(out / "results.csv", lambda p: df.to_csv(p, index=False))
+    atomic_write(out / "results.parquet", lambda p: df.to_parquet(p, index=False))
 
 
 def _is_number(v: Any) -> bool:
@@ -586,6 +612,14 @@ def _is_number(v: Any) -> bool:
 
 
 def plot_metrics(sweep: Sweep, df, plots_dir: Path) -> list[Path]:
+    """The plots (:func:`draw_plots`) as one folder, replaced whole: ``plots_dir`` holds the new
+    set or the previous one, never a mix, and nothing else in it is ever deleted."""
+    with atomic_output_dir(plots_dir, "sweep-plots") as tmp:
+        drawn = draw_plots(sweep, df, tmp)
+    return [plots_dir / p.name for p in drawn]
+
+
+def draw_plots(sweep: Sweep, df, plots_dir: Path) -> list[Path]:
     """One PNG per main metric: a panel per axis, mean over the other axes and seeds with the spread.
 
     Grid sweeps: the line is the mean over all runs at each axis value, the light band their min-max,
@@ -599,9 +633,6 @@ def plot_metrics(sweep: Sweep, df, plots_dir: Path) -> list[Path]:
     import numpy as np
     import pandas as pd
 
-    plots_dir.mkdir(parents=True, exist_ok=True)
-    for old in plots_dir.glob("*.png"):
-        old.unlink()
     axes = [k for k in sweep.axis_keys if k != SEED_AXIS]
     if not axes or df.empty:
         return []
@@ -688,7 +719,7 @@ figure img {{ max-width: 100%; }}
 </body></html>
 """
     path = out / "report.html"
-    _write_atomic(path, page)
+    atomic_write(path, page)
     return path
 
 
@@ -731,11 +762,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise UsageError("--scheduler and --report-only: choose one")
     sweep = load_sweep(args.sweep)
     out: Path = args.out
+    inputs = [args.sweep] + ([sweep.base_path] if sweep.base_path else [])
     if args.report_only:
         if not (out / "runs").is_dir():
             raise InputError(out, "no runs found (run the sweep first)")
+        if output_kind(out) != SWEEP_KIND:
+            raise InputError(out, "not a folder written by `lpguide sweep` (no sweep marker); "
+                                  "its table and report are not replaced")
         results = collect_results(sweep, out)
     else:
+        check_output_dir(out, SWEEP_KIND, inputs=inputs)
         _say(f"sweep {args.sweep}: {len(sweep.runs)} runs ({sweep.mode}) -> {out}")
         results = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler)
     df = build_outputs(sweep, results, out)

@@ -476,7 +476,7 @@ def synthesize_mri(
     out_dir = Path(out_dir)
     levels = list(phantom.levels)
     window_lo, window_hi = ints["air"], ints["bone"] * (1 + abs(bias_field))
-    with atomic_output_dir(out_dir) as tmp:
+    with atomic_output_dir(out_dir, "mri-cache") as tmp:
         files = write_dicom_series(
             tmp / "dicom", slices(), mri_T_voxel,
             series_description=f"T1 synthetic MRI ({phantom.name})",

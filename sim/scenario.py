@@ -13,10 +13,13 @@ Sections: ``seed``, ``phantom``, ``placement``, ``mri``, ``ultrasound``, ``track
 from __future__ import annotations
 
 import copy
+import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from lpguide.errors import InputError, UsageError
@@ -34,6 +37,8 @@ class Key:
     choices: tuple | None = None
     length: int | None = None  # for lists: required length
     nullable: bool = False
+    item_lo: float | None = None  # for lists of numbers: the range of each element
+    item_hi: float | None = None
 
 
 NUM = (int, float)
@@ -47,12 +52,15 @@ SPEC: dict[str, Key] = {
     "phantom.levels": Key(None, list, "level names of a mesh file's parts, cranial first", nullable=True),
     # placement: world_T_mri at t = 0
     # default: the phantom lies prone on a table, its back (mri +y) up (Vicon world +z), 900 mm up
-    "placement.translation_mm": Key([0.0, 0.0, 900.0], list, "world position of the mri origin, mm", length=3),
-    "placement.rotation_deg": Key([90.0, 0.0, 0.0], list, "world_R_mri as extrinsic xyz Euler angles, deg", length=3),
+    "placement.translation_mm": Key([0.0, 0.0, 900.0], list, "world position of the mri origin, mm", length=3,
+                                    item_lo=-1e5, item_hi=1e5),
+    "placement.rotation_deg": Key([90.0, 0.0, 0.0], list, "world_R_mri as extrinsic xyz Euler angles, deg", length=3,
+                                  item_lo=-360, item_hi=360),
     "placement.random_translation_mm": Key(0.0, NUM, "extra seeded random translation up to this, mm", lo=0, hi=500),
     "placement.random_rotation_deg": Key(0.0, NUM, "extra seeded random rotation up to this, deg", lo=0, hi=180),
     # mri
-    "mri.voxel_mm": Key([0.293, 0.293, 1.0], list, "MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)", length=3),
+    "mri.voxel_mm": Key([0.293, 0.293, 1.0], list, "MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)", length=3,
+                        item_lo=0.05, item_hi=10.0),
     "mri.noise_sigma": Key(20.0, NUM, "Rician noise sigma (soft tissue reads 600, bone 1200)", lo=0, hi=400),
     "mri.bias_field": Key(0.10, NUM, "bias field amplitude (fraction, +-)", lo=0, hi=0.5),
     # ultrasound (GE Logiq E9 with the 9L probe)
@@ -62,7 +70,8 @@ SPEC: dict[str, Key] = {
     "ultrasound.lines": Key(256, int, "scan lines across the 53 mm field", lo=16, hi=1024),
     "ultrasound.samples": Key(1000, int, "axial samples per line", lo=64, hi=4096),
     "ultrasound.dynamic_range_db": Key(60.0, NUM, "log-compression dynamic range, dB", lo=20, hi=120),
-    "ultrasound.tgc_db": Key([0.0] * 8, list, "time-gain compensation sliders, dB, shallow to deep", length=8),
+    "ultrasound.tgc_db": Key([0.0] * 8, list, "time-gain compensation sliders, dB, shallow to deep", length=8,
+                             item_lo=-40, item_hi=40),
     "ultrasound.speckle": Key(1.0, NUM, "scatterer strength relative to the default", lo=0, hi=10),
     "ultrasound.noise_floor": Key(1.0, NUM, "electronic noise relative to the default", lo=0, hi=100),
     "ultrasound.reverberation": Key(0.0, NUM, "reverberation strength (0 = off)", lo=0, hi=1),
@@ -123,6 +132,8 @@ def _allowed(key: Key) -> str:
     names = "number" if set(t) == {int, float} else "/".join(x.__name__ for x in t)
     if key.length:
         names = f"a list of {key.length} numbers"
+        if key.item_lo is not None:
+            names += f" each in [{key.item_lo:g}, {key.item_hi:g}]"
     rng = ""
     if key.lo is not None and key.hi is not None:
         rng = f" in [{key.lo}, {key.hi}]"
@@ -155,9 +166,17 @@ def _check(path: str, value: Any, where: str) -> Any:
         if key.length is not None:
             if len(value) != key.length or not all(isinstance(x, NUM) and not isinstance(x, bool) for x in value):
                 raise bad("wrong length or not numbers")
+            if not all(math.isfinite(x) for x in value):
+                raise bad("not finite numbers")
+            if key.item_lo is not None and not all(key.item_lo <= x <= key.item_hi for x in value):
+                raise bad("out of range")
             return [float(x) for x in value]
+        if not all(isinstance(x, str) for x in value):
+            raise bad("expected a list of names")
         return list(value)
     if isinstance(value, NUM):
+        if not math.isfinite(value):
+            raise bad("not a finite number")
         if key.lo is not None and value < key.lo or key.hi is not None and value > key.hi:
             raise bad("out of range")
     return value
@@ -183,7 +202,98 @@ def validate(raw: dict, where: str = "scenario") -> dict:
     for lvl in out["protocol"]["landmark_captures"]:
         if lvl not in ("L1", "L2", "L3", "L4", "L5"):
             raise UsageError(f"{where}: protocol.landmark_captures contains {lvl!r} (allowed: L1..L5)")
+    _check_phantom_name(out["phantom"]["name"], where)
+    check_memory(out, where)
     return out
+
+
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb")
+
+
+def _check_phantom_name(name: str, where: str) -> None:
+    from sim.phantom.library import NAMED
+
+    if name in NAMED:
+        return
+    p = Path(name)
+    if p.suffix.lower() not in MESH_SUFFIXES:
+        raise UsageError(f"{where}: phantom.name = {name!r}: not a named phantom "
+                         f"({', '.join(NAMED)}) nor a mesh file ({', '.join(MESH_SUFFIXES)})")
+    if not p.is_file():
+        raise UsageError(f"{where}: phantom.name = {name!r}: no such mesh file")
+
+
+# --------------------------------------------------------------------------------------------------
+# memory: refuse what cannot fit before hours of work, not after
+
+#: Size (x, y, z) of each named phantom's tissue block at the default 20 mm skin depth, mm; the
+#: MRI images it with a 5 mm margin. Measured once (``sim.mri.mri_geometry`` of each phantom).
+NOMINAL_TISSUE_MM = {
+    "kyoto-lp2a": (160.0, 132.0, 258.0),
+    "visible-human": (176.0, 155.0, 358.0),
+    "ssm-mean": (146.0, 128.4, 166.0),
+    "totalseg-ct": (144.0, 135.1, 222.0),
+}
+#: Peak memory of the MRI path (``lpguide mri segment`` / ``process``: the volume read, thresholded,
+#: islands removed, marching cubes), measured on ssm-mean at 3.9, 15.4 and 44.9 M voxels:
+#: 386, 519 and 817 MiB, i.e. about 355 MiB + 10.8 bytes per voxel. 12 bytes are budgeted.
+MRI_FIXED_MB, MRI_BYTES_PER_VOXEL = 400.0, 12.0
+#: Peak of the phantom build (kyoto-lp2a meshing, the largest): about 0.7 GiB.
+PHANTOM_BUILD_MB = 800.0
+
+
+def _tissue_extent(s: dict) -> tuple[float, float, float]:
+    name = s["phantom"]["name"]
+    if name in NOMINAL_TISSUE_MM:
+        x, y, z = NOMINAL_TISSUE_MM[name]
+    else:  # a mesh file: its bounds with the tissue block's margins (an over-estimate is fine)
+        import trimesh
+
+        try:
+            ext = trimesh.load(name, force="mesh").extents
+        except Exception:  # unreadable: the phantom build names the file later
+            return max(NOMINAL_TISSUE_MM.values())
+        ext = np.sort(np.asarray(ext, float))[::-1] / (1000.0 if ext.max() < 2.0 else 1.0)
+        x, y, z = 2 * 25 + ext[1], 60 + ext[2], 20 + ext[0]
+    return x, y + max(0.0, float(s["phantom"]["skin_depth_mm"]) - 20.0), z
+
+
+def memory_estimate_mb(s: dict) -> dict[str, float]:
+    """Estimated peak memory (MiB) of a scenario's stages, and the MRI's size in voxels."""
+    x, y, z = _tissue_extent(s)
+    vi, vj, vk = s["mri"]["voxel_mm"]
+    voxels = (x + 10) / vi * (y + 10) / vj * (z + 10) / vk
+    mri = MRI_FIXED_MB + MRI_BYTES_PER_VOXEL * voxels / 2**20
+    return {"voxels": voxels, "mri_mb": mri, "phantom_mb": PHANTOM_BUILD_MB,
+            "peak_mb": max(mri, PHANTOM_BUILD_MB)}
+
+
+def machine_memory_mb() -> float:
+    """Physical memory of this machine, MiB."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
+
+
+def check_memory(s: dict, where: str = "scenario", key: str = "mri.voxel_mm") -> None:
+    """Refuse a scenario whose estimated peak memory exceeds this machine's (UsageError, the numbers).
+
+    ``s`` needs ``phantom.name``, ``phantom.skin_depth_mm`` and ``mri.voxel_mm``; ``key`` is how
+    the user gave the voxel size (``--voxel`` for ``lpguide phantom build``).
+    """
+    est = memory_estimate_mb(s)
+    have = machine_memory_mb()
+    if est["peak_mb"] > have:
+        v = s["mri"]["voxel_mm"]
+        raise UsageError(
+            f"{where}: {key} = {list(v)}: the MRI would have {est['voxels']:.3g} voxels and need "
+            f"about {_size(est['peak_mb'])} of memory; this machine has {_size(have)} (use larger "
+            "voxels, e.g. the default [0.293, 0.293, 1.0])")
+
+
+def _size(mb: float) -> str:
+    for unit, f in (("TiB", 2**20), ("GiB", 2**10)):
+        if mb >= f:
+            return f"{mb / f:.1f} {unit}"
+    return f"{mb:.0f} MiB"
 
 
 def load_scenario(path: str | Path) -> dict:

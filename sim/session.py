@@ -24,7 +24,7 @@ import numpy as np
 from lpguide.calibration import ProbeCalibration
 from lpguide.hardware.screen_layout import LOGIQ_E9
 from lpguide.hardware.types import ScreenFrame
-from lpguide.io_utils import atomic_output_dir, to_jsonable
+from lpguide.io_utils import MARKER_NAME, atomic_output_dir, check_output_dir, to_jsonable
 from lpguide.progress import progress
 from lpguide.recorder import record
 from sim.motion import PatientMotion, motion_params_from_scenario
@@ -37,6 +37,7 @@ from sim.ultrasound.screen import compose_screen
 
 SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep")
 SWEEP_GAP_S = 10.0  # between the registration sweep and the dynamic sweep
+DATASET_KIND = "simulated-dataset"  # the output kind of ``lpguide simulate`` (io_utils markers)
 
 
 def derived_seeds(seed: int) -> dict[str, int]:
@@ -74,7 +75,7 @@ def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Tra
     if p["registration_sweep"]:
         levels = [lv for lv in p["landmark_captures"] if lv in phantom.landmarks.alignment_centres]
         parts.append(registration_sweep(phantom, frame_rate_hz=p["frame_rate_hz"], landmark_levels=levels,
-                                        dwell_frames=2 if levels else 0, seed=seeds["registration_sweep"]))
+                                        dwell_frames=2, seed=seeds["registration_sweep"]))
     if p["dynamic_frames"] > 0:
         parts.append(dynamic_sweep(phantom, n_frames=p["dynamic_frames"], frame_rate_hz=p["frame_rate_hz"],
                                    seed=seeds["dynamic_sweep"]))
@@ -202,15 +203,19 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
     from sim.phantom.export import export_phantom
 
     t0 = time.perf_counter()
+    inputs = scenario_inputs(scenario)
+    check_output_dir(out, DATASET_KIND, inputs=inputs)  # before the work, not after it
     run = build_sim_run(scenario, show_progress=show_progress)
     session = dict(run.session, mri="phantom/mri" if with_mri else None, landmarks="phantom/landmarks.json")
-    out = Path(out)
-    with atomic_output_dir(out) as tmp:
+    with atomic_output_dir(out, DATASET_KIND, inputs=inputs) as tmp:
         t1 = time.perf_counter()
         rec = record(run.frames, run.poses, tmp / "dataset.partial", pairing=scenario["protocol"]["pairing"],
                      session=session)
         t_record = time.perf_counter() - t1
+        if rec["stopped_by"] == "interrupt":
+            raise KeyboardInterrupt  # the recorder keeps a cut-short recording; a simulation is void
         # the recorder wants a fresh folder; its contents become the dataset's top level
+        (tmp / "dataset.partial" / MARKER_NAME).unlink()
         for item in (tmp / "dataset.partial").iterdir():
             item.rename(tmp / item.name)
         (tmp / "dataset.partial").rmdir()
@@ -228,6 +233,13 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
                    **timings, "total_s": round(time.perf_counter() - t0, 2)}
         (tmp / "truth" / "summary.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
     return summary
+
+
+def scenario_inputs(scenario: dict) -> list[Path]:
+    """The files a scenario reads (a phantom given as a mesh path): an output may not touch them."""
+    name = scenario["phantom"]["name"]
+    p = Path(name)
+    return [p] if p.suffix and p.exists() else []
 
 
 def write_truth(folder: Path, run: SimRun) -> None:

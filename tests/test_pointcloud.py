@@ -8,7 +8,8 @@ import trimesh
 
 from lpguide.dataset import open_dataset
 from lpguide.geometry.transforms import invert
-from lpguide.pointcloud import accumulate, frame_edges, save_pcd, session_calibration
+from lpguide.pointcloud import accumulate, frame_edges, save_pcd
+from lpguide.session import session_calibration
 from sim.phantom.library import build_phantom
 from sim.scenario import validate
 from sim.session import simulate_scenario

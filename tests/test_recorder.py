@@ -254,7 +254,7 @@ def test_sigkill_leaves_a_consistent_dataset(tmp_path, extra_delay_s, workers):
     listed = {Path(f).name for f in ds.image_files}
     pngs = {p.name for p in (out / "images").glob("*.png")}
     assert listed <= pngs and len(pngs - listed) <= 1
-    assert len(list((out / "images").glob(".*.tmp"))) <= 1
+    assert len(list((out / "images").glob(".*.partial-*"))) <= 1
     assert np.all(np.diff(ds.image_time_s) > 0)
     assert ds.has_pose.any()
 

@@ -147,7 +147,8 @@ def test_segment_dicom_to_files_writes_outputs(mri, tmp_path):
     """bone.stl, bone.pcd (points with normals) and segment.json are written."""
     series, _, _ = mri
     info = segment_dicom_to_files(series, tmp_path / "seg", progress=False)
-    assert {p.name for p in (tmp_path / "seg").iterdir()} == {"bone.stl", "bone.pcd", "segment.json"}
+    assert {p.name for p in (tmp_path / "seg").iterdir()} == {"bone.stl", "bone.pcd", "segment.json",
+                                                          ".lpguide-output.json"}
     assert info["threshold_source"] == "auto" and info["voxel_size_mm"] == pytest.approx([0.293, 0.293, 1.0])
     pcd = o3d.io.read_point_cloud(str(tmp_path / "seg" / "bone.pcd"))
     assert pcd.has_normals() and abs(len(pcd.points) - info["surface_area_mm2"]) < 0.02 * info["surface_area_mm2"]

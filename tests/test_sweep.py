@@ -23,18 +23,22 @@ def write_sweep(tmp_path: Path, content: dict, name: str = "sweep.yaml") -> Path
     return path
 
 
-def fake_run_scenario(scenario_path: Path, out: Path) -> dict:
-    """A fast stand-in for run_scenario: metrics from the scenario, fails when the gain is 90."""
-    from sim.scenario import load_scenario
+def fake_run_scenario(scenario: dict, out: Path) -> dict:
+    """A fast stand-in for run_scenario: metrics from the scenario, fails when the gain is 90;
+    writes its run folder as one unit, as the real one does."""
+    from lpguide.io_utils import atomic_output_dir
+    from sim.scenario import render_yaml
 
-    s = load_scenario(scenario_path)
+    s = scenario
     gain, noise = s["ultrasound"]["gain"], s["tracking"]["marker_noise_mm"]
     if gain == 90:
         raise RuntimeError(f"simulated failure at gain {gain}")
     metrics = {"tre_mm_median": round(noise + gain / 100 + 0.01 * s["seed"], 6),
                "tre_mm_per_target": {"L3/L4": noise, "L4/L5": gain / 100},
                "iou_after_mean": 0.9 - noise / 10, "frame_ms_p95": 12.3, "registration_s": 1.0}
-    (out / "metrics.json").write_text(json.dumps(metrics))
+    with atomic_output_dir(out, "run") as tmp:
+        (tmp / "scenario.yaml").write_text(render_yaml(s))
+        (tmp / "metrics.json").write_text(json.dumps(metrics))
     return metrics
 
 
@@ -43,9 +47,9 @@ def fake_runs(monkeypatch):
     """Replace run_scenario with the fake and record which scenarios it ran."""
     calls = []
 
-    def fake(scenario_path, out):
+    def fake(scenario, out):
         calls.append(Path(out).name)
-        return fake_run_scenario(scenario_path, out)
+        return fake_run_scenario(scenario, out)
 
     monkeypatch.setattr(cli, "run_scenario", fake)
     return calls

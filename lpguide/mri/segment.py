@@ -21,7 +21,7 @@ from skimage.filters import threshold_multiotsu
 from skimage.measure import marching_cubes
 
 from lpguide.errors import InputError, UsageError
-from lpguide.io_utils import atomic_output_dir
+from lpguide.io_utils import atomic_output_dir, check_output_dir
 from lpguide.mri.volume import Volume
 
 __all__ = [
@@ -326,12 +326,20 @@ def segment_dicom_to_files(
     """
     from lpguide.mri.dicom_io import read_dicom_series
 
+    if threshold is not None and not (np.isfinite(threshold) and threshold > 0):
+        raise UsageError(f"--threshold {threshold}: must be a positive number (an MR or CT bone intensity)")
+    check_output_dir(out_dir, "segmentation", inputs=[dicom_dir])
     t0 = time.perf_counter()
     volume = read_dicom_series(dicom_dir, progress=progress)
     t_read = time.perf_counter()
     source = "override" if threshold is not None else "auto"
     if threshold is None:
         threshold = bone_threshold_auto(volume)
+    else:
+        lo, hi = float(np.min(volume.array)), float(np.max(volume.array))
+        if not lo < threshold < hi:
+            raise UsageError(f"--threshold {threshold:g}: outside the series' intensities "
+                             f"({lo:g} to {hi:g}); nothing or everything would be bone")
     t_thr = time.perf_counter()
     stats: dict = {}
     mesh = bone_surface_mesh(volume, threshold, smooth_sigma_mm=smooth_sigma_mm,
@@ -364,7 +372,7 @@ def segment_dicom_to_files(
         "files": {"mesh": "bone.stl", "point_cloud": "bone.pcd"},
         "timings_s": {},
     }
-    with atomic_output_dir(out_dir) as tmp:
+    with atomic_output_dir(out_dir, "segmentation", inputs=[dicom_dir]) as tmp:
         write_mesh_stl(mesh, tmp / "bone.stl")
         write_point_cloud_pcd(pcd, tmp / "bone.pcd")
         t_write = time.perf_counter()

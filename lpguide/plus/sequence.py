@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from lpguide.errors import InputError
+from lpguide.io_utils import atomic_write
 
 __all__ = [
     "PlusSequence",
@@ -629,6 +630,7 @@ def write_plus_sequence(
     *,
     image_status: ArrayLike | None = None,
     image_type: str = "BRIGHTNESS",
+    writer_tag: str | None = None,
 ) -> Path:
     """Write a tracked sequence as PLUS does: ``.mha``/``.igs.mha`` MetaImage or ``.nrrd`` NRRD.
 
@@ -659,6 +661,10 @@ def write_plus_sequence(
         False marks a frame's image INVALID (default: all OK).
     image_type : str
         ``UltrasoundImageType`` (``BRIGHTNESS``, ``RGB_COLOR``...).
+    writer_tag : str, optional
+        Written as the custom global field ``lpguideWriter`` (MetaImage; PLUS and Slicer keep
+        unknown fields as custom fields) or ``lpguide writer`` (NRRD), so that lpguide can tell
+        its own files from others before replacing one (:func:`written_by_lpguide`).
 
     Returns
     -------
@@ -697,23 +703,34 @@ def write_plus_sequence(
     if nrrd:
         blob = gzip.compress(raw, compresslevel=6) if compress else raw
         head = _nrrd_header(N, H, W, C, sp, o, image_type, compress, ts)
+        if writer_tag:
+            head.append(f"{_NRRD_TAG}:={writer_tag}")
         head += _frame_lines(ts, tf, ok, ":=") + [""]
     else:
         blob = zlib.compress(raw, 6) if compress else raw
         head = _mha_header(N, H, W, C, sp, o, image_type, compress, len(blob))
+        if writer_tag:
+            head.append(f"{_MHA_TAG} = {writer_tag}")
         head += _frame_lines(ts, tf, ok, " = ") + ["ElementDataFile = LOCAL"]
     text = ("\n".join(head) + "\n").encode("latin-1")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial")
+    return atomic_write(path, text + blob)
+
+
+_MHA_TAG = "lpguideWriter"
+_NRRD_TAG = "lpguide writer"
+
+
+def written_by_lpguide(path: str | Path) -> bool:
+    """True when ``path`` is a sequence file lpguide wrote with a ``writer_tag`` (its header says so)."""
     try:
-        with tmp.open("wb") as f:
-            f.write(text)
-            f.write(blob)
-        tmp.replace(path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except OSError:
+        return False
+    end = head.find(b"ElementDataFile")
+    head = head if end < 0 else head[:end]
+    return (f"\n{_MHA_TAG} = ".encode() in head) or (f"\n{_NRRD_TAG}:=".encode() in head)
 
 
 def _mha_header(N, H, W, C, sp, orientation, image_type, compress, csize) -> list[str]:
