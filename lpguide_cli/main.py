@@ -9,12 +9,12 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from pathlib import Path
 
 from lpguide import __version__
 from lpguide.errors import LpguideError
 from lpguide.io_utils import dumps_json
+from sim.mri_params import THESIS_VOXEL_MM
 
 
 def _voxel(text: str) -> tuple[float, float, float]:
@@ -68,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=None, help="seeded anatomical variation (kyoto-lp2a); none = nominal")
     b.add_argument("--skin-depth", type=float, default=None, metavar="MM", help="skin to spinous tips, mm (default from the phantom file)")
     b.add_argument("--levels", type=_levels, default=None, help="level names of a mesh file's parts, cranial first, e.g. L2,L3,L4,L5")
-    b.add_argument("--voxel", type=_voxel, default=(0.293, 0.293, 1.0), metavar="I,J,K", help="MRI voxel size in mm (default 0.293,0.293,1.0)")
+    b.add_argument("--voxel", type=_voxel, default=THESIS_VOXEL_MM, metavar="I,J,K",
+                   help=f"MRI voxel size in mm (default {','.join(map(str, THESIS_VOXEL_MM))})")
     b.add_argument("--no-mri", action="store_true", help="skip the synthetic MRI")
     b.add_argument("--mri-seed", type=int, default=0, help="seed of the MRI noise")
 
@@ -152,10 +153,32 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     d.add_argument("--scenario", type=Path, default=None, help="scenario file (default scenarios/default.yaml)")
 
-    from lpguide_cli import bench, sweep
+    sw = sub.add_parser(
+        "sweep", help="run a sweep of scenarios (grid or random axes) locally or on a Dask cluster",
+        description="Expand a sweep file (a base scenario plus axes of dotted scenario keys, grid or "
+                    "random) into runs, run each (simulate, process, score) into OUT/runs/<run_id>/, "
+                    "skip runs already finished, and write OUT/results.csv, OUT/results.parquet, "
+                    "OUT/plots/ and OUT/report.html.")
+    sw.add_argument("sweep", type=Path, help="sweep file (YAML), e.g. sweeps/noise_gain_depth.yaml")
+    sw.add_argument("--out", required=True, type=Path, help="sweep output folder")
+    sw.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="local worker processes (default: one per CPU; 0 = in this process, one after another)")
+    sw.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                    help="run on a Dask cluster (workers with --nthreads 1 and lpguide installed)")
+    sw.add_argument("--report-only", action="store_true",
+                    help="rebuild the table, plots and report from the runs already in OUT")
 
-    sweep.add_parser(sub)
-    bench.add_parser(sub)
+    bn = sub.add_parser(
+        "bench", help="benchmarks: simulator, per-frame guidance, registration, each beside a baseline",
+        description="Time the simulator (frames/s), the per-frame guidance (Algorithm 2, p50/p95) "
+                    "and the registration, each beside a baseline measured in the same run; "
+                    "print a table and write JSON. Timings are reported, never asserted.")
+    bn.add_argument("--quick", action="store_true", help="fewer frames and repeats (under a minute)")
+    bn.add_argument("--out", type=Path, default=None,
+                    help="JSON file to write (default benchmarks/results/bench.json)")
+    bn.add_argument("--only", default=None, metavar="NAME,...",
+                    help="run only these benchmarks (sim, guidance, registration, nn)")
+    bn.add_argument("--seed", type=int, default=0, help="seed of the simulated frames (default 0)")
     return p
 
 
@@ -168,36 +191,12 @@ def cmd_phantom_list(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_phantom_dir(name: str, out: Path, *, seed=None, skin_depth=None, levels=None,
-                      voxel=(0.293, 0.293, 1.0), with_mri=True, mri_seed=0) -> dict:
-    """Build a phantom into ``out`` atomically; returns a summary (timings in s)."""
-    from lpguide.io_utils import atomic_output_dir, check_output_dir
-    from sim.phantom.export import export_phantom
-    from sim.phantom.library import build_phantom
-    from sim.scenario import check_memory
-
-    inputs = [name] if Path(name).suffix else []
-    check_output_dir(out, "phantom", inputs=inputs)
-    if with_mri:
-        check_memory({"phantom": {"name": name, "skin_depth_mm": skin_depth or 20.0},
-                      "mri": {"voxel_mm": list(voxel)}}, "phantom build", key="--voxel")
-    overrides = {"tissue": {"skin_depth_mm": skin_depth}} if skin_depth is not None else None
-    t0 = time.perf_counter()
-    _say(f"building phantom {name} ...")
-    phantom = build_phantom(name, seed=seed, overrides=overrides, levels=levels)
-    summary = {"phantom": phantom.name, "levels": phantom.levels,
-               "build_s": round(time.perf_counter() - t0, 2),
-               "target_cone_half_angle_deg": phantom.params.get("target_cone_half_angle_deg")}
-    with atomic_output_dir(out, "phantom", inputs=inputs) as tmp:
-        summary.update(export_phantom(phantom, tmp, voxel=voxel, mri_seed=mri_seed, with_mri=with_mri))
-        (tmp / "build.json").write_text(dumps_json(summary))
-    return summary
-
-
 def cmd_phantom_build(args: argparse.Namespace) -> int:
-    summary = build_phantom_dir(args.name, args.out, seed=args.seed, skin_depth=args.skin_depth,
-                                levels=args.levels, voxel=args.voxel, with_mri=not args.no_mri,
-                                mri_seed=args.mri_seed)
+    from sim.phantom.export import build_phantom_folder
+
+    summary = build_phantom_folder(args.name, args.out, seed=args.seed, skin_depth=args.skin_depth,
+                                   levels=args.levels, voxel=args.voxel, with_mri=not args.no_mri,
+                                   mri_seed=args.mri_seed)
     print(f"phantom {summary['phantom']} ({', '.join(summary['levels'])}) written to {args.out}")
     for k, v in (summary.get("target_cone_half_angle_deg") or {}).items():
         print(f"  target {k:6s} bone-free cone half-angle {v:5.1f} deg")
@@ -269,17 +268,6 @@ def cmd_export_plus(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pipeline_config(edge_method: str, registration: str, local: str, *,
-                     marker_tolerance_mm: float | None = None, max_pose_offset_ms: float | None = None):
-    from lpguide.integrity import TrackingLimits
-    from lpguide.pipeline import PipelineConfig
-
-    return PipelineConfig(edge_method="dp" if edge_method == "auto" else edge_method,
-                          registration=registration, local_optimisation=local,
-                          tracking=TrackingLimits(marker_tolerance_mm=marker_tolerance_mm,
-                                                  max_pose_offset_ms=max_pose_offset_ms))
-
-
 def print_process_summary(summary: dict, out: Path) -> None:
     """What ``process`` did, every withheld frame's reason group and every warning (stderr)."""
     print(f"registered ({summary['registration_method']}): fitness {summary['fitness']:.3f}, inlier RMSE "
@@ -301,67 +289,22 @@ def print_process_summary(summary: dict, out: Path) -> None:
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    from experiments.run import pipeline_config
     from lpguide.pipeline import process
 
-    cfg = _pipeline_config(args.edge_method, args.registration, args.local,
-                           marker_tolerance_mm=args.marker_tolerance, max_pose_offset_ms=args.max_pose_offset)
+    cfg = pipeline_config(args.edge_method, args.registration, args.local,
+                          marker_tolerance_mm=args.marker_tolerance, max_pose_offset_ms=args.max_pose_offset)
     summary = process(args.dataset, args.mri, args.out, cfg)
     print_process_summary(summary, args.out)
     return 0
 
 
-RUN_KIND = "run"
-
-
-def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
-                 extra_metrics=None) -> dict:
-    """simulate + process + score one scenario into ``out``, as one unit; returns the metrics.
-
-    ``out`` receives ``scenario.yaml`` (the scenario with every default filled in), ``dataset/``,
-    ``results/``, ``metrics.json`` and (unless ``report`` is False) ``report.html`` together: all
-    are built in a partial folder beside ``out`` and swapped in at the end
-    (:func:`lpguide.io_utils.atomic_output_dir`), so an interrupted run leaves the previous run
-    whole, and a folder that is not a previous run is never touched. ``scenario`` is a file or an
-    already validated dict; ``extra_metrics(folder)`` may add keys from the finished run's files.
-    """
-    from lpguide.evaluation import score
-    from lpguide.io_utils import atomic_output_dir, check_output_dir
-    from lpguide.pipeline import process
-    from sim.scenario import load_scenario, render_yaml
-    from sim.session import scenario_inputs, simulate_scenario
-
-    s = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
-    inputs = ([scenario] if isinstance(scenario, (str, Path)) else []) + scenario_inputs(s)
-    p = s["pipeline"]
-    cfg = _pipeline_config(p["edge_method"], p["registration"], p["local_optimisation"])
-    check_output_dir(out, RUN_KIND, inputs=inputs)
-    with atomic_output_dir(out, RUN_KIND, inputs=inputs) as tmp:
-        (tmp / "scenario.yaml").write_text(render_yaml(s))
-        sim = simulate_scenario(s, tmp / "dataset")
-        summary = process(tmp / "dataset", tmp / "dataset" / "phantom", tmp / "results", cfg)
-        metrics = score(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom")
-        metrics["simulate_s"] = sim["total_s"]
-        metrics["n_warnings"] = len(summary.get("warnings") or [])
-        if extra_metrics is not None:
-            metrics.update(extra_metrics(tmp))
-        (tmp / "metrics.json").write_text(dumps_json(metrics))
-        if report:
-            from lpguide.report import write_report
-
-            write_report(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom", metrics,
-                         tmp / "report.html")
-    return metrics
-
-
 def print_run_warnings(out: Path) -> None:
     """The warnings ``process`` raised in a run (stderr), so that a run is never shown as clean
     when its dataset was not."""
-    import json
+    from experiments.run import run_warnings
 
-    try:
-        warnings = json.loads((out / "results" / "registration.json").read_text()).get("warnings") or []
-    except (OSError, ValueError):
-        return
+    warnings = run_warnings(out)
     for w in warnings:
         print(f"lpguide: warning: {w}", file=sys.stderr)
     if warnings:
@@ -369,6 +312,8 @@ def print_run_warnings(out: Path) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from experiments.run import run_scenario
+
     metrics = run_scenario(args.scenario, args.out)
     for k, v in metrics.items():
         if not isinstance(v, dict):
@@ -395,21 +340,36 @@ def cmd_scenario_check(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from lpguide_cli.demo import run_demo
+    from experiments.demo import format_summary, run_demo
+    from lpguide.paths import SCENARIOS_DIR
 
-    return run_demo(args.out, args.scenario)
+    scenario = args.scenario or SCENARIOS_DIR / "default.yaml"
+    metrics = run_demo(args.out, scenario)
+    print(format_summary(metrics, scenario.name, args.out))
+    print_run_warnings(args.out)
+    print(f"  all metrics: {args.out / 'metrics.json'}")
+    print(f"  report:      {args.out / 'report.html'}")
+    return 0
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from lpguide_cli.sweep import cmd_sweep as run
+    from experiments.sweep import sweep_command
 
-    return run(args)
+    df = sweep_command(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
+                       report_only=args.report_only, say=_say)
+    counts = df["status"].value_counts().to_dict()
+    print(f"sweep: {len(df)} runs: " + ", ".join(f"{v} {k}" for k, v in counts.items())
+          + f"; table {args.out / 'results.csv'}, report {args.out / 'report.html'}")
+    return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from lpguide_cli.bench import cmd_bench as run
+    from experiments.bench import bench_command, format_table
 
-    return run(args)
+    rows, doc, out = bench_command(args.only, args.quick, args.seed, args.out, say=_say)
+    print(format_table(rows))
+    print(f"written {out} ({doc['total_s']:.0f} s)")
+    return 0
 
 
 def _say(msg: str) -> None:

@@ -18,14 +18,14 @@ mri:
   bias_field: 0.1  # bias field amplitude (fraction, +-)
 ultrasound:
   depth_in: 5  # console depth setting, inches (thesis: 5)
-  gain: 60  # console gain 0-100 (thesis: 60)
+  gain: 60.0  # console gain 0-100 (thesis: 60)
   frequency_mhz: 6.0  # centre frequency, MHz (9L: 3-8)
   lines: 256  # scan lines across the 53 mm field
   samples: 1000  # axial samples per line
   dynamic_range_db: 60.0  # log-compression dynamic range, dB
   tgc_db: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # time-gain compensation sliders, dB, shallow to deep
-  speckle: 1.0  # scatterer strength relative to the default
-  noise_floor: 1.0  # electronic noise relative to the default
+  speckle: 1.0  # scatterer strength (tissue echogenicity) relative to the default
+  noise_floor: 1.0  # electronic noise relative to the default (-24 dB re speckle)
   reverberation: 0.0  # reverberation strength (0 = off)
 tracking:
   marker_noise_mm: 0.15  # Gaussian noise per marker per axis, mm (Vicon static accuracy)

@@ -59,6 +59,7 @@ import trimesh
 from lpguide.errors import InputError, UsageError
 from lpguide.io_utils import atomic_output_dir, to_jsonable
 from lpguide.mri.dicom_io import write_dicom_series
+from sim.mri_params import MRIParams
 from sim.phantom.model import Phantom
 
 __all__ = [
@@ -68,6 +69,8 @@ __all__ = [
     "mri_series_cached",
     "mri_geometry",
 ]
+
+_DEF = MRIParams()  # voxel size, noise and bias defaults (one place: sim/mri_params.py)
 
 #: Bump when the synthesis changes its output, so cached series are rebuilt.
 MRI_CODE_VERSION = "mri-1"
@@ -110,7 +113,7 @@ def _rotation(orientation: str | np.ndarray | None) -> np.ndarray:
 def mri_geometry(
     phantom: Phantom,
     *,
-    spacing: tuple[float, float, float] = (0.293, 0.293, 1.0),
+    spacing: tuple[float, float, float] = _DEF.voxel_mm,
     margin_mm: float = 5.0,
     orientation: str | np.ndarray | None = None,
     fov_box: np.ndarray | None = None,
@@ -322,9 +325,9 @@ def _poly(c: np.ndarray, u, v, w):
 
 
 def _normalise_params(
-    spacing=(0.293, 0.293, 1.0),
-    noise_sigma: float = 20.0,
-    bias_field: float = 0.10,
+    spacing=_DEF.voxel_mm,
+    noise_sigma: float = _DEF.noise_sigma,
+    bias_field: float = _DEF.bias_field,
     seed: int = 0,
     margin_mm: float = 5.0,
     orientation: str | np.ndarray | None = None,
@@ -357,9 +360,9 @@ def synthesize_mri(
     phantom: Phantom,
     out_dir: str | Path,
     *,
-    spacing: tuple[float, float, float] = (0.293, 0.293, 1.0),
-    noise_sigma: float = 20.0,
-    bias_field: float = 0.10,
+    spacing: tuple[float, float, float] = _DEF.voxel_mm,
+    noise_sigma: float = _DEF.noise_sigma,
+    bias_field: float = _DEF.bias_field,
     seed: int = 0,
     margin_mm: float = 5.0,
     orientation: str | np.ndarray | None = None,

@@ -23,6 +23,13 @@ import numpy as np
 import yaml
 
 from lpguide.errors import InputError, UsageError
+from sim.motion import MotionParams
+from sim.mri_params import MRIParams
+from sim.tracking import TrackingParams
+from sim.ultrasound.params import UltrasoundParams
+
+# the parameter classes own the defaults; the schema documents and validates them
+_US, _TR, _MO, _MRI = UltrasoundParams(), TrackingParams(), MotionParams(), MRIParams()
 
 
 @dataclass(frozen=True)
@@ -56,30 +63,30 @@ SPEC: dict[str, Key] = {
                                     item_lo=-1e5, item_hi=1e5),
     "placement.rotation_deg": Key([90.0, 0.0, 0.0], list, "world_R_mri as extrinsic xyz Euler angles, deg", length=3,
                                   item_lo=-360, item_hi=360),
-    "placement.random_translation_mm": Key(0.0, NUM, "extra seeded random translation up to this, mm", lo=0, hi=500),
-    "placement.random_rotation_deg": Key(0.0, NUM, "extra seeded random rotation up to this, deg", lo=0, hi=180),
+    "placement.random_translation_mm": Key(_MO.placement_random_translation_mm, NUM, "extra seeded random translation up to this, mm", lo=0, hi=500),
+    "placement.random_rotation_deg": Key(_MO.placement_random_rotation_deg, NUM, "extra seeded random rotation up to this, deg", lo=0, hi=180),
     # mri
-    "mri.voxel_mm": Key([0.293, 0.293, 1.0], list, "MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)", length=3,
+    "mri.voxel_mm": Key(list(_MRI.voxel_mm), list, "MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)", length=3,
                         item_lo=0.05, item_hi=10.0),
-    "mri.noise_sigma": Key(20.0, NUM, "Rician noise sigma (soft tissue reads 600, bone 1200)", lo=0, hi=400),
-    "mri.bias_field": Key(0.10, NUM, "bias field amplitude (fraction, +-)", lo=0, hi=0.5),
+    "mri.noise_sigma": Key(_MRI.noise_sigma, NUM, "Rician noise sigma (soft tissue reads 600, bone 1200)", lo=0, hi=400),
+    "mri.bias_field": Key(_MRI.bias_field, NUM, "bias field amplitude (fraction, +-)", lo=0, hi=0.5),
     # ultrasound (GE Logiq E9 with the 9L probe)
-    "ultrasound.depth_in": Key(5, int, "console depth setting, inches (thesis: 5)", choices=(4, 5, 6)),
-    "ultrasound.gain": Key(60, NUM, "console gain 0-100 (thesis: 60)", lo=0, hi=100),
-    "ultrasound.frequency_mhz": Key(6.0, NUM, "centre frequency, MHz (9L: 3-8)", lo=3, hi=8),
-    "ultrasound.lines": Key(256, int, "scan lines across the 53 mm field", lo=16, hi=1024),
-    "ultrasound.samples": Key(1000, int, "axial samples per line", lo=64, hi=4096),
-    "ultrasound.dynamic_range_db": Key(60.0, NUM, "log-compression dynamic range, dB", lo=20, hi=120),
-    "ultrasound.tgc_db": Key([0.0] * 8, list, "time-gain compensation sliders, dB, shallow to deep", length=8,
+    "ultrasound.depth_in": Key(_US.depth_in, int, "console depth setting, inches (thesis: 5)", choices=(4, 5, 6)),
+    "ultrasound.gain": Key(_US.gain, NUM, "console gain 0-100 (thesis: 60)", lo=0, hi=100),
+    "ultrasound.frequency_mhz": Key(_US.frequency_mhz, NUM, "centre frequency, MHz (9L: 3-8)", lo=3, hi=8),
+    "ultrasound.lines": Key(_US.lines, int, "scan lines across the 53 mm field", lo=16, hi=1024),
+    "ultrasound.samples": Key(_US.samples, int, "axial samples per line", lo=64, hi=4096),
+    "ultrasound.dynamic_range_db": Key(_US.dynamic_range_db, NUM, "log-compression dynamic range, dB", lo=20, hi=120),
+    "ultrasound.tgc_db": Key(list(_US.tgc_db), list, "time-gain compensation sliders, dB, shallow to deep", length=8,
                              item_lo=-40, item_hi=40),
-    "ultrasound.speckle": Key(1.0, NUM, "scatterer strength relative to the default", lo=0, hi=10),
-    "ultrasound.noise_floor": Key(1.0, NUM, "electronic noise relative to the default", lo=0, hi=100),
-    "ultrasound.reverberation": Key(0.0, NUM, "reverberation strength (0 = off)", lo=0, hi=1),
+    "ultrasound.speckle": Key(_US.tissue_echogenicity, NUM, "scatterer strength (tissue echogenicity) relative to the default", lo=0, hi=10),
+    "ultrasound.noise_floor": Key(1.0, NUM, f"electronic noise relative to the default ({_US.noise_floor_db:g} dB re speckle)", lo=0, hi=100),
+    "ultrasound.reverberation": Key(_US.reverberation, NUM, "reverberation strength (0 = off)", lo=0, hi=1),
     # tracking (Vicon, three markers on the probe cuff)
-    "tracking.marker_noise_mm": Key(0.15, NUM, "Gaussian noise per marker per axis, mm (Vicon static accuracy)", lo=0, hi=20),
-    "tracking.rate_hz": Key(100.0, NUM, "tracker rate, Hz", lo=1, hi=2000),
-    "tracking.latency_ms": Key(0.0, NUM, "tracker clock offset against the video, ms", lo=-1000, hi=1000),
-    "tracking.occlusion_rate": Key(0.0, NUM, "fraction of marker samples occluded", lo=0, hi=0.9),
+    "tracking.marker_noise_mm": Key(_TR.marker_noise_mm, NUM, "Gaussian noise per marker per axis, mm (Vicon static accuracy)", lo=0, hi=20),
+    "tracking.rate_hz": Key(_TR.rate_hz, NUM, "tracker rate, Hz", lo=1, hi=2000),
+    "tracking.latency_ms": Key(_TR.latency_ms, NUM, "tracker clock offset against the video, ms", lo=-1000, hi=1000),
+    "tracking.occlusion_rate": Key(_TR.occlusion_rate, NUM, "fraction of marker samples occluded", lo=0, hi=0.9),
     # protocol
     "protocol.frame_rate_hz": Key(0.5, NUM, "screen capture rate, frames/s (thesis: 0.5)", lo=0.01, hi=120),
     "protocol.registration_sweep": Key(True, bool, "run the horizontal registration sweep L1 -> L5"),
@@ -87,10 +94,10 @@ SPEC: dict[str, Key] = {
     "protocol.dynamic_frames": Key(44, int, "frames of the vertical dynamic sweep (thesis: 44)", lo=0, hi=10000),
     "protocol.pairing": Key("latest", str, "pose for each frame: the thesis' latest sample, or interpolated", choices=("latest", "interpolate")),
     # motion: the true world_T_mri(t)
-    "motion.drift_mm_per_min": Key(0.0, NUM, "slow patient drift, mm/min", lo=0, hi=100),
-    "motion.drift_deg_per_min": Key(0.0, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
-    "motion.breathing_amplitude_mm": Key(0.0, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
-    "motion.breathing_period_s": Key(4.0, NUM, "breathing period, s", lo=0.5, hi=30),
+    "motion.drift_mm_per_min": Key(float(_MO.drift_mm_per_min), NUM, "slow patient drift, mm/min", lo=0, hi=100),
+    "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
+    "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
+    "motion.breathing_period_s": Key(_MO.breathing_period_s, NUM, "breathing period, s", lo=0.5, hi=30),
     # pipeline
     "pipeline.edge_method": Key("auto", str, "bone edge method", choices=("auto", "thesis", "dp", "canny", "threshold")),
     "pipeline.registration": Key("robust", str, "registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)", choices=("thesis", "robust", "landmark-free")),
@@ -286,7 +293,7 @@ def check_memory(s: dict, where: str = "scenario", key: str = "mri.voxel_mm") ->
         raise UsageError(
             f"{where}: {key} = {list(v)}: the MRI would have {est['voxels']:.3g} voxels and need "
             f"about {_size(est['peak_mb'])} of memory; this machine has {_size(have)} (use larger "
-            "voxels, e.g. the default [0.293, 0.293, 1.0])")
+            f"voxels, e.g. the default {list(_MRI.voxel_mm)})")
 
 
 def _size(mb: float) -> str:

@@ -63,7 +63,7 @@ def ultrasound_params_from_scenario(s: dict, seed: int) -> UltrasoundParams:
         depth_in=u["depth_in"], gain=float(u["gain"]), frequency_mhz=float(u["frequency_mhz"]),
         lines=u["lines"], samples=u["samples"], dynamic_range_db=float(u["dynamic_range_db"]),
         tgc_db=tuple(u["tgc_db"]), tissue_echogenicity=float(u["speckle"]),
-        noise_floor_db=-24.0 + (20 * math.log10(nf) if nf > 0 else -96.0),
+        noise_floor_db=UltrasoundParams().noise_floor_db + (20 * math.log10(nf) if nf > 0 else -96.0),
         reverberation=float(u["reverberation"]), seed=seed,
     )
 

@@ -9,8 +9,8 @@ import json
 
 import numpy as np
 
-from lpguide_cli.bench import (
-    Row,
+from experiments.bench import Row
+from experiments.bench.registration import (
     nearest_brute_force,
     nearest_ckdtree,
     nearest_open3d,

@@ -296,7 +296,7 @@ def test_run_interrupted_at_any_moment_leaves_the_previous_run_or_the_new_one(tm
 
     import yaml
 
-    from lpguide_cli.main import run_scenario
+    from experiments.run import run_scenario
     from sim.scenario import validate
 
     scen = tmp_path / "s.yaml"

@@ -5,7 +5,7 @@ import json
 import pytest
 import yaml
 
-from lpguide_cli.main import run_scenario
+from experiments.run import run_scenario
 
 pytestmark = [pytest.mark.shared_data, pytest.mark.slow]
 

@@ -13,7 +13,7 @@ SECTION_IDS = ["s1", "s2", "s3", "s4", "s5"]
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     """One small run (ssm-mean, 8 dynamic frames, coarse MRI) as ``lpguide run`` writes it."""
-    from lpguide_cli.main import run_scenario
+    from experiments.run import run_scenario
 
     out = tmp_path_factory.mktemp("report")
     scen = out / "s.yaml"

@@ -48,3 +48,20 @@ def test_partial_file_takes_defaults(tmp_path):
     d = defaults()
     d["tracking"]["marker_noise_mm"] = 0.5
     assert s == d
+
+
+def test_defaults_have_one_source():
+    """The default scenario builds exactly the simulator, tracker and MRI that the parameter
+    classes build by default: a simulator made directly (benchmarks, tests) is the demo's."""
+    from sim.mri_params import MRIParams
+    from sim.scenario import defaults
+    from sim.session import ultrasound_params_from_scenario
+    from sim.tracking import TrackingParams, tracking_params_from_scenario
+    from sim.ultrasound import UltrasoundParams
+
+    s = defaults()
+    assert ultrasound_params_from_scenario(s, 7) == UltrasoundParams(seed=7)
+    assert tracking_params_from_scenario(s, seed=7) == TrackingParams(seed=7)
+    m = MRIParams()
+    assert (tuple(s["mri"]["voxel_mm"]), s["mri"]["noise_sigma"], s["mri"]["bias_field"]) == \
+        (m.voxel_mm, m.noise_sigma, m.bias_field)

@@ -15,9 +15,9 @@ import json
 
 import pytest
 
+from experiments.run import run_scenario
+from experiments.sweep import load_sweep
 from lpguide.paths import REPO_ROOT
-from lpguide_cli.main import run_scenario
-from lpguide_cli.sweep import load_sweep
 from sim.scenario import load_scenario, validate
 
 pytestmark = [pytest.mark.shared_data, pytest.mark.slow]

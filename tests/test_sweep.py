@@ -7,9 +7,9 @@ import pandas as pd
 import pytest
 import yaml
 
-import lpguide_cli.main as cli
+import experiments.run as runner
+from experiments.sweep import is_timing_key, load_sweep, make_run_id
 from lpguide_cli.main import main
-from lpguide_cli.sweep import is_timing_key, load_sweep, make_run_id
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_BASE = {"phantom": {"name": "ssm-mean"}, "mri": {"voxel_mm": [1.0, 1.0, 1.5]},
@@ -51,7 +51,7 @@ def fake_runs(monkeypatch):
         calls.append(Path(out).name)
         return fake_run_scenario(scenario, out)
 
-    monkeypatch.setattr(cli, "run_scenario", fake)
+    monkeypatch.setattr(runner, "run_scenario", fake)
     return calls
 
 

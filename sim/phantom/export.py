@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from lpguide.paths import cache_dir
+from sim.mri_params import THESIS_VOXEL_MM
 from sim.phantom.model import Phantom
 
 
@@ -24,7 +25,7 @@ def _link_or_copy_tree(src: Path, dst: Path) -> None:
     shutil.copytree(src, dst, copy_function=link)
 
 
-def export_phantom(phantom: Phantom, out_dir: Path, *, voxel=(0.293, 0.293, 1.0), mri_seed: int = 0,
+def export_phantom(phantom: Phantom, out_dir: Path, *, voxel=THESIS_VOXEL_MM, mri_seed: int = 0,
                    with_mri: bool = True, mri_params: dict | None = None) -> dict:
     """Meshes, landmarks.json, phantom.json and (optionally) ``mri/`` + ``mri.json`` into ``out_dir``.
 
@@ -44,3 +45,33 @@ def export_phantom(phantom: Phantom, out_dir: Path, *, voxel=(0.293, 0.293, 1.0)
         shutil.copy2(series.parent / "mri.json", out_dir / "mri.json")
         info["mri_s"] = round(time.perf_counter() - t1, 2)
     return info
+
+
+def build_phantom_folder(name: str, out: str | Path, *, seed=None, skin_depth=None, levels=None,
+                         voxel=THESIS_VOXEL_MM, with_mri: bool = True, mri_seed: int = 0) -> dict:
+    """``lpguide phantom build``: a phantom with its synthetic MRI into ``out``, as one unit.
+
+    ``out`` is checked first (never a foreign folder, never the mesh file it reads) and, with the
+    MRI, the memory the MRI needs against this machine's; the folder appears whole or not at all.
+    Returns a summary (timings in s, the targets' bone-free cone half-angles).
+    """
+    from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
+    from sim.phantom.library import build_phantom
+    from sim.scenario import check_memory
+
+    inputs = [name] if Path(name).suffix else []
+    check_output_dir(out, "phantom", inputs=inputs)
+    if with_mri:
+        check_memory({"phantom": {"name": name, "skin_depth_mm": skin_depth or 20.0},
+                      "mri": {"voxel_mm": list(voxel)}}, "phantom build", key="--voxel")
+    overrides = {"tissue": {"skin_depth_mm": skin_depth}} if skin_depth is not None else None
+    t0 = time.perf_counter()
+    print(f"building phantom {name} ...", file=sys.stderr, flush=True)
+    phantom = build_phantom(name, seed=seed, overrides=overrides, levels=levels)
+    summary = {"phantom": phantom.name, "levels": phantom.levels,
+               "build_s": round(time.perf_counter() - t0, 2),
+               "target_cone_half_angle_deg": phantom.params.get("target_cone_half_angle_deg")}
+    with atomic_output_dir(out, "phantom", inputs=inputs) as tmp:
+        summary.update(export_phantom(phantom, tmp, voxel=voxel, mri_seed=mri_seed, with_mri=with_mri))
+        (tmp / "build.json").write_text(dumps_json(summary))
+    return summary

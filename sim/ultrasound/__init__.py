@@ -64,12 +64,29 @@ give bit-identical frames.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
-from sim.phantom.model import Phantom
 from sim.ultrasound.params import UltrasoundParamError, UltrasoundParams
-from sim.ultrasound.screen import compose_screen
-from sim.ultrasound.simulator import SimFrame, UltrasoundSimulator
+
+if TYPE_CHECKING:
+    from sim.phantom.model import Phantom
+    from sim.ultrasound.screen import compose_screen
+    from sim.ultrasound.simulator import SimFrame, UltrasoundSimulator
+
+# the simulator and the screen (Open3D, OpenCV) are imported when first used, so that reading
+# the parameters (the scenario schema does) stays light
+_LAZY = {"SimFrame": "sim.ultrasound.simulator", "UltrasoundSimulator": "sim.ultrasound.simulator",
+         "compose_screen": "sim.ultrasound.screen"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "UltrasoundParamError",

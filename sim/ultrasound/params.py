@@ -84,7 +84,7 @@ class UltrasoundParams:
         (theta: angle between the beam and the surface normal).
     specular_echo_db : echo level of a planar, normally incident ``R = 1`` interface at the
         focus, dB re the tissue speckle RMS (before attenuation).
-    reverberation : strength (0 = off) of multiple reflections between the probe face and each
+    reverberation : strength (0 = off, the default) of multiple reflections between the probe face and each
         specular reflector: an echo at depth d recurs at ``k * d`` (k = 2 .. 1 +
         ``reverberation_orders``) with amplitude times ``(reverberation * path_loss)**(k - 1)``.
     reverberation_orders : number of repeats.
@@ -136,9 +136,9 @@ class UltrasoundParams:
     impedance_bone_mrayl: float = 7.8
     specular_exponent: float = 3.0
     specular_echo_db: float = 46.0
-    reverberation: float = 0.015
+    reverberation: float = 0.0
     reverberation_orders: int = 2
-    noise_floor_db: float = -30.0
+    noise_floor_db: float = -24.0
     noise_frames: int = 4
     ray_standoff_mm: float = 60.0
     seed: int = 0

@@ -1,4 +1,4 @@
-"""``lpguide demo``: the default scenario end to end, measured against the truth.
+"""The demo (``lpguide demo``): the default scenario end to end, measured against the truth.
 
 Simulate the default scenario (kyoto-lp2a phantom, its MRI as DICOM, the registration sweep and 44
 dynamic frames through the real recorder), run the pipeline on the dataset (MRI segmentation,
@@ -48,10 +48,11 @@ ROWS = [
 ]
 
 
-def run_demo(out: Path, scenario: Path | None = None) -> int:
-    """Run the demo into ``out``; prints a summary table and writes ``out/metrics.json``."""
+def run_demo(out: Path, scenario: Path | None = None) -> dict:
+    """Run the demo into ``out`` (one unit, :func:`experiments.run.run_scenario`); returns the
+    metrics, with the segmented MRI bone's surface error, the wall time and the peak memory."""
+    from experiments.run import run_scenario
     from lpguide.geometry.surface_distance import surface_distances
-    from lpguide_cli.main import print_run_warnings, run_scenario
 
     t0 = time.perf_counter()
     scenario = scenario or SCENARIOS_DIR / "default.yaml"
@@ -65,14 +66,15 @@ def run_demo(out: Path, scenario: Path | None = None) -> int:
                 "total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)}
 
     # one unit: out/ holds this demo's dataset, results, metrics and report, or the previous ones
-    metrics = run_scenario(scenario, out, extra_metrics=surface_and_cost)
+    return run_scenario(scenario, out, extra_metrics=surface_and_cost)
+
+
+def format_summary(metrics: dict, scenario_name: str, out: Path) -> str:
+    """The demo's summary table (the rows of :data:`ROWS`)."""
     w = max(len(r[1]) for r in ROWS)
-    print(f"\nlpguide demo: {scenario.name} -> {out}")
+    lines = [f"\nlpguide demo: {scenario_name} -> {out}"]
     for key, label, unit in ROWS:
         v = metrics.get(key)
         text = "n/a" if v is None else (f"{100 * v:.1f} %" if unit == "" and isinstance(v, float) and v <= 1 else f"{v} {unit}")
-        print(f"  {label:<{w}}  {text}")
-    print_run_warnings(out)
-    print(f"  all metrics: {out / 'metrics.json'}")
-    print(f"  report:      {out / 'report.html'}")
-    return 0
+        lines.append(f"  {label:<{w}}  {text}")
+    return "\n".join(lines)

@@ -1,0 +1,125 @@
+"""``sim``: simulator frames per second, batched ray cast against one Embree call per scan line."""
+
+from __future__ import annotations
+
+import copy
+import time
+from typing import Any
+
+import numpy as np
+
+from experiments.bench.core import Context, Row, _shifted
+
+# --------------------------------------------------------------------------------------------------
+# sim: simulator frames per second, batched ray cast vs one call per scan line
+
+
+class _Hits:
+    """Stands in for an Open3D tensor: only ``.numpy()``."""
+
+    def __init__(self, a: np.ndarray):
+        self._a = a
+
+    def numpy(self) -> np.ndarray:
+        return self._a
+
+
+class PerLineScene:
+    """The simulator's Embree scene, cast one scan line (its elevation rays) per call.
+
+    The naive loop the batched ``list_intersections`` call replaces: same rays, same hits.
+    """
+
+    def __init__(self, scene, lines: int):
+        self._scene = scene
+        self._lines = lines
+
+    def list_intersections(self, rays):
+        import open3d as o3d
+
+        r = rays.numpy()
+        L = self._lines
+        out: dict[str, list[np.ndarray]] = {k: [] for k in
+                                            ("t_hit", "ray_ids", "geometry_ids", "primitive_ids")}
+        for line in range(L):
+            ids = np.arange(line, len(r), L)  # ray index = elevation * L + line
+            ans = self._scene.list_intersections(o3d.core.Tensor(np.ascontiguousarray(r[ids])))
+            for k in out:
+                a = ans[k].numpy()
+                out[k].append(ids[a.astype(np.int64)] if k == "ray_ids" else a)
+        return {k: _Hits(np.concatenate(v)) for k, v in out.items()}
+
+
+def per_line_simulator(sim):
+    """A copy of ``sim`` whose ray cast is one Embree call per scan line (same frames)."""
+    from sim.ultrasound import UltrasoundSimulator
+
+    sd = copy.copy(sim._sd)
+    sd.scene = PerLineScene(sim._sd.scene, sim.params.lines)
+    return UltrasoundSimulator(sim.phantom, sim.params, _scene=sd, _field=sim._field)
+
+
+def _sim_poses(ctx: Context, n: int) -> list[np.ndarray]:
+    """As ``benchmarks/ultrasound_fps.py``: over L1..L5, both orientations, lateral jitter."""
+    from sim.ultrasound import probe_pose_over
+
+    ph = ctx.phantom
+    levels = [k for k in ph.levels if k in ph.landmarks.spinous_tips]
+    rng = np.random.default_rng(ctx.seed)
+    return [_shifted(probe_pose_over(ph, levels[i % len(levels)],
+                                     "horizontal" if i % 2 == 0 else "vertical"),
+                     float(rng.uniform(-3, 3))) for i in range(n)]
+
+
+def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
+    """Simulator frames/s and ray-cast ms, batched vs one call per scan line."""
+    sim = ctx.simulator
+    slow = per_line_simulator(sim)
+    poses = _sim_poses(ctx, ctx.size("sim_frames"))
+    for T in poses[:3]:  # warm-up
+        sim.simulate(T)
+        slow.simulate(T)
+
+    # interleaved, each frame timed on its own, so that a change in the machine's load
+    # falls on both alike; frames/s from the median frame time
+    n_slow = ctx.size("sim_frames_per_line")
+    every = max(1, len(poses) // n_slow)
+    wall: dict[str, list[float]] = {"batched": [], "per_line": []}
+    stages: dict[str, dict[str, list[float]]] = {"batched": {}, "per_line": {}}
+    identical = True
+    for i, T in enumerate(poses):
+        todo = [("batched", sim)] + ([("per_line", slow)] if i % every == 0 else [])
+        out = []
+        for key, s in todo:
+            t0 = time.perf_counter()
+            f = s.simulate(T, frame_index=i)
+            wall[key].append(time.perf_counter() - t0)
+            out.append(f.bmode)
+            for k, v in f.timings_s.items():
+                stages[key].setdefault(k, []).append(1e3 * v)
+        identical &= all(np.array_equal(out[0], o) for o in out[1:])
+    fps = 1.0 / float(np.median(wall["batched"]))
+    fps_slow = 1.0 / float(np.median(wall["per_line"]))
+    ms = {k: float(np.median(v)) for k, v in stages["batched"].items()}
+    ms_slow = {k: float(np.median(v)) for k, v in stages["per_line"].items()}
+    n_slow = len(wall["per_line"])
+    p = sim.params
+    rows = [
+        Row("sim", f"frames/s ({p.lines}x{p.samples}, {p.elevation_rays} rays/line, median)", fps,
+            "frames/s", "ray cast per line", fps_slow, higher_is_better=True, n=len(poses)),
+        Row("sim", "ray cast p50", ms["raycast"], "ms/frame", "ray cast per line",
+            ms_slow["raycast"], n=len(poses)),
+    ]
+    detail = {
+        "frames": len(poses), "frames_per_line_baseline": n_slow,
+        "lines": p.lines, "samples": p.samples, "elevation_rays": p.elevation_rays,
+        "frames_per_s": fps, "frames_per_s_mean": len(poses) / sum(wall["batched"]),
+        "stages_ms_median": ms,
+        "baseline": {"what": "one Embree list_intersections call per scan line instead of one "
+                             "batched call, on every few frames, interleaved",
+                     "frames_per_s": fps_slow,
+                     "frames_per_s_mean": n_slow / sum(wall["per_line"]),
+                     "stages_ms_median": ms_slow},
+        "identical_frames": identical,
+    }
+    return rows, detail

@@ -1,0 +1,76 @@
+"""One scenario end to end: simulate, process, score and report, written as one unit (``lpguide run``)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
+from lpguide.pipeline import PipelineConfig
+
+__all__ = ["RUN_KIND", "pipeline_config", "run_scenario", "run_warnings"]
+
+#: The output kind of a run's folder (:mod:`lpguide.io_utils` markers): ``run``, ``demo`` and
+#: every run of a sweep.
+RUN_KIND = "run"
+
+
+def pipeline_config(edge_method: str = "auto", registration: str = "robust", local: str = "6dof", *,
+                    marker_tolerance_mm: float | None = None,
+                    max_pose_offset_ms: float | None = None) -> PipelineConfig:
+    """The pipeline's settings from a scenario's ``pipeline`` section or the CLI's options
+    (``edge_method="auto"`` is the default method, ``dp``); checked on construction."""
+    from lpguide.integrity import TrackingLimits
+
+    return PipelineConfig(edge_method="dp" if edge_method == "auto" else edge_method,
+                          registration=registration, local_optimisation=local,
+                          tracking=TrackingLimits(marker_tolerance_mm=marker_tolerance_mm,
+                                                  max_pose_offset_ms=max_pose_offset_ms))
+
+
+def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
+                 extra_metrics: Callable[[Path], dict] | None = None) -> dict:
+    """simulate + process + score one scenario into ``out``, as one unit; returns the metrics.
+
+    ``out`` receives ``scenario.yaml`` (the scenario with every default filled in), ``dataset/``,
+    ``results/``, ``metrics.json`` and (unless ``report`` is False) ``report.html`` together: all
+    are built in a partial folder beside ``out`` and swapped in at the end
+    (:func:`lpguide.io_utils.atomic_output_dir`), so an interrupted run leaves the previous run
+    whole, and a folder that is not a previous run is never touched. ``scenario`` is a file or an
+    already validated dict; ``extra_metrics(folder)`` may add keys from the finished run's files.
+    """
+    from lpguide.evaluation import score
+    from lpguide.pipeline import process
+    from sim.scenario import load_scenario, render_yaml
+    from sim.session import scenario_inputs, simulate_scenario
+
+    s = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
+    inputs = ([scenario] if isinstance(scenario, (str, Path)) else []) + scenario_inputs(s)
+    p = s["pipeline"]
+    cfg = pipeline_config(p["edge_method"], p["registration"], p["local_optimisation"])
+    check_output_dir(out, RUN_KIND, inputs=inputs)
+    with atomic_output_dir(out, RUN_KIND, inputs=inputs) as tmp:
+        (tmp / "scenario.yaml").write_text(render_yaml(s))
+        sim = simulate_scenario(s, tmp / "dataset")
+        summary = process(tmp / "dataset", tmp / "dataset" / "phantom", tmp / "results", cfg)
+        metrics = score(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom")
+        metrics["simulate_s"] = sim["total_s"]
+        metrics["n_warnings"] = len(summary.get("warnings") or [])
+        if extra_metrics is not None:
+            metrics.update(extra_metrics(tmp))
+        (tmp / "metrics.json").write_text(dumps_json(metrics))
+        if report:
+            from lpguide.report import write_report
+
+            write_report(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom", metrics,
+                         tmp / "report.html")
+    return metrics
+
+
+def run_warnings(out: Path) -> list[str]:
+    """The warnings ``process`` raised about a run's dataset (``results/registration.json``)."""
+    try:
+        return json.loads((out / "results" / "registration.json").read_text()).get("warnings") or []
+    except (OSError, ValueError):
+        return []
