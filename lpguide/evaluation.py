@@ -26,9 +26,10 @@ from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, invert, transform_error
+from lpguide.imaging.masks import mask_iou, shadow_mask_from_rows
 from lpguide.imaging.scoring import edge_scores
 from lpguide.landmarks import Landmarks
-from lpguide.registration.local import mask_iou, shadow_mask_from_rows, virtual_probe_rows
+from lpguide.registration import virtual_probe_rows
 from lpguide.session import session_calibration
 
 
@@ -168,7 +169,7 @@ def _image_tre(before: list, after: list, r) -> dict:
 
 def _score_guidance(dataset: Path, results: Path, est: dict, truth: dict, lm: Landmarks, calib, ds) -> dict:
     """Overlay Dice (drawn vs drawn with the true transform) and the recommended paths vs true bone."""
-    from lpguide.guidance.safe_region import precompute_safe_regions, project_regions
+    from lpguide.guidance import precompute_safe_regions, project_regions
 
     if "status" not in est or not lm.interspinous_targets:
         return {}

@@ -13,7 +13,7 @@ Stages, each from its own module:
    one point per level (the centroid of that frame's bone points); :func:`lpguide.registration.register`
    turns cloud + landmarks into ``world_T_mri``.
 3. Dynamic frames (:class:`DynamicGuidance`, one call per frame): each frame's edges refine
-   ``world_T_mri`` (:mod:`lpguide.registration.local`). ``in-plane`` is the thesis' Algorithm 1
+   ``world_T_mri`` (:mod:`lpguide.registration.in_plane`, :mod:`lpguide.registration.tracker6dof`). ``in-plane`` is the thesis' Algorithm 1
    (in the image plane, carried from frame to frame); ``6dof`` (default) keeps the estimate with
    a filter over a window of frames in all six degrees of freedom (following patient motion)
    and refines each frame's view of it in its image plane without carrying that on.
@@ -49,7 +49,7 @@ from lpguide.dataset import open_dataset
 from lpguide.errors import InputError, UsageError
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import invert
-from lpguide.guidance.safe_region import (
+from lpguide.guidance import (
     GuidanceGate,
     draw_overlay,
     precompute_safe_regions,
@@ -66,9 +66,7 @@ from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
 from lpguide.landmarks import Landmarks
 from lpguide.pointcloud import accumulate, frame_edges, save_pcd
 from lpguide.progress import progress
-from lpguide.registration import register
-from lpguide.registration.local import Local6DofTracker, local_update
-from lpguide.registration.register import posterior_visible_cloud
+from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
 from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
 
 LOCAL_MODES = ("off", "in-plane", "6dof")
@@ -90,7 +88,7 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         from lpguide.imaging.edges import METHODS
-        from lpguide.registration.register import VARIANTS
+        from lpguide.registration import VARIANTS
 
         for name, value, allowed in (("edge_method", self.edge_method, tuple(METHODS)),
                                      ("registration", self.registration, VARIANTS),
@@ -222,7 +220,7 @@ class DynamicGuidance:
         self.bone = MeshScene(bone)
         self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
         self.gate = GuidanceGate(ref_points_mri=np.array(list(targets.values())) if targets else None)
-        self.T = np.asarray(world_T_mri, float).copy()
+        self._T = np.asarray(world_T_mri, float).copy()  # the estimate when no tracker keeps it
         # load the compiled kernels now, so that the first live frame is not the slow one
         detect_edges(np.zeros((96, 48), np.uint8), calib.pixel_spacing_mm, method=config.edge_method)
         self.tracker = None
@@ -230,25 +228,26 @@ class DynamicGuidance:
             pivot = np.array(list(targets.values())).mean(0) if targets else bone.centroid
             # the surface the probe on the back can see (rocked by up to 25 deg), 0.5 mm apart
             pts, nrm = posterior_visible_cloud(bone, spacing_mm=0.5, tilts_deg=(-25.0, 25.0))
-            self.tracker = Local6DofTracker(self.T, pts, nrm, pivot,
+            self.tracker = Local6DofTracker(self._T, pts, nrm, pivot,
                                             registration_frames=registration_frames)
+
+    @property
+    def T(self) -> np.ndarray:
+        """The maintained ``world_T_mri``: kept by the 6-DoF tracker when there is one (its sole
+        owner), else by this object (in-plane mode carries it, ``off`` keeps the registration)."""
+        return self.tracker.T if self.tracker is not None else self._T
 
     def state(self) -> tuple:
         """A copy of everything :meth:`frame` changes (estimate, filter, gate), for :meth:`restore`."""
-        tr = self.tracker
-        tracker_state = None if tr is None else (tr.T.copy(), tr.P.copy(), list(tr.window),
-                                                 tr.t_last, tr.rejections)
-        return self.T.copy(), tracker_state, copy.deepcopy(self.gate)
+        return (self._T.copy(), None if self.tracker is None else self.tracker.state(),
+                copy.deepcopy(self.gate))
 
     def restore(self, state: tuple) -> None:
         """Go back to a :meth:`state` (e.g. to replay a frame with other settings)."""
         T, tracker_state, gate = state
-        self.T, self.gate = T.copy(), copy.deepcopy(gate)
+        self._T, self.gate = T.copy(), copy.deepcopy(gate)
         if tracker_state is not None:
-            tr = self.tracker
-            tr.T, tr.P, tr.window, tr.t_last, tr.rejections = (
-                tracker_state[0].copy(), tracker_state[1].copy(), list(tracker_state[2]),
-                tracker_state[3], tracker_state[4])
+            self.tracker.restore(tracker_state)
 
     def frame_markers(self, img: np.ndarray, markers_mm: np.ndarray, occluded: np.ndarray | None,
                       image_time_s: float, pose_time_s: float | None) -> FrameGuidance:
@@ -283,13 +282,12 @@ class DynamicGuidance:
                 # frames); this frame's view of it is then refined in its image plane, which
                 # absorbs the frame's own tracking error, and is not carried on
                 lr6 = self.tracker.update(t_s, wTi, res.points_uv, spacing)
-                self.T = self.tracker.T
                 lr = local_update(self.T, wTi, res.points_uv, self.bone, spacing, img.shape)
                 T_frame = lr.world_T_mri
                 updated = lr6.updated or lr.updated
             else:  # the thesis' Algorithm 1: the in-plane step is carried from frame to frame
                 lr = local_update(self.T, wTi, res.points_uv, self.bone, spacing, img.shape)
-                self.T = T_frame = lr.world_T_mri
+                self._T = T_frame = lr.world_T_mri
                 updated = lr.updated
         t2 = time.perf_counter()
         # guidance (Algorithm 2): the safe regions in this image plane, only when trusted

@@ -322,7 +322,7 @@ def _section_montage(run: _Run) -> str:
         notes.append(f"MRI bone edge left out: {err}")
     overlay_dir = run.results / "overlay"
     n_overlay = 0
-    from lpguide.registration.local import virtual_probe_rows
+    from lpguide.registration import virtual_probe_rows
 
     iou = None
     try:

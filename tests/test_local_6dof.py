@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lpguide.geometry.transforms import apply, from_axis_angle, invert
-from lpguide.registration.local import Local6DofConfig, Local6DofTracker
+from lpguide.registration import Local6DofConfig, Local6DofTracker
 
 SPACING = (0.2, 0.2)
 

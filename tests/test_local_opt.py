@@ -6,12 +6,8 @@ import pytest
 from lpguide.calibration import default_probetip_T_image
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, from_axis_angle, invert
-from lpguide.registration.local import (
-    local_update,
-    mask_iou,
-    shadow_mask_from_rows,
-    virtual_probe_rows,
-)
+from lpguide.imaging.masks import mask_iou, shadow_mask_from_rows
+from lpguide.registration import local_update, virtual_probe_rows
 from sim.phantom.library import build_phantom
 from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
 

@@ -34,7 +34,7 @@ def bench_guidance(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
 
     from lpguide.geometry.raycast import MeshScene
     from lpguide.geometry.transforms import invert
-    from lpguide.guidance.safe_region import precompute_safe_regions
+    from lpguide.guidance import precompute_safe_regions
     from lpguide.imaging.edges import detect_edges
     from lpguide.pipeline import DynamicGuidance, PipelineConfig
 

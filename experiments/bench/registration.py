@@ -102,7 +102,7 @@ def same_neighbours(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.nd
 def bench_nn(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     """Nearest MRI point of every ultrasound point: brute force vs Open3D and SciPy KD-trees."""
     from lpguide.geometry.transforms import apply, invert
-    from lpguide.registration.register import mri_bone_cloud
+    from lpguide.registration import mri_bone_cloud
 
     pts, _ = mri_bone_cloud(ctx.bone_mesh, 1.0)
     q = apply(invert(ctx.world_T_mri), ctx.sweep["cloud_world"])  # the cloud where ICP ends

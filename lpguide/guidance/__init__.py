@@ -1,25 +1,29 @@
-"""Needle guidance: the safe insertion region per level, its overlay, and the trust gate."""
+"""Needle guidance: the safe insertion region per level (:mod:`.regions`, once per MRI), its cut
+by each image plane (:mod:`.projection`), the overlay drawn for the user (:mod:`.overlay`) and the
+trust gate that withholds it (:mod:`.gate`). Imports lpguide's geometry only."""
 
-from lpguide.guidance.safe_region import (
-    GateThresholds,
-    GuidanceGate,
+from lpguide.guidance.gate import GateThresholds, GuidanceGate
+from lpguide.guidance.overlay import banner_text, draw_overlay
+from lpguide.guidance.projection import (
     ImagePath,
     ImageRegion,
-    SafeRegion,
     WorldPath,
-    banner_text,
-    compute_safe_region,
-    draw_overlay,
     entry_in_image,
-    insertion_angles,
     path_in_world,
-    precompute_safe_regions,
     project_region,
     project_regions,
     region_in_image,
 )
+from lpguide.guidance.regions import (
+    POSTERIOR,
+    SafeRegion,
+    compute_safe_region,
+    insertion_angles,
+    precompute_safe_regions,
+)
 
 __all__ = [
+    "POSTERIOR",
     "GateThresholds",
     "GuidanceGate",
     "ImagePath",
