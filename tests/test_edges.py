@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lpguide.hardware.bmode_crop import auto_crop_bmode
 from lpguide.hardware.screen_layout import LOGIQ_E9
 from lpguide.imaging import (
     DEFAULT_METHOD,
     METHODS,
-    auto_crop_bmode,
     detect_edges,
     edge_scores,
     thesis_debug_picture,
@@ -146,28 +146,30 @@ def test_auto_crop_recovers_preset(frames):
 
 def test_viterbi_compiled_equals_numpy(frames):
     """The compiled dynamic programme returns the numpy reference's path (ties included)."""
-    from lpguide.imaging.edges import _viterbi, _viterbi_numpy, bone_score
+    from lpguide.imaging.edges import bone_score
+    from lpguide.imaging.edges.kernels import viterbi, viterbi_numpy
 
     f = frames[1]
     cost = 0.06 - bone_score(f.bmode, f.pixel_spacing_mm)["score"].astype(float)
     step = np.abs(np.arange(-8, 9)) * 0.127 * 0.15
-    np.testing.assert_array_equal(_viterbi(cost, 8, step, 0.6, 0.4), _viterbi_numpy(cost, 8, step, 0.6, 0.4))
+    np.testing.assert_array_equal(viterbi(cost, 8, step, 0.6, 0.4), viterbi_numpy(cost, 8, step, 0.6, 0.4))
     rng = np.random.default_rng(1)
     for _ in range(5):
         c = np.round(rng.normal(size=(60, 40)), 1)  # coarse values: many ties
         s = np.abs(np.arange(-2, 3)) * 0.1
-        np.testing.assert_array_equal(_viterbi(c, 2, s, 0.5, 0.3), _viterbi_numpy(c, 2, s, 0.5, 0.3))
+        np.testing.assert_array_equal(viterbi(c, 2, s, 0.5, 0.3), viterbi_numpy(c, 2, s, 0.5, 0.3))
 
 
 def test_shadow_compiled_equals_numpy(frames):
     """The compiled shadow map equals the numpy reference (also at the image borders)."""
-    from lpguide.imaging.edges import _shadow_compiled, _shadow_numpy, _smooth
+    from lpguide.imaging.edges.common import smooth
+    from lpguide.imaging.edges.kernels import shadow_compiled, shadow_numpy
 
     for f in frames:
-        Is = _smooth(f.bmode, *f.pixel_spacing_mm, 0.4, 0.3)
+        Is = smooth(f.bmode, *f.pixel_spacing_mm, 0.4, 0.3)
         for g, nb, na, nd in ((6, 63, 24, 94), (1, 2, 2, 0), (3, 40, 10, 5)):
-            np.testing.assert_allclose(_shadow_compiled(Is, g, nb, na, nd),
-                                       _shadow_numpy(Is, g, nb, na, nd), atol=2e-6)
+            np.testing.assert_allclose(shadow_compiled(Is, g, nb, na, nd),
+                                       shadow_numpy(Is, g, nb, na, nd), atol=2e-6)
 
 
 def test_recall_facing_excludes_steep_walls():

@@ -1,0 +1,208 @@
+"""Dynamic programming of the bone path across the columns (``dp``, the default; after Foroughi et
+al. 2007): a bone score per pixel, a Viterbi pass with a "no bone" state, echo-peak refinement."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from lpguide.imaging.edges.common import EdgeResult, check_image, make_result, smooth
+from lpguide.imaging.edges.kernels import combine_compiled, shadow_compiled, viterbi
+
+# -----------------------------------------------------------------------------------------------
+# dynamic programming
+
+def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm: float = 0.4,
+               sigma_v_mm: float = 0.3, gap_mm: float = 0.8, shadow_mm: float = 8.0,
+               above_mm: float = 3.0, bright_ref: float = 160.0,
+               shadow_pow: float = 1.0, deep_mm: float = 20.0) -> dict[str, np.ndarray]:
+    """Per-pixel bone score of the ``dp`` method, in [0, 1].
+
+    ``score = intensity * shadow * last_bright``, with ``intensity = min(I / bright_ref, 1)``
+    (I the Gaussian-smoothed image), ``shadow = clip(1 - below / above, 0, 1)`` (mean of I over
+    ``shadow_mm`` starting ``gap_mm`` below the pixel, and over ``above_mm`` ending ``gap_mm``
+    above it; via column cumulative sums) times the same for the mean over the next
+    ``deep_mm - shadow_mm`` below (see :func:`_shadow_numpy`) and ``last_bright = clip(I / max_below - 1, 0, 1)``
+    (``max_below`` the largest I in the ``shadow_mm`` below: the pixel is the last bright echo
+    before the dark).
+
+    Parameters
+    ----------
+    image : (H, W) uint8; spacing_mm : (su, sv) mm.
+    sigma_u_mm, sigma_v_mm : smoothing, mm (lateral, axial).
+    gap_mm, shadow_mm, above_mm : window geometry, mm.
+    bright_ref : gray level counted as a fully bright echo.
+
+    Returns
+    -------
+    dict of (H, W) float32 arrays: ``smooth``, ``intensity``, ``shadow``, ``last_bright``,
+    ``score``.
+    """
+    img, su, sv = check_image(image, spacing_mm)
+    H, W = img.shape
+    Is = smooth(img, su, sv, sigma_u_mm, sigma_v_mm)
+    g = max(1, int(round(gap_mm / sv)))
+    nb = max(2, int(round(shadow_mm / sv)))
+    na = max(2, int(round(above_mm / sv)))
+    nd = max(0, int(round(deep_mm / sv)) - nb)
+    shadow = shadow_compiled(np.ascontiguousarray(Is, np.float32), g, nb, na, nd)
+    # max over the rows v + g .. v + g + nb - 1 (a forward-looking running maximum)
+    pad = np.concatenate([Is, np.zeros((g + nb, W), np.float32)], axis=0)
+    mx = cv2.dilate(pad, np.ones((nb, 1), np.uint8), anchor=(0, 0),
+                    borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    max_below = mx[g : g + H]
+    inten, last, score = combine_compiled(np.ascontiguousarray(Is, np.float32),
+                                           np.ascontiguousarray(max_below, np.float32), shadow,
+                                           float(bright_ref), float(shadow_pow))
+    return {"smooth": Is, "intensity": inten, "shadow": shadow, "last_bright": last,
+            "score": score}
+
+
+def _crossing(Is: np.ndarray, u: np.ndarray, v0: np.ndarray, level: np.ndarray, step: int,
+              reach: int) -> np.ndarray:
+    """Fractional row where column ``u``'s profile first falls below ``level`` going from row
+    ``v0`` in direction ``step`` (-1 up, +1 down), within ``reach`` rows (else the reach)."""
+    H = Is.shape[0]
+    steps = np.arange(1, reach + 1)
+    rows = np.clip(v0[:, None] + step * steps[None, :], 0, H - 1)
+    vals = Is[rows, u[:, None]].astype(float)
+    below = vals < level[:, None]
+    k = np.where(below.any(axis=1), np.argmax(below, axis=1), reach - 1)
+    n = np.arange(len(u))
+    y_out = vals[n, k]
+    y_in = np.where(k > 0, vals[n, np.maximum(k - 1, 0)], Is[v0, u].astype(float))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(y_in > y_out, (y_in - level) / (y_in - y_out), 1.0)
+    return v0 + step * (k + np.clip(t, 0.0, 1.0))
+
+
+def _refine_echo(Is: np.ndarray, path: np.ndarray, r: int, reach: int,
+                 thick_correct: bool = True, nominal_pct: float = 20.0,
+                 level_frac: float = 0.5) -> np.ndarray:
+    """Place each path column's bone surface on its echo.
+
+    The row moves to the brightest smoothed pixel within ``+-r`` rows of the path (sub-pixel by
+    a parabola). With ``thick_correct``, an echo thicker than the frame's nominal echo (the
+    ``nominal_pct`` percentile of the echoes' full widths at half maximum: a surface normal to
+    the beam) is a surface smeared in depth across the slice thickness or the beam width, whose
+    first arrival is its top: the row becomes ``upper half-maximum + nominal / 2`` (never below
+    the peak), which equals the peak for a nominal echo.
+    """
+    H, W = Is.shape
+    rows = np.full(W, np.nan)
+    u = np.flatnonzero(path >= 0)
+    if not len(u):
+        return rows
+    win = np.clip(path[u][:, None] + np.arange(-r, r + 1)[None, :], 0, H - 1)
+    vals = Is[win, u[:, None]]
+    k = np.argmax(vals, axis=1)
+    v0 = win[np.arange(len(u)), k]
+    ym = Is[np.clip(v0 - 1, 0, H - 1), u].astype(float)
+    y0 = Is[v0, u].astype(float)
+    yp = Is[np.clip(v0 + 1, 0, H - 1), u].astype(float)
+    den = ym - 2 * y0 + yp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dv = np.where(den < 0, 0.5 * (ym - yp) / den, 0.0)
+    peak = v0 + np.clip(dv, -0.5, 0.5)
+    if thick_correct and len(u) >= 5:
+        half = level_frac * y0
+        up = _crossing(Is, u, v0, half, -1, reach)
+        down = _crossing(Is, u, v0, half, +1, reach)
+        fwhm = down - up
+        nominal = float(np.percentile(fwhm, nominal_pct))
+        peak = np.minimum(peak, up + 0.5 * nominal)
+    rows[u] = peak
+    return rows
+
+
+def _clean_runs(rows: np.ndarray, min_len: int, max_jump_px: float, trim: int = 0) -> np.ndarray:
+    """Drop runs of consecutive finite columns shorter than ``min_len`` and trim ``trim``
+    columns off both interior ends of each run (runs also break at row jumps above
+    ``max_jump_px``)."""
+    rows = np.asarray(rows, float)
+    ok = np.isfinite(rows)
+    if not ok.any():
+        return rows
+    W = len(rows)
+    brk = np.zeros(W, bool)
+    brk[1:] = ~(np.abs(np.diff(rows)) <= max_jump_px)  # NaN -> break
+    start = ok & (brk | ~np.concatenate([[False], ok[:-1]]))
+    run_id = np.cumsum(start)
+    idx = np.arange(W)
+    n_runs = int(run_id.max()) + 1
+    first = np.full(n_runs, W)
+    last = np.full(n_runs, -1)
+    np.minimum.at(first, run_id[ok], idx[ok])
+    np.maximum.at(last, run_id[ok], idx[ok])
+    length = last - first + 1
+    keep = ok & (length[run_id] >= max(min_len, 1))
+    # trim interior run ends only (a run cut by the image border has no end there)
+    keep &= ((idx - first[run_id] >= trim) | (first[run_id] == 0))
+    keep &= ((last[run_id] - idx >= trim) | (last[run_id] == W - 1))
+    return np.where(keep, rows, np.nan)
+
+
+def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float = 0.06,
+             smooth_cost_per_mm: float = 0.15, max_step_mm: float = 1.0,
+             jump_cost: float = 0.6, switch_cost: float = 0.4, refine_mm: float = 2.0,
+             min_run_mm: float = 1.2, trim_mm: float = 0.2, thick_correct: bool = False,
+             thick_level: float = 0.5, dp_row_mm: float = 0.25,
+             **score_params: Any) -> EdgeResult:
+    """Bone edge by dynamic programming across columns (Foroughi et al. 2007 style).
+
+    Parameters
+    ----------
+    image : (H, W) uint8; spacing_mm : (su, sv) mm per column / row.
+    tau : bone score at which bone and "no bone" cost the same (cost of bone = ``tau - score``).
+    smooth_cost_per_mm : cost per mm of row change between neighbouring columns.
+    max_step_mm : largest row change (mm) priced by ``smooth_cost_per_mm``; beyond it the jump
+        costs ``jump_cost`` whatever its size.
+    switch_cost : cost of entering or leaving the "no bone" state.
+    refine_mm : the path's rows snap to the echo peak within this distance, mm.
+    min_run_mm : detected runs narrower than this (lateral mm) are dropped.
+    trim_mm : lateral mm cut off both interior ends of each detected run: the lateral beam
+        width spreads a bone's echo beyond its end, where the surface really drops away.
+    dp_row_mm : the path is searched on rows pooled to about this axial spacing (at most the
+        image's), then refined at full resolution: a 2x pooling makes it ~4x faster for the same
+        edges.
+    thick_correct, thick_level : move echoes thicker than the frame's nominal echo toward
+        their top (see ``_refine_echo``; width measured at ``thick_level`` of the peak). Off by
+        default: on the twin benchmark it lowered recall (0.82 -> 0.73-0.80).
+    **score_params : passed to :func:`bone_score` (``sigma_u_mm``, ``sigma_v_mm``, ``gap_mm``,
+        ``shadow_mm``, ``above_mm``, ``bright_ref``, ``shadow_pow``).
+
+    Returns
+    -------
+    EdgeResult
+        ``debug``: the :func:`bone_score` maps and ``path_rows`` (W,) int (-1 = no bone).
+    """
+    img, su, sv = check_image(image, spacing_mm)
+    sc = bone_score(img, (su, sv), **score_params)
+    # the path is found on rows pooled to about ``dp_row_mm`` (the best score of each group of
+    # f rows), then placed on the best row of its group and refined on the echo at full resolution
+    H = img.shape[0]
+    f = max(1, int(round(dp_row_mm / sv)))
+    Hf = -(-H // f)
+    padded = np.zeros((Hf * f, img.shape[1]), np.float32)
+    padded[:H] = sc["score"]
+    best = padded[0::f].copy()
+    best_in_group = np.zeros(best.shape, np.int64)
+    for k in range(1, f):
+        row_k = padded[k::f]
+        better = row_k > best
+        best[better] = row_k[better]
+        best_in_group[better] = k
+    cost = (tau - best).astype(np.float64)
+    K = max(1, int(round(max_step_mm / (sv * f))))
+    step_cost = np.abs(np.arange(-K, K + 1)) * (sv * f) * smooth_cost_per_mm
+    coarse = viterbi(cost, K, step_cost, jump_cost, switch_cost)
+    cols = np.arange(len(coarse))
+    path = np.where(coarse >= 0, coarse * f + best_in_group[np.maximum(coarse, 0), cols], -1)
+    path = np.minimum(path, H - 1)
+    rows = _refine_echo(sc["smooth"], path, max(1, int(round(refine_mm / sv))),
+                        max(2, int(round(3.0 / sv))), thick_correct, level_frac=thick_level)
+    rows = _clean_runs(rows, int(round(min_run_mm / su)), max_step_mm / sv * 2,
+                       int(round(trim_mm / su)))
+    return make_result(rows, "dp", {**sc, "path_rows": path})

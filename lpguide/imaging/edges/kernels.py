@@ -1,0 +1,205 @@
+"""The ``dp`` method's compiled kernels (numba), each beside its numpy reference (tests check they
+agree): the per-pixel score combination, the persistent-shadow map, the Viterbi pass."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from lpguide.imaging.edges.common import window_sums
+
+
+@numba.njit(cache=True)
+def combine_compiled(Is: np.ndarray, max_below: np.ndarray, shadow: np.ndarray, bright_ref: float,
+                      shadow_pow: float):  # pragma: no cover - compiled
+    """``intensity = min(I / bright_ref, 1)``, ``last = clip(I / max(max_below, 1) - 1, 0, 1)``
+    and ``score = intensity * shadow ** shadow_pow * last``, in one pass."""
+    H, W = Is.shape
+    inten = np.empty((H, W), np.float32)
+    last = np.empty((H, W), np.float32)
+    score = np.empty((H, W), np.float32)
+    for v in range(H):
+        for u in range(W):
+            i = Is[v, u]
+            a = min(i / bright_ref, 1.0)
+            b = min(max(i / max(max_below[v, u], 1.0) - 1.0, 0.0), 1.0)
+            sh = shadow[v, u] if shadow_pow == 1.0 else shadow[v, u] ** shadow_pow
+            inten[v, u], last[v, u], score[v, u] = a, b, a * sh * b
+    return inten, last, score
+
+
+def shadow_numpy(Is: np.ndarray, g: int, nb: int, na: int, nd: int) -> np.ndarray:
+    """The shadow evidence of :func:`bone_score` per pixel (numpy reference).
+
+    ``clip(1 - below / above, 0, 1)`` with ``below`` the mean of ``Is`` over the ``nb`` rows from
+    ``g`` below the pixel and ``above`` the mean over the ``na`` rows ending ``g`` above it (0
+    where fewer than a quarter of those rows lie in the image: no evidence at the skin or the
+    bottom); times ``clip(1 - deep / above, 0, 1)``, ``deep`` the mean over the next ``nd`` rows
+    after the ``nb`` (bone's shadow persists; an anechoic pocket such as the CSF under the dura
+    is dark for a few mm only), where at least a quarter of those rows lie in the image.
+    """
+    H, W = Is.shape
+    csum = np.zeros((H + 1, W), np.float64)
+    np.cumsum(Is, axis=0, out=csum[1:])
+    v = np.arange(H)
+    s_b, c_b = window_sums(csum, v + g, v + g + nb)
+    s_a, c_a = window_sums(csum, v - g - na, v - g)
+    below = s_b / np.maximum(c_b, 1)
+    above = s_a / np.maximum(c_a, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        shadow = np.clip(1.0 - below / np.maximum(above, 1.0), 0.0, 1.0)
+    shadow = np.where((c_b >= nb // 4) & (c_a >= na // 4), shadow, 0.0)
+    if nd > 0:
+        s_d, c_d = window_sums(csum, v + g + nb, v + g + nb + nd)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            deep = np.clip(1.0 - (s_d / np.maximum(c_d, 1)) / np.maximum(above, 1.0), 0.0, 1.0)
+        shadow = shadow * np.where(c_d >= nd // 4, deep, 1.0)
+    return shadow.astype(np.float32)
+
+
+@numba.njit(cache=True)
+def shadow_compiled(Is: np.ndarray, g: int, nb: int, na: int,
+                     nd: int) -> np.ndarray:  # pragma: no cover - compiled
+    """:func:`_shadow_numpy` compiled (numba), row by row over the columns' cumulative sums."""
+    H, W = Is.shape
+    out = np.zeros((H, W), np.float32)
+    c = np.zeros((H + 1, W))
+    for v in range(H):
+        for u in range(W):
+            c[v + 1, u] = c[v, u] + Is[v, u]
+    for v in range(H):
+        lo_b, hi_b = min(max(v + g, 0), H), min(max(v + g + nb, 0), H)
+        lo_a, hi_a = min(max(v - g - na, 0), H), min(max(v - g, 0), H)
+        hi_b, hi_a = max(hi_b, lo_b), max(hi_a, lo_a)
+        n_b, n_a = hi_b - lo_b, hi_a - lo_a
+        if n_b < nb // 4 or n_a < na // 4:
+            continue
+        lo_d, hi_d = min(max(v + g + nb, 0), H), min(max(v + g + nb + nd, 0), H)
+        hi_d = max(hi_d, lo_d)
+        use_deep = nd > 0 and hi_d - lo_d >= nd // 4
+        for u in range(W):
+            below = (c[hi_b, u] - c[lo_b, u]) / max(n_b, 1)
+            above = max((c[hi_a, u] - c[lo_a, u]) / max(n_a, 1), 1.0)
+            sh = min(max(1.0 - below / above, 0.0), 1.0)
+            if use_deep:
+                deep = (c[hi_d, u] - c[lo_d, u]) / max(hi_d - lo_d, 1)
+                sh *= min(max(1.0 - deep / above, 0.0), 1.0)
+            out[v, u] = sh
+    return out
+
+
+@numba.njit(cache=True)
+def viterbi_compiled(cost: np.ndarray, K: int, step_cost: np.ndarray, jump_cost: float,
+                      switch_cost: float) -> np.ndarray:  # pragma: no cover - compiled
+    """:func:`_viterbi_numpy` compiled (numba), the same recursion and the same tie-breaking."""
+    H, W = cost.shape
+    D = cost[:, 0] + switch_cost
+    new = np.empty(H)
+    Dn = 0.0
+    back = np.empty((H, W), np.int32)
+    back_n = np.empty(W, np.int32)
+    back[:, 0] = -1
+    back_n[0] = -1
+    for u in range(1, W):
+        imin = 0
+        for v in range(1, H):
+            if D[v] < D[imin]:
+                imin = v
+        jump = D[imin] + jump_cost
+        from_n = Dn + switch_cost
+        for v in range(H):
+            best = 1e300
+            prev = -1
+            for j in range(2 * K + 1):
+                vv = v + j - K
+                if 0 <= vv < H:
+                    c = D[vv] + step_cost[j]
+                    if c < best:
+                        best, prev = c, vv
+            if jump < best:
+                best, prev = jump, imin
+            if from_n < best:
+                best, prev = from_n, -1
+            back[v, u] = prev
+            new[v] = best + cost[v, u]
+        leave_b = D[imin] + switch_cost
+        if Dn <= leave_b:
+            back_n[u] = -1
+        else:
+            back_n[u] = imin
+            Dn = leave_b
+        D[:] = new
+    path = np.full(W, -1, np.int64)
+    imin = 0
+    for v in range(1, H):
+        if D[v] < D[imin]:
+            imin = v
+    state = imin if D[imin] + switch_cost < Dn else -1
+    for u in range(W - 1, -1, -1):
+        path[u] = state
+        state = back[state, u] if state >= 0 else back_n[u]
+    return path
+
+
+def viterbi(cost: np.ndarray, K: int, step_cost: np.ndarray, jump_cost: float,
+             switch_cost: float) -> np.ndarray:
+    """Best path over columns of a (H, W) bone cost with a zero-cost "no bone" state.
+
+    Returns (W,) int rows, -1 where the path is in the "no bone" state. Runs the compiled
+    recursion (:func:`_viterbi_compiled`, ~1 ms for 1000 x 256); :func:`_viterbi_numpy` is the
+    same in numpy (one vectorised step per column), kept as the readable reference.
+    """
+    return viterbi_compiled(np.ascontiguousarray(cost, np.float64), int(K),
+                             np.ascontiguousarray(step_cost, np.float64), float(jump_cost),
+                             float(switch_cost))
+
+
+def viterbi_numpy(cost: np.ndarray, K: int, step_cost: np.ndarray, jump_cost: float,
+                   switch_cost: float) -> np.ndarray:
+    """Best path over columns of a (H, W) bone cost with a zero-cost "no bone" state (numpy).
+
+    Per column ``u`` and row ``v``: ``D[v] = cost[v, u] + min(D_prev[v + k] + step_cost[k]
+    (|k| <= K), min(D_prev) + jump_cost, D_none + switch_cost)``; the "no bone" state costs
+    nothing to stay in and ``switch_cost`` to enter or leave (also at the image borders).
+    Returns (W,) int rows, -1 where the path is in the "no bone" state.
+    """
+    H, W = cost.shape
+    offs = np.arange(-K, K + 1)
+    BIG = np.float64(1e18)
+    D = cost[:, 0].astype(np.float64) + switch_cost  # entering bone from "none" at the border
+    Dn = 0.0
+    back = np.empty((H, W), np.int32)  # previous row, or -1 = from "none"
+    back_n = np.empty(W, np.int32)  # previous row for the none state, -1 = from none
+    back[:, 0] = -1
+    back_n[0] = -1
+    rows = np.arange(H)
+    for u in range(1, W):
+        padded = np.full(H + 2 * K, BIG)
+        padded[K : K + H] = D
+        # cand[j, v] = D[v + offs[j]] + step_cost[j]
+        idx = rows[None, :] + (offs + K)[:, None]
+        cand = padded[idx] + step_cost[:, None]
+        j = np.argmin(cand, axis=0)
+        best = cand[j, rows]
+        prev = rows + offs[j]
+        imin = int(np.argmin(D))
+        jump = D[imin] + jump_cost
+        use_j = jump < best
+        best = np.where(use_j, jump, best)
+        prev = np.where(use_j, imin, prev)
+        from_n = Dn + switch_cost
+        use_n = from_n < best
+        best = np.where(use_n, from_n, best)
+        prev = np.where(use_n, -1, prev)
+        back[:, u] = prev
+        stay_n, leave_b = Dn, D[imin] + switch_cost
+        back_n[u] = -1 if stay_n <= leave_b else imin
+        Dn = min(stay_n, leave_b)
+        D = best + cost[:, u]
+    path = np.full(W, -1, np.int64)
+    imin = int(np.argmin(D))
+    state = imin if D[imin] + switch_cost < Dn else -1  # leaving bone at the border costs too
+    for u in range(W - 1, -1, -1):
+        path[u] = state
+        state = int(back[state, u]) if state >= 0 else int(back_n[u])
+    return path
