@@ -40,7 +40,7 @@ def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
     whole, and a folder that is not a previous run is never touched. ``scenario`` is a file or an
     already validated dict; ``extra_metrics(folder)`` may add keys from the finished run's files.
     """
-    from lpguide.evaluation import score
+    from lpguide.evaluation import score_run
     from lpguide.pipeline import process
     from sim.scenario import load_scenario, render_yaml
     from sim.session import scenario_inputs, simulate_scenario
@@ -54,7 +54,8 @@ def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
         (tmp / "scenario.yaml").write_text(render_yaml(s))
         sim = simulate_scenario(s, tmp / "dataset")
         summary = process(tmp / "dataset", tmp / "dataset" / "phantom", tmp / "results", cfg)
-        metrics = score(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom")
+        scores = score_run(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom")
+        metrics = scores.metrics
         metrics["simulate_s"] = sim["total_s"]
         metrics["n_warnings"] = len(summary.get("warnings") or [])
         if extra_metrics is not None:
@@ -64,7 +65,7 @@ def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
             from lpguide.report import write_report
 
             write_report(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom", metrics,
-                         tmp / "report.html")
+                         tmp / "report.html", per_frame=scores.per_frame)
     return metrics
 
 

@@ -23,7 +23,7 @@ Stages, each from its own module:
    plainly as not registered.
 
 Outputs in ``out``: ``us_cloud.pcd``, ``mri_bone.stl``, ``mri_skin.stl``, ``registration.json``,
-``safe_regions.json``, ``overlay/NNNNNN.png`` and ``estimates.npz`` (per dynamic frame:
+``safe_regions.json`` (summary) with ``safe_regions.npz`` (every path, exactly), ``overlay/NNNNNN.png`` and ``estimates.npz`` (per dynamic frame:
 ``world_T_mri_before`` / ``_tracked`` / ``_after`` = the maintained estimate as the frame
 arrived / after it / what the frame's guidance used, detected edge rows, gate status and reason,
 the drawn region mask, milliseconds in all and per stage). Overlays and masks are written to
@@ -54,6 +54,7 @@ from lpguide.guidance import (
     draw_overlay,
     precompute_safe_regions,
     project_regions,
+    save_regions,
 )
 from lpguide.imaging.edges import detect_edges
 from lpguide.integrity.tracking import (
@@ -477,6 +478,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         skin.export(tmp / "mri_skin.stl")
         (tmp / "safe_regions.json").write_text(
             dumps_json({k: r.summary() for k, r in guide.regions.items()}))
+        save_regions(guide.regions, tmp / "safe_regions.npz")  # exact, for scoring and replays
         summary = {
             # relative to this folder, so that a run stays readable when moved as a whole
             "dataset": os.path.relpath(Path(dataset).resolve(), out),

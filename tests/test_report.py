@@ -27,7 +27,7 @@ def run_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def report(run_dir):
     """RUN_DIR/report.html built by the module entry (``python -m lpguide.report RUN_DIR``)."""
-    from lpguide.report import main
+    from lpguide.report.__main__ import main
 
     (run_dir / "report.html").unlink(missing_ok=True)
     assert main([str(run_dir)]) == 0
@@ -104,13 +104,14 @@ def test_error_table_marks_targets():
     """The error table gives units from key names, the thesis' figures and pass/fail per target."""
     from pathlib import Path
 
-    from lpguide.report import _Run, _section_table
+    from lpguide.report.run import RunData
+    from lpguide.report.table import section_table
 
-    run = _Run(Path("nowhere"), Path("nowhere"), Path("nowhere"),
+    run = RunData(Path("nowhere"), Path("nowhere"), Path("nowhere"),
                {"iou_before_mean": 0.8, "tre_mm_median": 1.2, "tre_mm_p95": 3.5, "frame_ms_p95": None,
                 "rotation_error_deg": 0.1, "registration_s": 2.0, "tre_mm_per_target": {"L3/L4": 0.4},
                 "n_frames_dynamic": 8})
-    doc = _section_table(run)
+    doc = section_table(run)
     rows = {m[0]: m for m in re.findall(r"<code>([^<]+)</code></td><td class='num'>([^<]*)</td><td>([^<]*)</td>"
                                         r"<td class='num'>([^<]*)</td><td>([^<]*)</td><td class='[a-z]*'>([^<]*)</td>", doc)}
     assert rows["tre_mm_median"][2:] == ("mm", "", "≤ 1.5", "✔ pass")

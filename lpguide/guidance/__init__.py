@@ -19,7 +19,9 @@ from lpguide.guidance.regions import (
     SafeRegion,
     compute_safe_region,
     insertion_angles,
+    load_regions,
     precompute_safe_regions,
+    save_regions,
 )
 
 __all__ = [
@@ -35,9 +37,11 @@ __all__ = [
     "draw_overlay",
     "entry_in_image",
     "insertion_angles",
+    "load_regions",
     "path_in_world",
     "precompute_safe_regions",
     "project_region",
     "project_regions",
     "region_in_image",
+    "save_regions",
 ]

@@ -298,3 +298,31 @@ def precompute_safe_regions(
         k: compute_safe_region(bone_scene, skin_scene, t, k, skin_mesh=skin_mesh, **kwargs)
         for k, t in targets.items()
     }
+
+
+_ARRAY_FIELDS = ("target", "directions", "safe", "t_skin", "t_bone", "ends", "axis", "cone_axis",
+                 "recommended_direction", "recommended_entry")
+_NUMBER_FIELDS = ("clearance_mm", "max_angle_deg", "cone_half_angle_deg", "depth_mm",
+                  "cephalad_deg", "left_deg", "skin_angle_deg")
+
+
+def save_regions(regions: Mapping[str, SafeRegion], path) -> None:
+    """Every level's region, exactly (``.npz``: ``<level>/<field>`` arrays), so that scoring and a
+    live loop reuse them instead of casting the rays again."""
+    arrays = {}
+    for level, r in regions.items():
+        for f in _ARRAY_FIELDS:
+            arrays[f"{level}/{f}"] = np.asarray(getattr(r, f))
+        arrays[f"{level}/numbers"] = np.array([getattr(r, f) for f in _NUMBER_FIELDS], float)
+    np.savez_compressed(path, levels=np.array(list(regions), dtype=str), **arrays)
+
+
+def load_regions(path) -> dict[str, SafeRegion]:
+    """The regions :func:`save_regions` wrote."""
+    with np.load(path) as z:
+        out = {}
+        for level in z["levels"].tolist():
+            kw = {f: z[f"{level}/{f}"] for f in _ARRAY_FIELDS}
+            kw.update({f: float(v) for f, v in zip(_NUMBER_FIELDS, z[f"{level}/numbers"])})
+            out[level] = SafeRegion(level=level, **kw)
+    return out

@@ -1,0 +1,149 @@
+"""The metrics of one run (``metrics.json``), measured against the twin's truth sidecar.
+
+The pipeline's outputs (``registration.json``, ``estimates.npz``, ``safe_regions.npz``) are
+compared with the true ``world_T_mri(t)``, the true probe poses, the true bone surface per scan
+line and the planning targets. Metric keys carry their units and keep their meaning (README).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lpguide.calibration import world_T_image
+from lpguide.dataset import open_dataset
+from lpguide.evaluation.guidance import regions_of_run, score_guidance
+from lpguide.evaluation.iou import iou_arrays
+from lpguide.evaluation.truth import read_truth
+from lpguide.geometry.mesh_io import load_mesh
+from lpguide.geometry.raycast import MeshScene
+from lpguide.geometry.transforms import apply, invert, transform_error
+from lpguide.imaging.scoring import edge_scores
+from lpguide.landmarks import Landmarks
+from lpguide.session import session_calibration
+
+__all__ = ["Scores", "score", "score_run"]
+
+
+def score(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> dict:
+    """Metrics of one run (``results`` = the pipeline's output folder) against the truth."""
+    return score_run(dataset, results, mri_dir).metrics
+
+
+@dataclass
+class Scores:
+    """A run's scores: ``metrics`` (``metrics.json``) and ``per_frame`` arrays the report reuses
+    (``dynamic_rows`` and the IoU arrays of :func:`lpguide.evaluation.iou.iou_arrays`)."""
+
+    metrics: dict
+    per_frame: dict = field(default_factory=dict)
+
+
+def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> Scores:
+    """:func:`score`, with the per-frame arrays beside the metrics (each computed once)."""
+    from lpguide.pipeline import planning_paths
+
+    dataset, results = Path(dataset), Path(results)
+    ds = open_dataset(dataset)
+    truth = read_truth(dataset)
+    reg = json.loads((results / "registration.json").read_text())
+    with np.load(results / "estimates.npz") as z:
+        est = {k: z[k] for k in z.files}
+    lm = Landmarks.load(planning_paths(mri_dir)[1])
+    targets = lm.interspinous_targets
+    calib = session_calibration(ds)
+    spacing = calib.pixel_spacing_mm
+    w, h = calib.image_size_px
+    bone = MeshScene(load_mesh(results / "mri_bone.stl"))  # loaded once
+
+    T_reg = np.asarray(reg["world_T_mri"], float)
+    i_reg = int(est["registration_rows"][-1])
+    T_true_reg = truth.frames["world_T_mri"][i_reg]
+    rot_deg, trans_mm = transform_error(T_reg, T_true_reg)
+    names = sorted(targets)
+    P = np.array([targets[k] for k in names])
+    tre_reg = np.linalg.norm(apply(T_reg, P) - apply(T_true_reg, P), axis=1)
+
+    dyn = est["dynamic_rows"]
+    tre_dyn_before, tre_dyn_after = [], []
+    tre_img_before, tre_img_after = [], []
+    edge_est, edge_true = [], []
+    for j, i in enumerate(dyn):
+        Ttrue = truth.frames["world_T_mri"][i]
+        # "before" = the global registration alone (the thesis' baseline); "after" = the carried
+        # estimate once this frame's local optimisation has run
+        stages = (("before", T_reg), ("after", est["world_T_mri_after"][j]))
+        # in world: the maintained estimate (6dof mode: without the frame's in-plane view)
+        kept = est.get("world_T_mri_tracked", est["world_T_mri_after"])[j]
+        for T, acc in zip((T_reg, kept), (tre_dyn_before, tre_dyn_after)):
+            acc.append(np.linalg.norm(apply(T, P) - apply(Ttrue, P), axis=1))
+        # where the targets land in this frame's image (what the overlay shows): through the
+        # tracked pose with the estimate, against the true pose with the true world_T_mri
+        if not ds.occluded[i].any():
+            wTi_est = world_T_image(ds.positions_mm[i], calib)
+            p_true = apply(invert(truth.world_T_image(i, calib.probetip_T_image)) @ Ttrue, P)
+            for (_, T), acc in zip(stages, (tre_img_before, tre_img_after)):
+                acc.append(np.linalg.norm(apply(invert(wTi_est) @ T, P) - p_true, axis=1))
+        edge_est.append(est["edge_rows"][j])
+        edge_true.append(truth.rows_on_image(i, spacing, w))
+    ious = iou_arrays(ds, est, T_reg, bone, calib, truth)
+    guidance = score_guidance(ds, est, truth, regions_of_run(results, bone, targets), calib)
+    es = edge_scores(np.stack(edge_est), np.stack(edge_true), spacing) if edge_est else {}
+    after = np.concatenate(tre_dyn_after) if tre_dyn_after else np.array([np.nan])
+    before = np.concatenate(tre_dyn_before) if tre_dyn_before else np.array([np.nan])
+    ms = est["frame_ms"]
+
+    def r(x, nd=4):
+        return None if x is None or not np.isfinite(x) else round(float(x), nd)
+
+    def mean_scored(a):  # over the frames scored (occluded ones are NaN)
+        a = a[np.isfinite(a)]
+        return r(np.mean(a)) if len(a) else None
+
+    metrics = {
+        "iou_before_mean": mean_scored(ious["iou_before"]),
+        "iou_after_mean": mean_scored(ious["iou_after"]),
+        "iou_truth_before_mean": mean_scored(ious["iou_truth_before"]),
+        "iou_truth_after_mean": mean_scored(ious["iou_truth_after"]),
+        "tre_mm_median": r(np.median(tre_reg)),
+        "tre_mm_p95": r(np.percentile(tre_reg, 95)),
+        "tre_mm_per_target": {k: r(v) for k, v in zip(names, tre_reg)},
+        "tre_mm_median_dynamic_before_local": r(np.median(before)),
+        "tre_mm_median_after_local": r(np.median(after)),
+        "tre_mm_p95_after_local": r(np.percentile(after, 95)),
+        **_image_tre(tre_img_before, tre_img_after, r),
+        "rotation_error_deg": r(rot_deg),
+        "translation_error_mm": r(trans_mm),
+        "registration_fitness": r(reg["fitness"]),
+        "registration_inlier_rmse_mm": r(reg["inlier_rmse_mm"]),
+        "edge_error_mm_mean": r(es.get("edge_error_mm_mean")),
+        "edge_recall": r(es.get("edge_recall")),
+        "edge_precision": r(es.get("edge_precision")),
+        "edge_error_mm_median": r(es.get("edge_error_mm_median")),
+        "edge_recall_facing": r(es.get("edge_recall_facing")),
+        "edge_error_mm_axial_mean": r(es.get("edge_error_mm_axial_mean")),
+        "frame_ms_p50": r(np.nanmedian(ms), 2) if len(ms) else None,
+        "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
+        "registration_s": r(reg["registration_s"], 3),
+        **guidance,
+        "n_frames_dynamic": int(len(dyn)),
+        "n_frames_registration": int(len(est["registration_rows"])),
+    }
+    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious})
+
+
+
+
+def _image_tre(before: list, after: list, r) -> dict:
+    """Target error in the image frame (mm), before and after the local optimisation."""
+    out = {}
+    for name, acc in (("before_local", before), ("after_local", after)):
+        a = np.concatenate(acc) if acc else np.array([np.nan])
+        out[f"tre_image_mm_median_{name}"] = r(np.median(a))
+        out[f"tre_image_mm_p95_{name}"] = r(np.percentile(a, 95))
+    return out
+
+

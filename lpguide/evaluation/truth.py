@@ -1,0 +1,86 @@
+"""The twin's truth sidecar (``DATASET/truth/``), read in one place: only scoring and the report's
+true-edge drawing read it, never the pipeline."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lpguide.errors import InputError
+
+__all__ = ["Truth", "find_truth", "read_truth", "truth_rows_on_image_grid"]
+
+
+def truth_rows_on_image_grid(rows_sim: np.ndarray, sim_spacing: tuple[float, float],
+                             image_spacing: tuple[float, float], width: int) -> np.ndarray:
+    """Resample the simulator's per-line truth rows onto the cropped image's columns and rows."""
+    su_s, sv_s = sim_spacing
+    su, sv = image_spacing
+    x = np.arange(width) * su / su_s  # fractional simulator line of each image column
+    k0 = np.clip(np.floor(x).astype(int), 0, len(rows_sim) - 1)
+    k1 = np.clip(k0 + 1, 0, len(rows_sim) - 1)
+    f = x - np.floor(x)
+    a, b = rows_sim[k0], rows_sim[k1]
+    r = np.where(np.isfinite(a) & np.isfinite(b), (1 - f) * a + f * b, np.where(f < 0.5, a, b))
+    return r * sv_s / sv
+
+
+@dataclass
+class Truth:
+    """What the twin knows about a dataset, per frame (index = dataset row) and per run.
+
+    Attributes
+    ----------
+    dataset : the dataset folder.
+    frames : ``frames.npz``: ``world_T_mri``, ``mri_T_probetip``, ``world_T_probetip`` (N, 4, 4),
+        ``bone_surface_px`` (N, lines) simulator rows, packed ``bone_mask`` / ``shadow_mask``,
+        ``tags``, ``time_s``.
+    meta : ``truth.json`` (seeds, motion, trajectory, ultrasound settings, B-mode spacing).
+    """
+
+    dataset: Path
+    frames: dict
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def sim_spacing(self) -> tuple[float, float]:
+        """The simulator's B-mode pixel spacing (mm per line, per sample)."""
+        return tuple(self.meta["bmode_pixel_spacing_mm"])
+
+    def rows_on_image(self, i: int, image_spacing: tuple[float, float], width: int) -> np.ndarray:
+        """The true bone surface row per column of the pipeline's image, for dataset row ``i``."""
+        return truth_rows_on_image_grid(self.frames["bone_surface_px"][i], self.sim_spacing,
+                                        image_spacing, width)
+
+    def world_T_image(self, i: int, probetip_T_image: np.ndarray) -> np.ndarray:
+        """The true pose of row ``i``'s image (true probe pose @ the calibration)."""
+        return self.frames["world_T_probetip"][i] @ probetip_T_image
+
+    @property
+    def bone_mesh_path(self) -> Path:
+        """The phantom's true bone surface (STL, mri frame)."""
+        for p in (self.dataset / "truth" / "bone.stl", self.dataset / "phantom" / "bone.stl"):
+            if p.is_file():
+                return p
+        raise InputError(self.dataset / "truth", "no true bone mesh (truth/bone.stl or phantom/bone.stl)")
+
+
+def find_truth(dataset: str | Path) -> Truth | None:
+    """The dataset's truth sidecar, or None (a real recording has none)."""
+    folder = Path(dataset) / "truth"
+    if not (folder / "frames.npz").is_file() or not (folder / "truth.json").is_file():
+        return None
+    with np.load(folder / "frames.npz") as z:
+        frames = {k: z[k] for k in z.files}
+    return Truth(Path(dataset), frames, json.loads((folder / "truth.json").read_text()))
+
+
+def read_truth(dataset: str | Path) -> Truth:
+    """The dataset's truth sidecar (:class:`InputError` when there is none)."""
+    t = find_truth(dataset)
+    if t is None:
+        raise InputError(Path(dataset) / "truth", "no truth sidecar (only simulated datasets can be scored)")
+    return t

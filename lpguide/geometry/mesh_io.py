@@ -1,0 +1,34 @@
+"""Reading meshes the project wrote, quickly: triangles as stored, vertices not merged.
+
+:func:`trimesh.load` wraps a file in a scene and copies it (about 2 s for the 1.5 M-face bone
+surface of the default MRI); trimesh's own STL parser alone reads it in 0.2 s. Ray casting, point
+sampling and drawing need the triangles only, not merged vertices.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import trimesh
+
+from lpguide.errors import InputError
+
+__all__ = ["load_mesh"]
+
+
+def load_mesh(path: str | Path) -> trimesh.Trimesh:
+    """A mesh file as an unprocessed :class:`trimesh.Trimesh` (STL by trimesh's STL parser, other
+    formats by :func:`trimesh.load`); a one-line :class:`InputError` when it cannot be read."""
+    from trimesh.exchange.stl import load_stl
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such mesh file")
+    try:
+        if path.suffix.lower() == ".stl":
+            with path.open("rb") as f:
+                d = load_stl(f)
+            return trimesh.Trimesh(vertices=d["vertices"], faces=d["faces"], process=False)
+        return trimesh.load(path, force="mesh", process=False)
+    except Exception as err:  # a corrupt file: name it
+        raise InputError(path, f"cannot read the mesh ({type(err).__name__}: {err})") from None
