@@ -442,11 +442,38 @@ def open_dataset(path: str | Path) -> Dataset:
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise InputError(path / SESSION_JSON, "'marker_names' missing or not a list of names")
     marker_names = tuple(names)
-    m = len(marker_names)
     images_dir = path / IMAGES_DIR
     if not images_dir.is_dir():
         raise InputError(images_dir, "missing images folder")
     csv_path = path / POSES_CSV
+    warnings: list[str] = []
+    rows, col, n_fields = _read_csv_rows(csv_path, len(marker_names), warnings)
+    cols = _parse_rows(rows, col, n_fields, len(marker_names), csv_path)
+    _check_order(cols, csv_path)
+    _check_images(path, images_dir, cols["image_files"], csv_path, warnings)
+    arrays = {k: v for k, v in cols.items() if k != "image_files"}
+    for a in arrays.values():
+        a.setflags(write=False)
+    return Dataset(
+        path=path,
+        session=session,
+        marker_names=marker_names,
+        frame=arrays["frame"],
+        image_files=tuple(cols["image_files"]),
+        image_time_s=arrays["image_time_s"],
+        pose_time_s=arrays["pose_time_s"],
+        tracker_frame=arrays["tracker_frame"],
+        positions_mm=arrays["positions_mm"],
+        occluded=arrays["occluded"],
+        warnings=tuple(warnings),
+    )
+
+
+def _read_csv_rows(csv_path: Path, m: int,
+                   warnings: list[str]) -> tuple[list[list[str]], dict[str, int], int]:
+    """``poses.csv``'s data rows, the index of every expected column and the header's field count
+    (a last row without its newline, cut short by a crash, is dropped with a warning; extra
+    columns too)."""
     try:
         with open(csv_path, newline="") as fh:
             text = fh.read()
@@ -454,8 +481,6 @@ def open_dataset(path: str | Path) -> Dataset:
         raise InputError(csv_path, "missing (not a recorded dataset?)") from None
     except OSError as err:
         raise InputError(csv_path, f"cannot read ({err.strerror})") from None
-
-    warnings: list[str] = []
     lines = text.split("\n")
     if lines and lines[-1] == "":
         lines.pop()
@@ -467,28 +492,30 @@ def open_dataset(path: str | Path) -> Dataset:
     rows = list(csv.reader(lines))
     header = [h.strip() for h in rows[0]]
     expected = csv_columns(m)
-    for col in expected:
-        if col not in header:
+    for name in expected:
+        if name not in header:
             raise InputError(
-                csv_path, f"header line 1: missing column {col!r} (expected: {','.join(expected)})"
+                csv_path, f"header line 1: missing column {name!r} (expected: {','.join(expected)})"
             )
     extra = [h for h in header if h not in expected]
     if extra:
         warnings.append(f"{POSES_CSV}: extra columns ignored: {', '.join(extra)}")
-    col = {name: header.index(name) for name in expected}
+    return rows[1:], {name: header.index(name) for name in expected}, len(header)
 
-    n = len(rows) - 1
-    frame = np.empty(n, dtype=np.int64)
-    image_files: list[str] = []
-    image_time = np.empty(n)
-    pose_time = np.empty(n)
-    tracker = np.empty(n, dtype=np.int64)
-    positions = np.full((n, m, 3), np.nan)
-    occluded = np.ones((n, m), dtype=bool)
-    for r, row in enumerate(rows[1:]):
+
+def _parse_rows(rows: list[list[str]], col: dict[str, int], n_fields: int, m: int,
+                csv_path: Path) -> dict:
+    """The rows as arrays (one-line errors naming the line and the column)."""
+    n = len(rows)
+    out = {
+        "frame": np.empty(n, dtype=np.int64), "image_files": [], "image_time_s": np.empty(n),
+        "pose_time_s": np.empty(n), "tracker_frame": np.empty(n, dtype=np.int64),
+        "positions_mm": np.full((n, m, 3), np.nan), "occluded": np.ones((n, m), dtype=bool),
+    }
+    for r, row in enumerate(rows):
         line = r + 2
-        if len(row) < len(header):
-            raise InputError(csv_path, f"line {line}: {len(row)} fields, expected {len(header)}")
+        if len(row) < n_fields:
+            raise InputError(csv_path, f"line {line}: {len(row)} fields, expected {n_fields}")
 
         def cell(name: str, row=row) -> str:
             return row[col[name]]
@@ -496,20 +523,20 @@ def open_dataset(path: str | Path) -> Dataset:
         def where(name: str, line=line) -> str:
             return f"line {line} column {name}"
 
-        frame[r] = _parse_int(cell("frame"), where("frame"), csv_path, allow_empty=False)
+        out["frame"][r] = _parse_int(cell("frame"), where("frame"), csv_path, allow_empty=False)
         image_file = cell("image_file").strip()
         if not image_file:
             raise InputError(csv_path, f"{where('image_file')}: empty")
-        image_files.append(image_file)
-        image_time[r] = _parse_float(
+        out["image_files"].append(image_file)
+        out["image_time_s"][r] = _parse_float(
             cell("image_time_s"), where("image_time_s"), csv_path, allow_empty=False
         )
-        pose_time[r] = _parse_float(
+        pose_time = out["pose_time_s"][r] = _parse_float(
             cell("pose_time_s"), where("pose_time_s"), csv_path, allow_empty=True
         )
         tf = _parse_int(cell("tracker_frame"), where("tracker_frame"), csv_path, allow_empty=True)
-        tracker[r] = -1 if tf is None else tf
-        if (tf is None) != math.isnan(pose_time[r]):
+        out["tracker_frame"][r] = -1 if tf is None else tf
+        if (tf is None) != math.isnan(pose_time):
             raise InputError(
                 csv_path,
                 f"line {line}: pose_time_s and tracker_frame must be both empty or both set",
@@ -530,22 +557,31 @@ def open_dataset(path: str | Path) -> Dataset:
                     raise InputError(
                         csv_path, f"{where(occ_name)}: marker visible but the row has no pose"
                     )
-                positions[r, i - 1] = xyz
-                occluded[r, i - 1] = False
+                out["positions_mm"][r, i - 1] = xyz
+                out["occluded"][r, i - 1] = False
+    return out
 
-    for r in range(1, n):
+
+def _check_order(cols: dict, csv_path: Path) -> None:
+    """Frame numbers and image times strictly increase; pose times never go back."""
+    frame, image_time = cols["frame"], cols["image_time_s"]
+    for r in range(1, len(frame)):
         if frame[r] <= frame[r - 1]:
             raise InputError(csv_path, f"line {r + 2} column frame: {frame[r]} does not increase")
         if image_time[r] <= image_time[r - 1]:
             raise InputError(
                 csv_path, f"line {r + 2} column image_time_s: {image_time[r]!r} does not increase"
             )
-    posed = np.flatnonzero(tracker >= 0)
-    bad = np.flatnonzero(np.diff(pose_time[posed]) < 0)
+    posed = np.flatnonzero(cols["tracker_frame"] >= 0)
+    bad = np.flatnonzero(np.diff(cols["pose_time_s"][posed]) < 0)
     if bad.size:
         r = int(posed[bad[0] + 1])
         raise InputError(csv_path, f"line {r + 2} column pose_time_s: goes back in time")
 
+
+def _check_images(path: Path, images_dir: Path, image_files: list[str], csv_path: Path,
+                  warnings: list[str]) -> None:
+    """Every row's image exists; images without a row and temporaries are noted (a killed recording)."""
     listed = set()
     for r, f in enumerate(image_files):
         p = path / f
@@ -559,27 +595,12 @@ def open_dataset(path: str | Path) -> Dataset:
             f"{len(orphans)} image(s) without a row ignored (frame in flight of an interrupted "
             f"recording?): {', '.join(orphans[:5])}"
         )
-    temps = sorted(p.name for p in images_dir.iterdir() if p.name.startswith(".") and ".partial-" in p.name)
+    temps = sorted(p.name for p in images_dir.iterdir()
+                   if p.name.startswith(".") and ".partial-" in p.name)
     if temps:
         warnings.append(
             f"{len(temps)} unfinished temporary image(s) ignored: {', '.join(temps[:5])}"
         )
-
-    for a in (frame, image_time, pose_time, tracker, positions, occluded):
-        a.setflags(write=False)
-    return Dataset(
-        path=path,
-        session=session,
-        marker_names=marker_names,
-        frame=frame,
-        image_files=tuple(image_files),
-        image_time_s=image_time,
-        pose_time_s=pose_time,
-        tracker_frame=tracker,
-        positions_mm=positions,
-        occluded=occluded,
-        warnings=tuple(warnings),
-    )
 
 
 # --------------------------------------------------------------------------------------------------

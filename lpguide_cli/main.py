@@ -169,15 +169,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rebuild the table, plots and report from the runs already in OUT")
 
     bn = sub.add_parser(
-        "bench", help="benchmarks: simulator, per-frame guidance, registration, each beside a baseline",
-        description="Time the simulator (frames/s), the per-frame guidance (Algorithm 2, p50/p95) "
-                    "and the registration, each beside a baseline measured in the same run; "
-                    "print a table and write JSON. Timings are reported, never asserted.")
+        "bench", help="the benchmark suite: each figure beside a baseline from the same run",
+        description="The benchmark suite (experiments/bench): by default the simulator (frames/s and "
+                    "stages), the per-frame guidance (Algorithm 2, p50/p95), the registration and "
+                    "the nearest-neighbour search, each beside a baseline measured in the same run; "
+                    "with --only or --all also edges, plus, realism, foundation, memory. Prints a "
+                    "table and merges the results into benchmarks/results/bench.json. Timings are "
+                    "reported, never asserted.")
     bn.add_argument("--quick", action="store_true", help="fewer frames and repeats (under a minute)")
     bn.add_argument("--out", type=Path, default=None,
                     help="JSON file to write (default benchmarks/results/bench.json)")
     bn.add_argument("--only", default=None, metavar="NAME,...",
-                    help="run only these benchmarks (sim, guidance, registration, nn)")
+                    help="run these benchmarks (sim, guidance, registration, nn: the default set; "
+                         "edges, plus, realism, foundation, memory)")
+    bn.add_argument("--all", action="store_true", help="run every benchmark (tens of minutes)")
+    bn.add_argument("--pictures", action="store_true",
+                    help="also redraw the pictures in docs/ (edges, plus, realism)")
     bn.add_argument("--seed", type=int, default=0, help="seed of the simulated frames (default 0)")
     return p
 
@@ -366,7 +373,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from experiments.bench import bench_command, format_table
 
-    rows, doc, out = bench_command(args.only, args.quick, args.seed, args.out, say=_say)
+    rows, doc, out = bench_command(args.only, args.quick, args.seed, args.out, run_all=args.all,
+                                   pictures=args.pictures, say=_say)
     print(format_table(rows))
     print(f"written {out} ({doc['total_s']:.0f} s)")
     return 0

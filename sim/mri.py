@@ -416,24 +416,59 @@ def synthesize_mri(
         _check_watertight(phantom.name, f"bones/{lab}", phantom.bones[lab])
 
     t0 = time.perf_counter()
-    mri_T_voxel, (ni, nj, nk) = mri_geometry(phantom, spacing=spacing, margin_mm=margin_mm,
-                                             orientation=orientation, fov_box=fov_box)
-    strides = _strides(float(min(spacing[0], spacing[1])))
-    tissue = _NarrowBandSDF(phantom.tissue, mri_T_voxel)
-    sac = _NarrowBandSDF(phantom.dural_sac, mri_T_voxel)
-    bones = [_NarrowBandSDF(phantom.bones[lab], mri_T_voxel) for lab in phantom.levels]
+    mri_T_voxel, shape = mri_geometry(phantom, spacing=spacing, margin_mm=margin_mm,
+                                      orientation=orientation, fov_box=fov_box)
     coef = _bias_coefficients(seed)
-    coef32 = coef.astype(np.float32)
-    rng = np.random.default_rng([seed, 2])
-    air, csf, soft, bone = (np.float32(ints[k]) for k in ("air", "csf", "soft_tissue", "bone"))
-    sigma = np.float32(noise_sigma)
-    half = w / 2.0
-    big = np.float32(1e6)
-    uu = (2.0 * np.arange(ni) / max(ni - 1, 1) - 1.0).astype(np.float32)[None, :]
-    vv = (2.0 * np.arange(nj) / max(nj - 1, 1) - 1.0).astype(np.float32)[:, None]
-    timing = {"distance_s": 0.0, "compose_s": 0.0}
+    slices = _Slices(phantom, mri_T_voxel, shape, spacing, ints, w, bias_field, coef, noise_sigma,
+                     seed, exact_skin)
+    window_lo, window_hi = ints["air"], ints["bone"] * (1 + abs(bias_field))
+    with atomic_output_dir(Path(out_dir), "mri-cache") as tmp:
+        files = write_dicom_series(
+            tmp / "dicom", iter(slices), mri_T_voxel,
+            series_description=f"T1 synthetic MRI ({phantom.name})",
+            n_slices=shape[2], uid_seed=f"lpguide-mri:{phantom.name}:{seed}:{_key(phantom, params)}",
+            window=((window_lo + window_hi) / 2.0, window_hi - window_lo),
+            patient_name=f"Twin^{phantom.name}", patient_id=f"TWIN-{phantom.name}"[:64],
+            progress=progress,
+        )
+        info = _mri_info(phantom, params, ints, w, mri_T_voxel, shape, len(files), coef, bias_field,
+                         noise_sigma, time.perf_counter() - t0, slices)
+        (tmp / "mri.json").write_text(json.dumps(info, indent=2, default=to_jsonable) + "\n")
+    return Path(out_dir) / "dicom"
 
-    def paste(dst: np.ndarray, got, reduce_min: bool) -> None:
+
+class _Slices:
+    """The volume's axial slices ``[j, i]``, composed one at a time (what
+    :func:`~lpguide.mri.dicom_io.write_dicom_series` consumes): exact narrow-band distances to
+    the tissue block, the dural sac and the bones, partial-volume ramps, the bias field and
+    Rician noise. Iterate once."""
+
+    def __init__(self, phantom: Phantom, mri_T_voxel: np.ndarray, shape: tuple[int, int, int],
+                 spacing, ints: dict, w: float, bias_field: float, coef: np.ndarray,
+                 noise_sigma: float, seed: int, exact_skin: bool):
+        self.shape = shape
+        ni, nj, _ = shape
+        self.strides = _strides(float(min(spacing[0], spacing[1])))
+        self.tissue = _NarrowBandSDF(phantom.tissue, mri_T_voxel)
+        self.sac = _NarrowBandSDF(phantom.dural_sac, mri_T_voxel)
+        self.bones = [_NarrowBandSDF(phantom.bones[lab], mri_T_voxel) for lab in phantom.levels]
+        self.coef32 = coef.astype(np.float32)
+        self.rng = np.random.default_rng([seed, 2])
+        self.air, self.csf, self.soft, self.bone = (np.float32(ints[k]) for k in
+                                                    ("air", "csf", "soft_tissue", "bone"))
+        self.sigma = np.float32(noise_sigma)
+        self.w, self.half, self.bias_field, self.exact_skin = w, w / 2.0, bias_field, exact_skin
+        self.uu = (2.0 * np.arange(ni) / max(ni - 1, 1) - 1.0).astype(np.float32)[None, :]
+        self.vv = (2.0 * np.arange(nj) / max(nj - 1, 1) - 1.0).astype(np.float32)[:, None]
+        self.timing = {"distance_s": 0.0, "compose_s": 0.0}
+
+    @property
+    def n_exact(self) -> int:
+        """Exact distance queries made so far (all meshes)."""
+        return int(sum(s.n_exact for s in [self.tissue, self.sac, *self.bones]))
+
+    @staticmethod
+    def _paste(dst: np.ndarray, got, reduce_min: bool) -> None:
         if got is None:
             return
         j0, i0, vals = got
@@ -443,88 +478,92 @@ def synthesize_mri(
         else:
             sub[...] = vals
 
-    def slices() -> Iterator[np.ndarray]:
-        for k in range(nk):
+    def _distances(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distances (clipped to the narrow bands) to the tissue, the sac and the bones."""
+        ni, nj, _ = self.shape
+        big, half, w = np.float32(1e6), self.half, self.w
+        vt = np.full((nj, ni), big, np.float32)
+        self._paste(vt, self.tissue.slice_values(k, (nj, ni), half, self.strides,
+                                                 interpolate_last=not self.exact_skin), False)
+        vc = np.full((nj, ni), big, np.float32)
+        self._paste(vc, self.sac.slice_values(k, (nj, ni), half, self.strides), False)
+        fc = _ramp(vc, w)
+        # bones: exact out to w (not w/2) where CSF is present, for the soft-tissue sleeve
+        band_b = np.where(fc > 0, np.float32(w), np.float32(half))
+        vb = np.full((nj, ni), big, np.float32)
+        for b in self.bones:
+            self._paste(vb, b.slice_values(k, (nj, ni), band_b, self.strides), True)
+        return vt, fc, vb
+
+    def _compose(self, k: int, vt: np.ndarray, fc: np.ndarray, vb: np.ndarray) -> np.ndarray:
+        """Intensities from the ramps, then the bias field and the Rician noise."""
+        ni, nj, nk = self.shape
+        w, half = self.w, self.half
+        ft = _ramp(vt, w)
+        fb = _ramp(vb, w)
+        g = np.clip((vb - np.float32(half)) / np.float32(half), 0.0, 1.0)
+        sig = self.soft + g * fc * (self.csf - self.soft)
+        sig += fb * (self.bone - sig)
+        sig = self.air + ft * (sig - self.air)
+        if self.bias_field:
+            wk = np.float32(2.0 * k / max(nk - 1, 1) - 1.0)
+            sig *= np.float32(1.0) + np.float32(self.bias_field) * _poly(self.coef32, self.uu, self.vv, wk)
+        if self.sigma > 0:
+            n1 = self.rng.standard_normal((nj, ni), dtype=np.float32)
+            n2 = self.rng.standard_normal((nj, ni), dtype=np.float32)
+            sig = np.sqrt((sig + self.sigma * n1) ** 2 + (self.sigma * n2) ** 2)
+        return sig
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        for k in range(self.shape[2]):
             ta = time.perf_counter()
-            vt = np.full((nj, ni), big, np.float32)
-            paste(vt, tissue.slice_values(k, (nj, ni), half, strides,
-                                                 interpolate_last=not exact_skin), False)
-            vc = np.full((nj, ni), big, np.float32)
-            paste(vc, sac.slice_values(k, (nj, ni), half, strides), False)
-            fc = _ramp(vc, w)
-            # bones: exact out to w (not w/2) where CSF is present, for the soft-tissue sleeve
-            band_b = np.where(fc > 0, np.float32(w), np.float32(half))
-            vb = np.full((nj, ni), big, np.float32)
-            for b in bones:
-                paste(vb, b.slice_values(k, (nj, ni), band_b, strides), True)
+            vt, fc, vb = self._distances(k)
             tb = time.perf_counter()
-            ft = _ramp(vt, w)
-            fb = _ramp(vb, w)
-            g = np.clip((vb - np.float32(half)) / np.float32(half), 0.0, 1.0)
-            sig = soft + g * fc * (csf - soft)
-            sig += fb * (bone - sig)
-            sig = air + ft * (sig - air)
-            if bias_field:
-                wk = np.float32(2.0 * k / max(nk - 1, 1) - 1.0)
-                sig *= np.float32(1.0) + np.float32(bias_field) * _poly(coef32, uu, vv, wk)
-            if sigma > 0:
-                n1 = rng.standard_normal((nj, ni), dtype=np.float32)
-                n2 = rng.standard_normal((nj, ni), dtype=np.float32)
-                sig = np.sqrt((sig + sigma * n1) ** 2 + (sigma * n2) ** 2)
+            sig = self._compose(k, vt, fc, vb)
             tc = time.perf_counter()
-            timing["distance_s"] += tb - ta
-            timing["compose_s"] += tc - tb
+            self.timing["distance_s"] += tb - ta
+            self.timing["compose_s"] += tc - tb
             yield sig
 
-    out_dir = Path(out_dir)
-    levels = list(phantom.levels)
-    window_lo, window_hi = ints["air"], ints["bone"] * (1 + abs(bias_field))
-    with atomic_output_dir(out_dir, "mri-cache") as tmp:
-        files = write_dicom_series(
-            tmp / "dicom", slices(), mri_T_voxel,
-            series_description=f"T1 synthetic MRI ({phantom.name})",
-            n_slices=nk, uid_seed=f"lpguide-mri:{phantom.name}:{seed}:{_key(phantom, params)}",
-            window=((window_lo + window_hi) / 2.0, window_hi - window_lo),
-            patient_name=f"Twin^{phantom.name}", patient_id=f"TWIN-{phantom.name}"[:64],
-            progress=progress,
-        )
-        elapsed = time.perf_counter() - t0
-        info = {
-            "what": "synthetic T1-weighted MRI of a phantom (truth for scoring; the pipeline must not read this)",
-            "frame": "mri (DICOM LPS)",
-            "units": "mm",
-            "code_version": MRI_CODE_VERSION,
-            "phantom": {"name": phantom.name, "params": phantom.params, "levels": levels},
-            "params": params,
-            "series_dir": "dicom",
-            "n_files": len(files),
-            "mri_T_voxel": mri_T_voxel.tolist(),
-            "shape_ijk": [ni, nj, nk],
-            "intensity_model": {
-                "classes": ints,
-                "bone_surface_level": (ints["soft_tissue"] + ints["bone"]) / 2.0,
-                "partial_volume": "linear ramp of exact signed distance, f = clip(1/2 - d/w, 0, 1)",
-                "ramp_mm": w,
-                "soft_tissue_sleeve_mm": half,
-                "composition": "I = air + f_tissue*(I_in - air); I_in = soft + g*f_csf*(csf - soft); "
-                               "I_in += f_bone*(bone - I_in); g = clip((d_bone - w/2)/(w/2), 0, 1)",
-            },
-            "bias_field": {
-                "model": "1 + amplitude * p(u, v, w), p quadratic in normalised grid coords "
-                         "u = 2i/(ni-1)-1, v = 2j/(nj-1)-1, w = 2k/(nk-1)-1; max |p| = 1 on the cube",
-                "amplitude": float(bias_field),
-                "terms": ["u", "v", "w", "u^2", "v^2", "w^2", "uv", "uw", "vw"],
-                "coefficients": coef.tolist(),
-            },
-            "noise": {"model": "rician: |I + n1 + i*n2|, n1, n2 ~ N(0, sigma^2)",
-                      "sigma": float(noise_sigma)},
-            "timings_s": {"total": round(elapsed, 3),
-                          "distance": round(timing["distance_s"], 3),
-                          "compose_noise": round(timing["compose_s"], 3)},
-            "exact_distance_queries": int(sum(s.n_exact for s in [tissue, sac, *bones])),
-        }
-        (tmp / "mri.json").write_text(json.dumps(info, indent=2, default=to_jsonable) + "\n")
-    return out_dir / "dicom"
+
+def _mri_info(phantom: Phantom, params: dict, ints: dict, w: float, mri_T_voxel: np.ndarray,
+              shape: tuple[int, int, int], n_files: int, coef: np.ndarray, bias_field: float,
+              noise_sigma: float, elapsed: float, slices: _Slices) -> dict:
+    """``mri.json``: every parameter, the true intensity classes, the noise and bias models."""
+    return {
+        "what": "synthetic T1-weighted MRI of a phantom (truth for scoring; the pipeline must not read this)",
+        "frame": "mri (DICOM LPS)",
+        "units": "mm",
+        "code_version": MRI_CODE_VERSION,
+        "phantom": {"name": phantom.name, "params": phantom.params, "levels": list(phantom.levels)},
+        "params": params,
+        "series_dir": "dicom",
+        "n_files": n_files,
+        "mri_T_voxel": mri_T_voxel.tolist(),
+        "shape_ijk": list(shape),
+        "intensity_model": {
+            "classes": ints,
+            "bone_surface_level": (ints["soft_tissue"] + ints["bone"]) / 2.0,
+            "partial_volume": "linear ramp of exact signed distance, f = clip(1/2 - d/w, 0, 1)",
+            "ramp_mm": w,
+            "soft_tissue_sleeve_mm": w / 2.0,
+            "composition": "I = air + f_tissue*(I_in - air); I_in = soft + g*f_csf*(csf - soft); "
+                           "I_in += f_bone*(bone - I_in); g = clip((d_bone - w/2)/(w/2), 0, 1)",
+        },
+        "bias_field": {
+            "model": "1 + amplitude * p(u, v, w), p quadratic in normalised grid coords "
+                     "u = 2i/(ni-1)-1, v = 2j/(nj-1)-1, w = 2k/(nk-1)-1; max |p| = 1 on the cube",
+            "amplitude": float(bias_field),
+            "terms": ["u", "v", "w", "u^2", "v^2", "w^2", "uv", "uw", "vw"],
+            "coefficients": coef.tolist(),
+        },
+        "noise": {"model": "rician: |I + n1 + i*n2|, n1, n2 ~ N(0, sigma^2)",
+                  "sigma": float(noise_sigma)},
+        "timings_s": {"total": round(elapsed, 3),
+                      "distance": round(slices.timing["distance_s"], 3),
+                      "compose_noise": round(slices.timing["compose_s"], 3)},
+        "exact_distance_queries": slices.n_exact,
+    }
 
 
 def _geometry_digest(phantom: Phantom) -> str:

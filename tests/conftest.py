@@ -37,6 +37,34 @@ def ssm_mean():
 
 
 @pytest.fixture(scope="session")
+def kyoto_coarse():
+    """kyoto-lp2a with a 1 mm mesh (a few seconds), built once for every module that needs it."""
+    from sim.phantom.library import build_phantom
+
+    return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+
+
+SMALL_RUN = {"phantom": {"name": "ssm-mean"},
+             "protocol": {"dynamic_frames": 8, "landmark_captures": ["L2", "L3", "L4"]},
+             "mri": {"voxel_mm": [0.6, 0.6, 1.0]}}
+
+
+@pytest.fixture(scope="session")
+def small_run(tmp_path_factory):
+    """One small run (ssm-mean, 8 dynamic frames, 0.6 mm MRI) as ``lpguide run`` writes it,
+    shared by the pipeline and report tests: ``(metrics, run folder)``."""
+    import yaml
+
+    from experiments.run import run_scenario
+
+    out = tmp_path_factory.mktemp("small-run")
+    scen = out / "s.yaml"
+    scen.write_text(yaml.safe_dump(SMALL_RUN))
+    metrics = run_scenario(scen, out / "r")
+    return metrics, out / "r"
+
+
+@pytest.fixture(scope="session")
 def kyoto():
     from sim.phantom.library import build_phantom
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from experiments.bench import Row
 from experiments.bench.registration import (
@@ -19,6 +20,7 @@ from experiments.bench.registration import (
 from tests.conftest import run_cli
 
 
+@pytest.mark.slow
 def test_bench_quick_runs_and_writes_json(tmp_path):
     """`lpguide bench --quick --only sim,guidance,nn` exits 0, prints the table, writes every key."""
     out = tmp_path / "bench.json"
@@ -36,7 +38,11 @@ def test_bench_quick_runs_and_writes_json(tmp_path):
         assert row["value"] > 0
         if row["baseline"] is not None:
             assert row["baseline_value"] > 0 and row["speedup"] > 0
-    assert all(r["baseline"] for r in doc["rows"] if r["benchmark"] in ("sim", "nn"))
+    assert all(r["baseline"] for r in doc["rows"] if r["benchmark"] == "nn"
+               or r["benchmark"] == "sim" and not r["name"].startswith(("stage", "truth")))
+    assert {r["name"].split(" p50")[0] for r in doc["rows"] if r["name"].startswith("stage")} >= {
+        "stage sparse", "stage profiles", "stage specular", "stage speckle", "stage psf", "stage display"}
+    assert set(doc["results"]) == {"sim", "guidance", "nn"}  # the merged file: one entry each
     assert any(r["baseline"] == "thesis per-pixel-loop edges" for r in doc["rows"])
     g = doc["details"]["guidance"]
     assert {"p50_ms", "p95_ms", "baseline", "local_optimisation"} <= set(g)

@@ -64,6 +64,7 @@ def test_segment_bad_folders(tmp_path):
 
 
 @pytest.mark.shared_data
+@pytest.mark.slow
 def test_build_then_segment(tmp_path):
     """phantom build writes meshes, landmarks and a DICOM series that mri segment turns into STL+PCD."""
     ph = tmp_path / "ph"

@@ -17,12 +17,11 @@ from lpguide.imaging import (
 
 
 @pytest.fixture(scope="module")
-def twin():
+def twin(kyoto_coarse):
     """The coarse Kyoto phantom and a seeded simulator (built once for this module)."""
-    from sim.phantom.library import build_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
 
-    ph = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+    ph = kyoto_coarse
     sim = UltrasoundSimulator(ph, UltrasoundParams(seed=0))
     return ph, sim, probe_pose_over
 

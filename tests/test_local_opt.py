@@ -8,13 +8,12 @@ from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, from_axis_angle, invert
 from lpguide.imaging.masks import mask_iou, shadow_mask_from_rows
 from lpguide.registration import local_update, virtual_probe_rows
-from sim.phantom.library import build_phantom
 from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
 
 
 @pytest.fixture(scope="module")
-def setup():
-    ph = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+def setup(kyoto_coarse):
+    ph = kyoto_coarse
     sim = UltrasoundSimulator(ph, UltrasoundParams(seed=0))
     return ph, sim, MeshScene(ph.bones)
 

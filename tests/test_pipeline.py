@@ -3,24 +3,15 @@
 import json
 
 import pytest
-import yaml
-
-from experiments.run import run_scenario
 
 pytestmark = [pytest.mark.shared_data, pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
-def metrics(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    scen = out / "s.yaml"
-    scen.write_text(yaml.safe_dump({"phantom": {"name": "ssm-mean"},
-                                    "protocol": {"dynamic_frames": 8, "landmark_captures": ["L2", "L3", "L4"]},
-                                    "mri": {"voxel_mm": [0.6, 0.6, 1.0]}}))
-    m = run_scenario(scen, out / "r")
-    assert json.loads((out / "r" / "metrics.json").read_text()) == m
-    m["_out"] = out / "r"
-    return m
+def metrics(small_run):
+    m, run = small_run
+    assert json.loads((run / "metrics.json").read_text()) == m
+    return {**m, "_out": run}
 
 
 def test_metrics_keys(metrics):

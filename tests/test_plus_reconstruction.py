@@ -1,11 +1,7 @@
 """Real PLUS data: detected bone edges, mapped through PLUS's chain, fall on bright voxels of
-PLUS's own reconstruction of the same sweep (``benchmarks/plus_reconstruction.py``)."""
+PLUS's own reconstruction of the same sweep (``experiments/bench/plus.py``)."""
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +10,6 @@ from lpguide.imaging.edges import DEFAULT_METHOD
 from lpguide.paths import shared_data_dir
 
 PLUS_DIR = shared_data_dir() / "plus-spine-us"
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "plus_reconstruction.py"
 FRAMES = list(range(0, 21, 4))  # 6 of the 21 frames: ~3 s
 
 needs_data = pytest.mark.skipif(not PLUS_DIR.is_dir(), reason=f"no PLUS data at {PLUS_DIR}")
@@ -36,10 +31,8 @@ MIN_R = 0.95
 def bench():
     """The benchmark module (its functions are the measurement)."""
     pytest.importorskip("SimpleITK")
-    spec = importlib.util.spec_from_file_location("plus_reconstruction_bench", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
+    import experiments.bench.plus as mod
+
     return mod
 
 

@@ -57,11 +57,9 @@ def tre_mm(est, truth, targets):
 
 
 @pytest.fixture(scope="module")
-def case():
+def case(kyoto_coarse):
     """Kyoto phantom (1 mm mesh), true world_T_mri, sweep in world, noisy landmark captures."""
-    from sim.phantom.library import build_phantom
-
-    ph = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+    ph = kyoto_coarse
     mesh, lm = ph.bone_mesh(), ph.landmarks
     rng = np.random.default_rng(0)
     T = random_transform(rng, 20.0, 50.0)

@@ -5,23 +5,14 @@ import re
 
 import numpy as np
 import pytest
-import yaml
 
 SECTION_IDS = ["s1", "s2", "s3", "s4", "s5"]
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(small_run):
     """One small run (ssm-mean, 8 dynamic frames, coarse MRI) as ``lpguide run`` writes it."""
-    from experiments.run import run_scenario
-
-    out = tmp_path_factory.mktemp("report")
-    scen = out / "s.yaml"
-    scen.write_text(yaml.safe_dump({"phantom": {"name": "ssm-mean"},
-                                    "protocol": {"dynamic_frames": 8, "landmark_captures": ["L2", "L3", "L4"]},
-                                    "mri": {"voxel_mm": [0.6, 0.6, 1.0]}}))
-    run_scenario(scen, out / "r")
-    return out / "r"
+    return small_run[1]
 
 
 @pytest.fixture(scope="module")

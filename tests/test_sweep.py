@@ -176,6 +176,7 @@ def test_timing_keys():
 
 
 @pytest.mark.shared_data
+@pytest.mark.slow
 def test_local_and_cluster_give_identical_numbers(tmp_path):
     """Two real tiny runs: local worker processes and a Dask cluster (--scheduler) agree on every non-timing number."""
     from dask.distributed import LocalCluster

@@ -24,10 +24,8 @@ COS_10 = np.cos(np.radians(10.0))
 
 
 @pytest.fixture(scope="module")
-def phantom():
-    from sim.phantom.library import build_phantom
-
-    return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+def phantom(kyoto_coarse):
+    return kyoto_coarse
 
 
 @pytest.fixture(scope="module")

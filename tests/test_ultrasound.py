@@ -14,10 +14,8 @@ from sim.ultrasound.screen import compose_screen
 
 
 @pytest.fixture(scope="module")
-def coarse():
-    from sim.phantom.library import build_phantom
-
-    return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
+def coarse(kyoto_coarse):
+    return kyoto_coarse
 
 
 @pytest.fixture(scope="module")

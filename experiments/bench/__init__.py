@@ -1,36 +1,36 @@
-"""The benchmark suite (``lpguide bench``): how fast the twin and the guidance run, each beside a baseline from the same run.
+"""The benchmark suite (``lpguide bench``): every figure beside a baseline measured in the same run.
 
-Four benchmarks. Each one times the project's method and a baseline on the same input in the same
-process, so the two numbers were measured on the same machine under the same load:
+One runner, one registry (:data:`BENCHMARKS`), one results file. The default set times the twin
+and the per-frame pipeline; the others, which take minutes or real data, run with ``--only`` or
+``--all``:
 
-``sim``
-    Frames per second of the B-mode simulator (:class:`sim.ultrasound.UltrasoundSimulator`, 256
-    lines x 1000 samples, over a probe sweep of the phantom). Baseline: the same simulator with
-    its one batched Embree ``list_intersections`` call replaced by one call per scan line (the
-    naive loop); both give bit-identical frames, which is checked.
-``guidance``
-    Per dynamic frame, the work of :func:`lpguide.pipeline.process` (the thesis' Algorithm 2)
-    with its default settings: bone edges (``dp``), the local update (the pipeline's default
-    ``PipelineConfig().local_optimisation``; the in-plane Algorithm 1 and the 6-DoF tracker are
-    both timed), the trust gate, the safe regions cut by the image plane and the overlay
-    drawing; p50 and p95 over simulated dynamic frames, per stage and in total. Baselines,
-    replayed from the same state on the same frames: the thesis edge method written as the
-    per-pixel loop it describes (``thesis_loop``; the vectorised ``thesis`` gives identical
-    rows, which is checked), and the safe regions ray-cast again per frame instead of once per
-    MRI. Image reading and the pose chain are not timed (they are I/O of the dataset).
-``registration``
-    :func:`lpguide.registration.register` of a simulated sweep cloud to the bone mesh: the
-    ``robust`` variant (the pipeline's default) beside the ``thesis`` one (landmark Kabsch +
-    point-to-point ICP); error against the true ``world_T_mri`` is recorded beside the time.
-``nn``
-    One nearest-neighbour pass of ICP (every ultrasound point to its closest MRI bone point):
-    Open3D's KD-tree (and SciPy's ``cKDTree``) against a brute-force (chunked numpy) search;
-    the neighbours must be identical, which is checked.
+``sim`` (:mod:`.twin`)
+    Simulator frames/s at 256 lines x 1000 samples, and each stage of
+    :meth:`sim.ultrasound.UltrasoundSimulator.simulate`; baseline: one Embree call per scan line
+    instead of one batched call (bit-identical frames, checked).
+``guidance`` (:mod:`.guidance`)
+    Per dynamic frame, the pipeline's work (Algorithm 2: dp edges, the local update, the trust
+    gate, the safe regions in the image plane, the overlay), p50/p95; baselines: the thesis edge
+    method as its per-pixel loop, and the safe regions ray-cast again per frame.
+``registration``, ``nn`` (:mod:`.registration`)
+    :func:`lpguide.registration.register`, robust beside thesis, with its error against the
+    truth; one ICP nearest-neighbour pass, Open3D's and SciPy's KD-trees beside brute force
+    (identical neighbours, checked).
+``edges`` (:mod:`.edges`)
+    Every edge detector on seeded twin frames against the truth; the thesis loop vs vectorised.
+``plus`` (:mod:`.plus`)
+    Real PLUS data: detected bone points through PLUS's chain onto PLUS's own reconstruction.
+``realism`` (:mod:`.realism`)
+    Twin frames beside the real PLUS spine-phantom frames, statistic by statistic.
+``foundation`` (:mod:`.foundation`)
+    Phantom build, MRI synthesis, segmentation, scoring: seconds and peak memory per stage.
+``memory`` (:mod:`.memory`)
+    Peak memory of ``lpguide process`` at 100 and at 1000 dynamic frames.
 
-The phantom is ``kyoto-lp2a`` with a 1 mm mesh (built in a few seconds); the MRI side uses the
-phantom's bone mesh directly (no DICOM, no segmentation: those are timed by
-``benchmarks/foundation.py``). Nothing here asserts a time: timings are reported, never
-asserted. Results are printed as one table and written as JSON with the machine's description.
+Results go to ``benchmarks/results/bench.json`` (or ``--out``): each benchmark's latest rows and
+details with the machine, date and commit of its run; running a subset replaces only those
+entries. ``--pictures`` also redraws the pictures in ``docs/`` that ``edges``, ``plus`` and
+``realism`` make. Nothing here asserts a time: timings are reported, never asserted.
 """
 
 from __future__ import annotations
@@ -53,31 +53,40 @@ from experiments.bench.core import (
     format_table,
     machine_info,
 )
-from experiments.bench.guidance import bench_guidance
-from experiments.bench.registration import bench_nn, bench_registration
-from experiments.bench.twin import bench_sim
 
-__all__ = ["BENCHMARKS", "Context", "Row", "bench_command", "format_table", "is_bench_json",
-           "machine_info", "run_benchmarks"]
+__all__ = ["BENCHMARKS", "DEFAULT_SET", "Context", "Row", "bench_command", "format_table",
+           "is_bench_json", "machine_info", "run_benchmarks"]
 from lpguide.errors import UsageError
 from lpguide.io_utils import atomic_write, check_output_file
 
-BENCHMARKS: dict[str, Callable[[Context], tuple[list[Row], dict[str, Any]]]] = {
-    "sim": bench_sim,
-    "guidance": bench_guidance,
-    "registration": bench_registration,
-    "nn": bench_nn,
+#: name -> "module:function" (imported when run: some need optional libraries or real data).
+BENCHMARKS: dict[str, str] = {
+    "sim": "twin:bench_sim",
+    "guidance": "guidance:bench_guidance",
+    "registration": "registration:bench_registration",
+    "nn": "registration:bench_nn",
+    "edges": "edges:bench_edges",
+    "plus": "plus:bench_plus",
+    "realism": "realism:bench_realism",
+    "foundation": "foundation:bench_foundation",
+    "memory": "memory:bench_memory",
 }
+#: What ``lpguide bench`` runs without ``--only`` / ``--all`` (about a minute).
+DEFAULT_SET = ("sim", "guidance", "registration", "nn")
 
 
-# --------------------------------------------------------------------------------------------------
-# the suite
+def _function(name: str) -> Callable[[Context], tuple[list[Row], dict[str, Any]]]:
+    import importlib
+
+    module, fn = BENCHMARKS[name].split(":")
+    return getattr(importlib.import_module(f"experiments.bench.{module}"), fn)
 
 
 def run_benchmarks(names: list[str], quick: bool, seed: int = 0,
-                   say: Callable[[str], None] | None = None) -> tuple[list[Row], dict[str, Any]]:
-    """Run the named benchmarks; returns the table rows and the JSON document."""
-    ctx = Context(quick, seed)
+                   say: Callable[[str], None] | None = None,
+                   pictures: bool = False) -> tuple[list[Row], dict[str, Any]]:
+    """Run the named benchmarks; returns the table rows and the JSON document of this run."""
+    ctx = Context(quick, seed, pictures)
     rows: list[Row] = []
     details: dict[str, Any] = {}
     seconds: dict[str, float] = {}
@@ -86,7 +95,7 @@ def run_benchmarks(names: list[str], quick: bool, seed: int = 0,
         if say:
             say(f"bench: {name} ...")
         t0 = time.perf_counter()
-        r, d = BENCHMARKS[name](ctx)
+        r, d = _function(name)(ctx)
         seconds[name] = round(time.perf_counter() - t0, 2)
         rows += r
         details[name] = d
@@ -128,11 +137,14 @@ def is_bench_json(path: Path) -> bool:
         return False
 
 
-def bench_command(only: str | None, quick: bool, seed: int, out: Path | None,
+def bench_command(only: str | None, quick: bool, seed: int, out: Path | None, *,
+                  run_all: bool = False, pictures: bool = False,
                   say: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True)):
-    """``lpguide bench``: check the names and the output file, run, write the JSON; returns
-    ``(rows, doc, out)``."""
-    names = list(BENCHMARKS)
+    """``lpguide bench``: check the names and the output file, run, merge the results into the
+    JSON file (this run's benchmarks replace their earlier entries); returns ``(rows, doc, out)``."""
+    if only and run_all:
+        raise UsageError("--only and --all: choose one")
+    names = list(BENCHMARKS) if run_all else list(DEFAULT_SET)
     if only:
         names = [s.strip() for s in only.split(",") if s.strip()]
         bad = [s for s in names if s not in BENCHMARKS]
@@ -142,7 +154,25 @@ def bench_command(only: str | None, quick: bool, seed: int, out: Path | None,
     if out is None:
         out = (ROOT / DEFAULT_OUT) if (ROOT / "benchmarks").is_dir() else DEFAULT_OUT
     check_output_file(out, owned=is_bench_json)
-    rows, doc = run_benchmarks(names, quick, seed, say=say)
+    rows, doc = run_benchmarks(names, quick, seed, say=say, pictures=pictures)
+    merged = _merge(out, doc)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(out, json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n")
+    atomic_write(out, json.dumps(_jsonable(merged), indent=2, allow_nan=False) + "\n")
     return rows, doc, out
+
+
+def _merge(out: Path, doc: dict) -> dict:
+    """The results file after this run: ``doc`` on top, and under ``results`` every benchmark's
+    latest entry (its rows, details, seconds, quick flag, machine and date)."""
+    earlier: dict = {}
+    if out.is_file():
+        try:
+            earlier = json.loads(out.read_text()).get("results") or {}
+        except (OSError, ValueError):
+            earlier = {}
+    results = dict(earlier)
+    for name in doc["benchmarks_run"]:
+        results[name] = {"rows": [r for r in doc["rows"] if r["benchmark"] == name],
+                         "details": doc["details"][name], "seconds": doc["seconds"][name],
+                         "quick": doc["quick"], "seed": doc["seed"], "machine": doc["machine"]}
+    return {**doc, "results": results}

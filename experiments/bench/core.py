@@ -32,6 +32,9 @@ SIZES = {
     "sweep_offsets": (1, 3),
     "registration_repeats": (1, 3),
     "nn_repeats": (1, 3),
+    "edges_frames": (12, 40),
+    "edges_loop_frames": (1, 3),
+    "plus_every": (4, 1),
 }
 
 
@@ -55,10 +58,11 @@ class Row:
     baseline_value: float | None = None
     higher_is_better: bool = False
     n: int = 0
+    ratio: bool = True  # False: the baseline is a reference to compare with, not to beat
 
     @property
     def speedup(self) -> float | None:
-        if self.baseline_value is None or not self.value or not self.baseline_value:
+        if not self.ratio or self.baseline_value is None or not self.value or not self.baseline_value:
             return None
         r = self.value / self.baseline_value
         return r if self.higher_is_better else 1.0 / r
@@ -153,9 +157,10 @@ def _shifted(T: np.ndarray, dx_mm: float = 0.0, dz_mm: float = 0.0) -> np.ndarra
 class Context:
     """Inputs built once per run and shared between benchmarks (built lazily)."""
 
-    def __init__(self, quick: bool, seed: int = 0):
+    def __init__(self, quick: bool, seed: int = 0, pictures: bool = False):
         self.quick = quick
         self.seed = seed
+        self.pictures = pictures  # benchmarks that draw the docs' pictures write them
         self.build_s: dict[str, float] = {}
         #: the tracker's placement of the phantom (what registration should find)
         self.world_T_mri = _rigid((3.0, -2.0, 25.0), (310.0, -120.0, 950.0))

@@ -60,7 +60,7 @@ def per_line_simulator(sim):
 
 
 def _sim_poses(ctx: Context, n: int) -> list[np.ndarray]:
-    """As ``benchmarks/ultrasound_fps.py``: over L1..L5, both orientations, lateral jitter."""
+    """Over L1..L5, both orientations, with a lateral jitter: every frame casts new rays."""
     from sim.ultrasound import probe_pose_over
 
     ph = ctx.phantom
@@ -110,6 +110,10 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
         Row("sim", "ray cast p50", ms["raycast"], "ms/frame", "ray cast per line",
             ms_slow["raycast"], n=len(poses)),
     ]
+    # the physics, stage by stage (UltrasoundSimulator.simulate's methods), median ms per frame
+    rows += [Row("sim", f"stage {k[len('physics_'):]} p50", v, "ms/frame", n=len(poses))
+             for k, v in ms.items() if k.startswith("physics_")]
+    rows.append(Row("sim", "truth (bone surface and masks) p50", ms["truth"], "ms/frame", n=len(poses)))
     detail = {
         "frames": len(poses), "frames_per_line_baseline": n_slow,
         "lines": p.lines, "samples": p.samples, "elevation_rays": p.elevation_rays,

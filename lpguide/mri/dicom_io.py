@@ -160,17 +160,6 @@ def write_dicom_series(
         raise InputError(out_dir, "output folder is not empty; refusing to mix series")
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    step = mri_T_voxel[:3, :3] @ np.array([0.0, 0.0, 1.0])
-    normal = np.cross(d[:, 0], d[:, 1])
-    when = content_datetime or _dt.datetime.now()
-    date, time = when.strftime("%Y%m%d"), when.strftime("%H%M%S")
-    study_uid = study_uid or _uid(uid_seed, "study")
-    series_uid = series_uid or _uid(uid_seed, "series")
-    for_uid = frame_of_reference_uid or _uid(uid_seed, "frame-of-reference")
-    sop_class = MRImageStorage if modality == "MR" else CTImageStorage
-    mr = dict(DEFAULT_MR_PARAMS)
-    mr.update(mr_params or {})
-
     is_array = isinstance(slices, np.ndarray)
     if is_array:
         if slices.ndim != 3:
@@ -178,6 +167,15 @@ def write_dicom_series(
         n_slices = slices.shape[0]
         if window is None:
             window = _window_from_values(slices[:: max(1, slices.shape[0] // 32)])
+    header = _series_header(
+        modality, d, spacing, content_datetime or _dt.datetime.now(), mr_params,
+        study_uid=study_uid or _uid(uid_seed, "study"), series_uid=series_uid or _uid(uid_seed, "series"),
+        for_uid=frame_of_reference_uid or _uid(uid_seed, "frame-of-reference"),
+        manufacturer=manufacturer, study_description=study_description,
+        series_description=series_description, patient=(patient_name, patient_id,
+                                                        patient_birth_date, patient_sex),
+        patient_position=patient_position, study_id=study_id, series_number=series_number,
+        window=window, rescale=(rescale_slope, rescale_intercept))
     hist = np.zeros(65536, np.int64) if window is None else None
 
     it: Iterable[np.ndarray] = slices
@@ -186,6 +184,8 @@ def write_dicom_series(
 
         it = progress_bar(slices, total=n_slices, desc="write DICOM", unit="slice")
 
+    step = mri_T_voxel[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    normal = np.cross(d[:, 0], d[:, 1])
     paths: list[Path] = []
     shape = None
     for k, sl in enumerate(it):
@@ -201,71 +201,8 @@ def write_dicom_series(
         if hist is not None:
             hist += np.bincount(stored.ravel(), minlength=65536)
         ipp = origin + k * step
-        ds = pydicom.Dataset()
-        ds.file_meta = FileMetaDataset()
-        ds.file_meta.MediaStorageSOPClassUID = sop_class
         sop_uid = _uid(uid_seed, "sop", k) if uid_seed is not None else generate_uid()
-        ds.file_meta.MediaStorageSOPInstanceUID = sop_uid
-        ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds.file_meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
-        ds.file_meta.ImplementationVersionName = "LPGUIDE_0_1"
-        ds.preamble = b"\0" * 128
-
-        ds.SpecificCharacterSet = "ISO_IR 100"
-        ds.ImageType = ["DERIVED", "PRIMARY", "OTHER"] if modality == "MR" else ["DERIVED", "PRIMARY", "AXIAL"]
-        ds.SOPClassUID = sop_class
-        ds.SOPInstanceUID = sop_uid
-        ds.StudyDate = ds.SeriesDate = ds.AcquisitionDate = ds.ContentDate = date
-        ds.StudyTime = ds.SeriesTime = ds.AcquisitionTime = ds.ContentTime = time
-        ds.AccessionNumber = ""
-        ds.Modality = modality
-        ds.Manufacturer = manufacturer
-        ds.InstitutionName = "lpguide"
-        ds.ReferringPhysicianName = ""
-        ds.StudyDescription = study_description
-        ds.SeriesDescription = series_description
-        ds.ManufacturerModelName = "lpguide digital twin"
-        ds.PatientName = patient_name
-        ds.PatientID = patient_id
-        ds.PatientBirthDate = patient_birth_date
-        ds.PatientSex = patient_sex
-        ds.BodyPartExamined = "LSPINE"
-        ds.SliceThickness = _ds(spacing[2])
-        ds.SpacingBetweenSlices = _ds(spacing[2])
-        if modality == "MR":
-            for key, value in mr.items():
-                if value is not None:
-                    setattr(ds, key, _ds(value) if isinstance(value, float) else value)
-        else:
-            ds.KVP = "120"
-        ds.PatientPosition = patient_position
-        ds.StudyInstanceUID = study_uid
-        ds.SeriesInstanceUID = series_uid
-        ds.StudyID = study_id
-        ds.SeriesNumber = int(series_number)
-        ds.AcquisitionNumber = 1
-        ds.InstanceNumber = k + 1
-        ds.ImagePositionPatient = [_ds(x) for x in ipp]
-        ds.ImageOrientationPatient = [_ds(x) for x in np.concatenate([d[:, 0], d[:, 1]])]
-        ds.FrameOfReferenceUID = for_uid
-        ds.PositionReferenceIndicator = ""
-        ds.SliceLocation = _ds(ipp @ normal)
-        ds.SamplesPerPixel = 1
-        ds.PhotometricInterpretation = "MONOCHROME2"
-        ds.Rows, ds.Columns = int(shape[0]), int(shape[1])
-        ds.PixelSpacing = [_ds(spacing[1]), _ds(spacing[0])]  # [row spacing (j), column spacing (i)]
-        ds.BitsAllocated = 16
-        ds.BitsStored = 16
-        ds.HighBit = 15
-        ds.PixelRepresentation = 0
-        if window is not None:
-            ds.WindowCenter = _ds(window[0])
-            ds.WindowWidth = _ds(max(window[1], 1e-6))
-        if modality == "CT" or rescale_slope != 1.0 or rescale_intercept != 0.0:
-            ds.RescaleIntercept = _ds(rescale_intercept)
-            ds.RescaleSlope = _ds(rescale_slope)
-            ds.RescaleType = "HU" if modality == "CT" else "US"
-        ds.PixelData = np.ascontiguousarray(stored).astype("<u2", copy=False).tobytes()
+        ds = _slice_dataset(header, k, stored, ipp, ipp @ normal, sop_uid)
         path = out_dir / f"{file_prefix}{k + 1:05d}.dcm"
         pydicom.dcmwrite(path, ds, enforce_file_format=True)
         paths.append(path)
@@ -273,16 +210,96 @@ def write_dicom_series(
     if not paths:
         raise UsageError("write_dicom_series: no slices given")
     if hist is not None:
-        cdf = np.cumsum(hist) / hist.sum()
-        lo, hi = np.searchsorted(cdf, [0.005, 0.995])
-        lo_v, hi_v = lo * rescale_slope + rescale_intercept, hi * rescale_slope + rescale_intercept
-        center, width = (lo_v + hi_v) / 2.0, max(abs(hi_v - lo_v), 1.0)
-        for path in paths:
-            ds = pydicom.dcmread(path)
-            ds.WindowCenter = _ds(center)
-            ds.WindowWidth = _ds(width)
-            pydicom.dcmwrite(path, ds, enforce_file_format=True)
+        _patch_window(paths, hist, rescale_slope, rescale_intercept)
     return paths
+
+
+def _series_header(modality: str, d: np.ndarray, spacing: np.ndarray, when: _dt.datetime,
+                   mr_params: dict | None, *, study_uid: str, series_uid: str, for_uid: str,
+                   manufacturer: str, study_description: str, series_description: str,
+                   patient: tuple[str, str, str, str], patient_position: str, study_id: str,
+                   series_number: int, window: tuple[float, float] | None,
+                   rescale: tuple[float, float]) -> dict:
+    """The attributes every slice of the series shares, in the order they are set."""
+    date, time = when.strftime("%Y%m%d"), when.strftime("%H%M%S")
+    sop_class = MRImageStorage if modality == "MR" else CTImageStorage
+    patient_name, patient_id, birth_date, sex = patient
+    h: dict = {
+        "SpecificCharacterSet": "ISO_IR 100",
+        "ImageType": ["DERIVED", "PRIMARY", "OTHER"] if modality == "MR" else ["DERIVED", "PRIMARY", "AXIAL"],
+        "SOPClassUID": sop_class,
+        "StudyDate": date, "SeriesDate": date, "AcquisitionDate": date, "ContentDate": date,
+        "StudyTime": time, "SeriesTime": time, "AcquisitionTime": time, "ContentTime": time,
+        "AccessionNumber": "", "Modality": modality, "Manufacturer": manufacturer,
+        "InstitutionName": "lpguide", "ReferringPhysicianName": "",
+        "StudyDescription": study_description, "SeriesDescription": series_description,
+        "ManufacturerModelName": "lpguide digital twin", "PatientName": patient_name,
+        "PatientID": patient_id, "PatientBirthDate": birth_date, "PatientSex": sex,
+        "BodyPartExamined": "LSPINE", "SliceThickness": _ds(spacing[2]),
+        "SpacingBetweenSlices": _ds(spacing[2]),
+    }
+    if modality == "MR":
+        mr = dict(DEFAULT_MR_PARAMS)
+        mr.update(mr_params or {})
+        h.update({key: (_ds(value) if isinstance(value, float) else value)
+                  for key, value in mr.items() if value is not None})
+    else:
+        h["KVP"] = "120"
+    h.update({
+        "PatientPosition": patient_position, "StudyInstanceUID": study_uid,
+        "SeriesInstanceUID": series_uid, "StudyID": study_id, "SeriesNumber": int(series_number),
+        "AcquisitionNumber": 1,
+        "ImageOrientationPatient": [_ds(x) for x in np.concatenate([d[:, 0], d[:, 1]])],
+        "FrameOfReferenceUID": for_uid, "PositionReferenceIndicator": "",
+        "SamplesPerPixel": 1, "PhotometricInterpretation": "MONOCHROME2",
+        "PixelSpacing": [_ds(spacing[1]), _ds(spacing[0])],  # [row spacing (j), column spacing (i)]
+        "BitsAllocated": 16, "BitsStored": 16, "HighBit": 15, "PixelRepresentation": 0,
+    })
+    if window is not None:
+        h["WindowCenter"] = _ds(window[0])
+        h["WindowWidth"] = _ds(max(window[1], 1e-6))
+    slope, intercept = rescale
+    if modality == "CT" or slope != 1.0 or intercept != 0.0:
+        h["RescaleIntercept"] = _ds(intercept)
+        h["RescaleSlope"] = _ds(slope)
+        h["RescaleType"] = "HU" if modality == "CT" else "US"
+    return h
+
+
+def _slice_dataset(header: dict, k: int, stored: np.ndarray, ipp: np.ndarray, location: float,
+                   sop_uid: str) -> pydicom.Dataset:
+    """One slice's file: the series header, its position, instance number and pixels."""
+    ds = pydicom.Dataset()
+    ds.file_meta = FileMetaDataset()
+    ds.file_meta.MediaStorageSOPClassUID = header["SOPClassUID"]
+    ds.file_meta.MediaStorageSOPInstanceUID = sop_uid
+    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds.file_meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
+    ds.file_meta.ImplementationVersionName = "LPGUIDE_0_1"
+    ds.preamble = b"\0" * 128
+    for key, value in header.items():
+        setattr(ds, key, value)
+    ds.SOPInstanceUID = sop_uid
+    ds.InstanceNumber = k + 1
+    ds.ImagePositionPatient = [_ds(x) for x in ipp]
+    ds.SliceLocation = _ds(location)
+    ds.Rows, ds.Columns = int(stored.shape[0]), int(stored.shape[1])
+    ds.PixelData = np.ascontiguousarray(stored).astype("<u2", copy=False).tobytes()
+    return ds
+
+
+def _patch_window(paths: list[Path], hist: np.ndarray, slope: float, intercept: float) -> None:
+    """The display window from the stored values' 0.5 and 99.5 percentiles, written into every
+    file (for series streamed from an iterator, whose values were not known in advance)."""
+    cdf = np.cumsum(hist) / hist.sum()
+    lo, hi = np.searchsorted(cdf, [0.005, 0.995])
+    lo_v, hi_v = lo * slope + intercept, hi * slope + intercept
+    center, width = (lo_v + hi_v) / 2.0, max(abs(hi_v - lo_v), 1.0)
+    for path in paths:
+        ds = pydicom.dcmread(path)
+        ds.WindowCenter = _ds(center)
+        ds.WindowWidth = _ds(width)
+        pydicom.dcmwrite(path, ds, enforce_file_format=True)
 
 
 def _window_from_values(values: np.ndarray) -> tuple[float, float]:
@@ -356,6 +373,41 @@ def read_dicom_series(folder: str | Path, *, progress: bool = False) -> Volume:
         slice or otherwise non-uniform slice spacing, undecodable pixel data.
     """
     folder = Path(folder)
+    headers = _series_headers(folder)
+    _check_one_series(folder, headers)
+    headers, ipps, normal, step = _stack(folder, headers)
+    f0, ds0, (iop0, _, ps0) = headers[0]
+    array, stored_dtype = _read_pixels(headers, progress)
+
+    row, col = iop0[:3], iop0[3:]
+    mri_T_voxel = np.eye(4)
+    mri_T_voxel[:3, 0] = row * ps0[1]  # i: along a row, column spacing
+    mri_T_voxel[:3, 1] = col * ps0[0]  # j: down a column, row spacing
+    mri_T_voxel[:3, 2] = normal * step
+    mri_T_voxel[:3, 3] = ipps[0]
+    meta = {
+        "folder": str(folder),
+        "files": [f.name for f, _, _ in headers],
+        "modality": str(ds0.get("Modality", "")),
+        "series_description": str(ds0.get("SeriesDescription", "")),
+        "series_instance_uid": str(ds0.get("SeriesInstanceUID", "")),
+        "study_instance_uid": str(ds0.get("StudyInstanceUID", "")),
+        "frame_of_reference_uid": str(ds0.get("FrameOfReferenceUID", "")),
+        "patient_id": str(ds0.get("PatientID", "")),
+        "slice_thickness_mm": float(ds0.get("SliceThickness", 0) or 0) or None,
+        "rescale_slope": float(ds0.get("RescaleSlope", 1.0) or 1.0),
+        "rescale_intercept": float(ds0.get("RescaleIntercept", 0.0) or 0.0),
+        "stored_dtype": stored_dtype,
+        "dtype": "float32",
+    }
+    return Volume(array=array, mri_T_voxel=mri_T_voxel, meta=meta)
+
+
+_Header = tuple  # (path, header dataset, (orientation (6,), position (3,), pixel spacing (2,)))
+
+
+def _series_headers(folder: Path) -> list[_Header]:
+    """Every DICOM image file's header in the folder (hidden files and a DICOMDIR skipped)."""
     if not folder.exists():
         raise InputError(folder, "no such folder")
     if not folder.is_dir():
@@ -363,15 +415,18 @@ def read_dicom_series(folder: str | Path, *, progress: bool = False) -> Volume:
     files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     if not files:
         raise InputError(folder, "empty folder: no DICOM files")
-
-    headers: list[tuple[Path, pydicom.Dataset, tuple]] = []
+    headers: list[_Header] = []
     for f in files:
         got = _read_header(f)
         if got is not None:
             headers.append((f, *got))
     if not headers:
         raise InputError(folder, "no DICOM image files (only a DICOMDIR)")
+    return headers
 
+
+def _check_one_series(folder: Path, headers: list[_Header]) -> None:
+    """One series: the same Series Instance UID, orientation, pixel spacing and size (two files named)."""
     f0, ds0, (iop0, _, ps0) = headers[0]
     uid0 = str(ds0.get("SeriesInstanceUID", ""))
     size0 = (int(ds0.Rows), int(ds0.Columns))
@@ -391,6 +446,11 @@ def read_dicom_series(folder: str | Path, *, progress: bool = False) -> Volume:
             raise InputError(folder, f"two series mixed: {f0.name} and {f.name} have different image "
                                      f"size (rows x columns) {size0} vs {size}")
 
+
+def _stack(folder: Path, headers: list[_Header]) -> tuple[list[_Header], np.ndarray, np.ndarray, float]:
+    """The slices sorted along the normal, checked to form one evenly spaced stack: the sorted
+    headers, their positions (K, 3), the unit normal and the slice step (mm)."""
+    _, ds0, (iop0, _, ps0) = headers[0]
     row, col = iop0[:3], iop0[3:]
     normal = np.cross(row, col)
     normal /= np.linalg.norm(normal)
@@ -414,27 +474,32 @@ def read_dicom_series(folder: str | Path, *, progress: bool = False) -> Volume:
         b = bad[0]
         raise InputError(headers[b][0], f"slice is shifted {off[b]:.3f} mm in-plane from {names[0]} "
                                         "(not one stack: sheared, gantry-tilted or two stacks mixed)")
-    if steps.size:
-        expected = float(steps.min())
-        tol = max(_POS_TOL, 0.01 * expected)
-        badk = np.flatnonzero(np.abs(steps - expected) > tol)
-        if badk.size:
-            a = int(badk[0])
-            ratio = steps[a] / expected
-            m = int(round(ratio))
-            if m >= 2 and abs(ratio - m) * expected <= tol * m:
-                raise InputError(folder, f"missing slice: {m - 1} slice(s) missing between positions "
-                                         f"{pos[a]:.3f} and {pos[a + 1]:.3f} mm ({names[a]} and "
-                                         f"{names[a + 1]}); spacing {steps[a]:.3f} mm instead of "
-                                         f"{expected:.3f} mm, first missing slice index {a + 1}")
-            raise InputError(folder, f"non-uniform slice spacing: {steps[a]:.3f} mm between positions "
+    if not steps.size:
+        return headers, ipps, normal, float(ds0.get("SpacingBetweenSlices", 0)
+                                            or ds0.get("SliceThickness", 0) or 1.0)
+    expected = float(steps.min())
+    tol = max(_POS_TOL, 0.01 * expected)
+    badk = np.flatnonzero(np.abs(steps - expected) > tol)
+    if badk.size:
+        a = int(badk[0])
+        ratio = steps[a] / expected
+        m = int(round(ratio))
+        if m >= 2 and abs(ratio - m) * expected <= tol * m:
+            raise InputError(folder, f"missing slice: {m - 1} slice(s) missing between positions "
                                      f"{pos[a]:.3f} and {pos[a + 1]:.3f} mm ({names[a]} and "
-                                     f"{names[a + 1]}), elsewhere {expected:.3f} mm")
-        step = float((pos[-1] - pos[0]) / (len(pos) - 1))
-    else:
-        step = float(ds0.get("SpacingBetweenSlices", 0) or ds0.get("SliceThickness", 0) or 1.0)
+                                     f"{names[a + 1]}); spacing {steps[a]:.3f} mm instead of "
+                                     f"{expected:.3f} mm, first missing slice index {a + 1}")
+        raise InputError(folder, f"non-uniform slice spacing: {steps[a]:.3f} mm between positions "
+                                 f"{pos[a]:.3f} and {pos[a + 1]:.3f} mm ({names[a]} and "
+                                 f"{names[a + 1]}), elsewhere {expected:.3f} mm")
+    return headers, ipps, normal, float((pos[-1] - pos[0]) / (len(pos) - 1))
 
-    nk, (nj, ni) = len(headers), size0
+
+def _read_pixels(headers: list[_Header], progress: bool) -> tuple[np.ndarray, str | None]:
+    """The slices' pixels in physical units (each slice's Rescale Slope / Intercept), float32
+    ``[k, j, i]``, and the stored dtype."""
+    ds0 = headers[0][1]
+    nk, nj, ni = len(headers), int(ds0.Rows), int(ds0.Columns)
     array = np.empty((nk, nj, ni), np.float32)
     stored_dtype = None
     it = enumerate(headers)
@@ -458,28 +523,7 @@ def read_dicom_series(folder: str | Path, *, progress: bool = False) -> Volume:
         if intercept != 0.0:
             sl += np.float32(intercept)
         array[k] = sl
-
-    mri_T_voxel = np.eye(4)
-    mri_T_voxel[:3, 0] = row * ps0[1]  # i: along a row, column spacing
-    mri_T_voxel[:3, 1] = col * ps0[0]  # j: down a column, row spacing
-    mri_T_voxel[:3, 2] = normal * step
-    mri_T_voxel[:3, 3] = ipps[0]
-    meta = {
-        "folder": str(folder),
-        "files": names,
-        "modality": str(ds0.get("Modality", "")),
-        "series_description": str(ds0.get("SeriesDescription", "")),
-        "series_instance_uid": uid0,
-        "study_instance_uid": str(ds0.get("StudyInstanceUID", "")),
-        "frame_of_reference_uid": str(ds0.get("FrameOfReferenceUID", "")),
-        "patient_id": str(ds0.get("PatientID", "")),
-        "slice_thickness_mm": float(ds0.get("SliceThickness", 0) or 0) or None,
-        "rescale_slope": float(ds0.get("RescaleSlope", 1.0) or 1.0),
-        "rescale_intercept": float(ds0.get("RescaleIntercept", 0.0) or 0.0),
-        "stored_dtype": stored_dtype,
-        "dtype": "float32",
-    }
-    return Volume(array=array, mri_T_voxel=mri_T_voxel, meta=meta)
+    return array, stored_dtype
 
 
 def _fmt(a: np.ndarray) -> str:

@@ -352,67 +352,83 @@ def _build_elements(lay: dict) -> None:
     fx, fang = _arr(fa["x_mm"], 6), np.radians(_arr(fa["angle_deg"], 6))
     tp = p["transverse"]
     sac = p["sacrum"]
+    q = dict(n=n, W=W, D=D, H=H, wedge=wedge, bp=bp, ca=ca, c_ap=c_ap, c_w=c_w, c_tri=c_tri, pe=pe,
+             pl=pl, pw=pw, ph=ph, la=la, lt=lt, lslope=lslope, ldrop=ldrop, sp=sp, fa=fa, fx=fx,
+             fang=fang, tp=tp, sac=sac)
     elements: list[list[dict]] = [[] for _ in range(6)]
     canals: list[dict] = []
     spinous: list[dict] = []
     info: list[dict] = []
     for i in range(n):
-        a, b, h = W[i] / 2.0, D[i] / 2.0, H[i] / 2.0
-        elements[i].append({"kind": "body", "frame": i, "a": a, "b": b, "zt": h, "zb": -h, "wedge": wedge[i],
-                            "concavity": float(bp["posterior_concavity_mm"]), "waist": float(bp["waist_mm"]),
-                            "r": float(bp["edge_radius_mm"])})
-        y0, y1 = b, b + c_ap[i]
-        canals.append({"half_width": c_w[i] / 2.0, "y0": y0, "y1": y1, "tri": float(c_tri[i]),
-                       "blend": float(ca["edge_blend_mm"])})
-        xp = c_w[i] / 2.0 + pw[i] / 2.0 - 1.0
-        zp = h - ph[i] / 2.0 - 1.0
-        yp1 = b + pl[i]
-        z_top = zp + ph[i] / 2.0 - float(la.get("top_below_pedicle_mm", 0.0))  # lamina upper edge
-        z_bot = -h - ldrop  # lamina lower edge
-        z_piv = 0.5 * z_top
-        for s in (1.0, -1.0):
-            elements[i].append({"kind": "ellcyl_y", "frame": i, "x0": s * xp, "z0": zp, "ax": pw[i] / 2.0,
-                                "az": ph[i] / 2.0, "y0": b - 5.0, "y1": yp1, "r": 1.5})
-            # lamina: from the pedicle's posterior end to just across the midline, behind the canal
-            p0 = np.array([s * xp, yp1 - 2.0])
-            p1 = np.array([-s * 1.5, y1 + lt / 2.0])
-            u = np.append((p1 - p0) / np.linalg.norm(p1 - p0), 0.0)
-            v = np.array([-u[1], u[0], 0.0])  # thickness axis, pointing posterior
-            if v[1] < 0:
-                v = -v
-            zc = 0.5 * (z_top + z_bot)
-            # tilt about u: lower edge posterior; pivot at z_piv (lamina inner face = canal back there)
-            w = np.array([0.0, 0.0, 1.0])
-            vt = math.cos(lslope) * v + math.sin(lslope) * w
-            wt = -math.sin(lslope) * v + math.cos(lslope) * w
-            wt = wt / np.linalg.norm(wt)
-            vt = vt / np.linalg.norm(vt)
-            mid = np.append(0.5 * (p0 + p1), z_piv)
-            cen = mid + (zc - z_piv) / math.cos(lslope) * wt
-            half = [0.5 * np.linalg.norm(p1 - p0) + 1.5, lt / 2.0, 0.5 * (z_top - z_bot) / math.cos(lslope)]
-            elements[i].append({"kind": "rbox", "frame": i, "c": cen, "M": np.stack([u, vt, wt], 1),
-                                "half": np.array(half), "r": 2.0})
-            # transverse process
-            tb = np.array([s * (xp + 1.0), b + 0.5 * pl[i], zp])
-            tt = np.array([s * _arr(tp["half_span_mm"], n)[i], tb[1] + _arr(tp["posterior_offset_mm"], n)[i],
-                           zp + _arr(tp["rise_mm"], n)[i]])
-            elements[i].append(_cone(tb, tt, _arr(tp["base_radius_mm"], n)[i], _arr(tp["tip_radius_mm"], n)[i],
-                                     float(tp["flatten"]), i))
-        # spinous process: profile in (y, z); the lower tip corner is solved in _solve_spinous
-        r = float(sp["edge_radius_mm"])
-        yb = y1 + 1.0
-        yt = b + _arr(sp["body_to_tip_mm"], n)[i]
-        zt0 = _arr(sp["top_base_z_mm"], n)[i]
-        zt1 = zt0 - (yt - yb) * math.tan(math.radians(_arr(sp["top_angle_deg"], n)[i]))
-        lam_back = y1 + lt + (z_piv - z_bot) * math.tan(lslope)  # lamina's lower posterior edge
-        spinous.append({"kind": "spinous", "frame": i, "y_base": yb, "y_tip": yt - r, "r": r,
-                        "top": (zt0 - r, zt1 - r), "bot_base": z_bot + r + 1.0,
-                        "bot_slope": math.tan(math.radians(_arr(sp["bottom_angle_deg"], n)[i])),
-                        "half_base": float(sp["thickness_base_mm"]) / 2.0,
-                        "half_tip": float(sp["thickness_tip_mm"]) / 2.0,
-                        "y_meas": lam_back + float(sp["gap_beyond_lamina_mm"])})
-        info.append({"xp": xp, "zp": zp, "z_top": z_top, "z_bot": z_bot, "y_canal_back": y1, "b": b})
-    # --- S1 ---
+        _lumbar_elements(i, q, elements, canals, spinous, info)
+    _sacrum_elements(q, elements, canals, spinous, info)
+    joints = _facet_joints(lay, q, elements, info)
+    lay.update({"elements": elements, "canals": canals, "spinous": spinous, "info": info, "joints": joints})
+
+
+def _lumbar_elements(i: int, q: dict, elements: list, canals: list, spinous: list, info: list) -> None:
+    """Level ``i`` (L1-L5): body, canal, pedicles, laminae, transverse and spinous processes."""
+    n, W, D, H, wedge, bp, ca, c_ap, c_w, c_tri, pl, pw, ph, la, lt, lslope, ldrop, sp, tp = (q[k] for k in ('n', 'W', 'D', 'H', 'wedge', 'bp', 'ca', 'c_ap', 'c_w', 'c_tri', 'pl', 'pw', 'ph', 'la', 'lt', 'lslope', 'ldrop', 'sp', 'tp'))
+    a, b, h = W[i] / 2.0, D[i] / 2.0, H[i] / 2.0
+    elements[i].append({"kind": "body", "frame": i, "a": a, "b": b, "zt": h, "zb": -h, "wedge": wedge[i],
+                        "concavity": float(bp["posterior_concavity_mm"]), "waist": float(bp["waist_mm"]),
+                        "r": float(bp["edge_radius_mm"])})
+    y0, y1 = b, b + c_ap[i]
+    canals.append({"half_width": c_w[i] / 2.0, "y0": y0, "y1": y1, "tri": float(c_tri[i]),
+                   "blend": float(ca["edge_blend_mm"])})
+    xp = c_w[i] / 2.0 + pw[i] / 2.0 - 1.0
+    zp = h - ph[i] / 2.0 - 1.0
+    yp1 = b + pl[i]
+    z_top = zp + ph[i] / 2.0 - float(la.get("top_below_pedicle_mm", 0.0))  # lamina upper edge
+    z_bot = -h - ldrop  # lamina lower edge
+    z_piv = 0.5 * z_top
+    for s in (1.0, -1.0):
+        elements[i].append({"kind": "ellcyl_y", "frame": i, "x0": s * xp, "z0": zp, "ax": pw[i] / 2.0,
+                            "az": ph[i] / 2.0, "y0": b - 5.0, "y1": yp1, "r": 1.5})
+        # lamina: from the pedicle's posterior end to just across the midline, behind the canal
+        p0 = np.array([s * xp, yp1 - 2.0])
+        p1 = np.array([-s * 1.5, y1 + lt / 2.0])
+        u = np.append((p1 - p0) / np.linalg.norm(p1 - p0), 0.0)
+        v = np.array([-u[1], u[0], 0.0])  # thickness axis, pointing posterior
+        if v[1] < 0:
+            v = -v
+        zc = 0.5 * (z_top + z_bot)
+        # tilt about u: lower edge posterior; pivot at z_piv (lamina inner face = canal back there)
+        w = np.array([0.0, 0.0, 1.0])
+        vt = math.cos(lslope) * v + math.sin(lslope) * w
+        wt = -math.sin(lslope) * v + math.cos(lslope) * w
+        wt = wt / np.linalg.norm(wt)
+        vt = vt / np.linalg.norm(vt)
+        mid = np.append(0.5 * (p0 + p1), z_piv)
+        cen = mid + (zc - z_piv) / math.cos(lslope) * wt
+        half = [0.5 * np.linalg.norm(p1 - p0) + 1.5, lt / 2.0, 0.5 * (z_top - z_bot) / math.cos(lslope)]
+        elements[i].append({"kind": "rbox", "frame": i, "c": cen, "M": np.stack([u, vt, wt], 1),
+                            "half": np.array(half), "r": 2.0})
+        # transverse process
+        tb = np.array([s * (xp + 1.0), b + 0.5 * pl[i], zp])
+        tt = np.array([s * _arr(tp["half_span_mm"], n)[i], tb[1] + _arr(tp["posterior_offset_mm"], n)[i],
+                       zp + _arr(tp["rise_mm"], n)[i]])
+        elements[i].append(_cone(tb, tt, _arr(tp["base_radius_mm"], n)[i], _arr(tp["tip_radius_mm"], n)[i],
+                                 float(tp["flatten"]), i))
+    # spinous process: profile in (y, z); the lower tip corner is solved in _solve_spinous
+    r = float(sp["edge_radius_mm"])
+    yb = y1 + 1.0
+    yt = b + _arr(sp["body_to_tip_mm"], n)[i]
+    zt0 = _arr(sp["top_base_z_mm"], n)[i]
+    zt1 = zt0 - (yt - yb) * math.tan(math.radians(_arr(sp["top_angle_deg"], n)[i]))
+    lam_back = y1 + lt + (z_piv - z_bot) * math.tan(lslope)  # lamina's lower posterior edge
+    spinous.append({"kind": "spinous", "frame": i, "y_base": yb, "y_tip": yt - r, "r": r,
+                    "top": (zt0 - r, zt1 - r), "bot_base": z_bot + r + 1.0,
+                    "bot_slope": math.tan(math.radians(_arr(sp["bottom_angle_deg"], n)[i])),
+                    "half_base": float(sp["thickness_base_mm"]) / 2.0,
+                    "half_tip": float(sp["thickness_tip_mm"]) / 2.0,
+                    "y_meas": lam_back + float(sp["gap_beyond_lamina_mm"])})
+    info.append({"xp": xp, "zp": zp, "z_top": z_top, "z_bot": z_bot, "y_canal_back": y1, "b": b})
+
+
+def _sacrum_elements(q: dict, elements: list, canals: list, spinous: list, info: list) -> None:
+    """S1: body, canal, pedicles, alae, lateral masses, fused laminae and the median crest."""
+    bp, ca, lt, sp, sac = (q[k] for k in ('bp', 'ca', 'lt', 'sp', 'sac'))
     i = 5
     a, b, h = float(sac["width_mm"]) / 2.0, float(sac["depth_mm"]) / 2.0, float(sac["height_mm"]) / 2.0
     zc_ = float(sac["cut_z_mm"])
@@ -468,7 +484,11 @@ def _build_elements(lay: dict) -> None:
                     "half_tip": float(sac["crest_thickness_mm"]) / 2.0,
                     "y_meas": y1 + lt + float(sp["gap_beyond_lamina_mm"])})
     info.append({"xp": xp, "zp": zp, "z_top": ztl, "z_bot": zc_, "y_canal_back": y1, "b": b, "cut": zc_})
-    # --- facet joints: joint k between level k-1 (inferior process) and k (superior process) ---
+
+
+def _facet_joints(lay: dict, q: dict, elements: list, info: list) -> list[dict]:
+    """Facet joint k between level k-1 (inferior process) and k (superior process)."""
+    fa, fx, fang = (q[k] for k in ('fa', 'fx', 'fang'))
     g_ov = float(fa["overlap_mm"])
     hh = float(fa["half_height_mm"])
     L = float(fa["length_mm"])
@@ -510,7 +530,7 @@ def _build_elements(lay: dict) -> None:
                                         "half": np.array([0.5 * (ti + g_ov), L / 2.0 - 1.0, 0.5 * (z_hi + hh)]),
                                         "r": 3.0})
             joints.append({"joint": k, "side": s, "centre": cj, "frame": lo})
-    lay.update({"elements": elements, "canals": canals, "spinous": spinous, "info": info, "joints": joints})
+    return joints
 
 
 def _cone(a: np.ndarray, b: np.ndarray, r1: float, r2: float, flatten: float, frame: int) -> dict:

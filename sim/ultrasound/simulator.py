@@ -276,10 +276,16 @@ class UltrasoundSimulator:
         return buf
 
     # ---------------------------------------------------------------------------------------
-    # per frame
+    # per frame: the stages of :meth:`simulate`, each its own method
 
     def simulate(self, mri_T_probetip: np.ndarray, frame_index: int = 0) -> SimFrame:
         """Simulate the B-mode frame seen from a probe pose.
+
+        The stages, in order (``timings_s`` reports each): :meth:`_cast` (one batched Embree ray
+        cast), :meth:`_crossings` (the media along each ray), :meth:`_profiles` (diffuse echo
+        level per sample, with attenuation), :meth:`_specular` (interface echoes and their
+        reverberations), :meth:`_echo_power` (speckle, the PSF, noise), :meth:`_display`
+        (gain, TGC, log compression, 8 bit) and :meth:`_truth` (bone surface and masks).
 
         Parameters
         ----------
@@ -297,8 +303,39 @@ class UltrasoundSimulator:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError("mri_T_probetip must be a finite (4, 4) matrix")
         p = self.params
-        L, S = p.lines, p.samples
-        E1 = len(self._z_rays)
+        hits, beam = self._cast(T)
+        t1 = time.perf_counter()
+        cr = self._crossings(*hits, beam)
+        tk = {"sparse": time.perf_counter()}
+        integ, diffuse, col, EL = self._profiles(cr)
+        tk["profiles"] = time.perf_counter()
+        idx2, a2 = self._specular(cr, integ, col, EL)
+        tk["specular"] = time.perf_counter()
+        f_re, f_im = self._speckle(T)
+        tk["speckle"] = time.perf_counter()
+        power = self._echo_power(f_re, f_im, diffuse, idx2, a2, frame_index)
+        tk["psf"] = time.perf_counter()
+        bmode = self._display(power)
+        t2 = time.perf_counter()
+        surf, uv, bone_mask, shadow = self._truth(cr)
+        t3_ = time.perf_counter()
+        tk["display"] = t2
+        names, prev = list(tk), t1
+        stages = {}
+        for k in names:
+            stages[f"physics_{k}"] = tk[k] - prev
+            prev = tk[k]
+        return SimFrame(
+            bmode=bmode, pixel_spacing_mm=(self._su, self._dz), mri_T_probetip=T.copy(),
+            mri_T_image=T @ default_probetip_T_image(p.field_width_mm),
+            bone_surface_px=surf, bone_surface_uv=uv, bone_mask=bone_mask, shadow_mask=shadow,
+            frame_index=int(frame_index), seed=p.seed,
+            timings_s={"raycast": t1 - t0, "physics": t2 - t1, "truth": t3_ - t2,
+                       "total": t3_ - t0, **stages},
+        )
+
+    def _cast(self, T: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """Every ray of the frame cast at once: (t_hit, ray, geometry, primitive) and the beam."""
         R3, t3 = T[:3, :3], T[:3, 3]
         beam = R3[:, 1] / np.linalg.norm(R3[:, 1])
         origins = self._local_origins @ R3.T + t3
@@ -306,13 +343,16 @@ class UltrasoundSimulator:
         rays[:, :3] = origins
         rays[:, 3:] = beam
         ans = self._sd.scene.list_intersections(o3d.core.Tensor(rays))
-        t_hit = ans["t_hit"].numpy().astype(np.float64)
-        ray = ans["ray_ids"].numpy().astype(np.int64)
-        gid = ans["geometry_ids"].numpy().astype(np.int64)
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
-        t1 = time.perf_counter()
+        hits = (ans["t_hit"].numpy().astype(np.float64), ans["ray_ids"].numpy().astype(np.int64),
+                ans["geometry_ids"].numpy().astype(np.int64),
+                ans["primitive_ids"].numpy().astype(np.int64))
+        return hits, beam
 
-        # ---- sparse: the crossings along each ray, in order
+    def _crossings(self, t_hit: np.ndarray, ray: np.ndarray, gid: np.ndarray, prim: np.ndarray,
+                   beam: np.ndarray) -> _Crossings:
+        """The crossings along each ray, in order, with the media on both sides."""
+        p = self.params
+        L, S = p.lines, p.samples
         keep = t_hit <= p.ray_standoff_mm + p.depth_mm + 1.0
         t_hit, ray, gid, prim = t_hit[keep], ray[keep], gid[keep], prim[keep]
         order = np.lexsort((t_hit, ray))
@@ -328,7 +368,6 @@ class UltrasoundSimulator:
         n = len(t_hit)
         med_geom = self._sd.medium_of_geom[gid]
         sign = np.where(dot < 0, 1, -1)  # outward normals: entering where the normal faces the beam
-        cosang = np.abs(dot)
         first = np.ones(n, bool)
         first[1:] = ray[1:] != ray[:-1]
         start = np.maximum.accumulate(np.where(first, np.arange(n), 0))
@@ -342,30 +381,39 @@ class UltrasoundSimulator:
         med_before[1:] = med_after[:-1]
         med_before[first] = GEL
         depth = t_hit - p.ray_standoff_mm
-        dz = self._dz
-        ks = np.clip(np.ceil(depth / dz), 0, S).astype(np.int64)
+        ks = np.clip(np.ceil(depth / self._dz), 0, S).astype(np.int64)
         e_idx, l_idx = np.divmod(ray, L)
         changed = med_before != med_after
         Z1, Z2 = self._Z[med_before], self._Z[med_after]
         rc = (Z2 - Z1) / (Z2 + Z1)
-        Rint = rc**2
         # first entry into tissue per ray: skin (dermis band, fascia layers)
         skin = changed & (med_before == GEL) & (med_after == TISSUE)
         skin_first = skin & (np.cumsum(skin) - (np.cumsum(skin) - skin)[start] == 1)
+        return _Crossings(n=n, ray=ray, depth=depth, ks=ks, e_idx=e_idx, l_idx=l_idx,
+                          med_before=med_before, med_after=med_after, changed=changed, rc=rc,
+                          cosang=np.abs(dot), skin_first=skin_first)
 
-        tk = {"sparse": time.perf_counter()}
-        # ---- dense per-ray profiles: rows = samples, columns = (quantity, elevation ray, line).
-        # The diffuse echo level of sample s is amp(s) * 10**(-A(s) / 20), A the two-way
-        # attenuation. With c = ln(10) / 20 its log is  Q(s) - (s + 1) * P(s), where P and Q are
-        # column cumulative sums of per-crossing jumps (cv2.integral, then a column difference):
-        # P: c * attenuation rate (dB/sample), Q: jump of ln(amp) + c * (rate * ks - loss).
+    def _profiles(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The diffuse echo level of every sample: ``(integ, diffuse (S, L), col, EL)``.
+
+        Dense per-ray profiles: rows = samples, columns = (quantity, elevation ray, line). The
+        diffuse echo level of sample s is amp(s) * 10**(-A(s) / 20), A the two-way attenuation.
+        With c = ln(10) / 20 its log is  Q(s) - (s + 1) * P(s), where P and Q are column cumulative
+        sums of per-crossing jumps (cv2.integral, then a column difference): P: c * attenuation
+        rate (dB/sample), Q: jump of ln(amp) + c * (rate * ks - loss).
+        """
+        p = self.params
+        L, S = p.lines, p.samples
+        E1 = len(self._z_rays)
+        dz = self._dz
         EL = E1 * L
-        col = e_idx * L + l_idx
+        col = cr.e_idx * L + cr.l_idx
+        ks, depth = cr.ks, cr.depth
         c_ln = _LN10_20
-        rate = (self._alpha[med_after] - self._alpha[med_before]) * (2.0 * dz / 10.0)
+        rate = (self._alpha[cr.med_after] - self._alpha[cr.med_before]) * (2.0 * dz / 10.0)
         with np.errstate(divide="ignore"):
-            loss = -20.0 * np.log10(np.maximum(1.0 - Rint, 1e-12))  # two-way transmission loss, dB
-        lnamp = self._lnamp[med_after] - self._lnamp[med_before]
+            loss = -20.0 * np.log10(np.maximum(1.0 - cr.rc**2, 1e-12))  # two-way transmission loss, dB
+        lnamp = self._lnamp[cr.med_after] - self._lnamp[cr.med_before]
         dens = ks < S
         D = self._dense_buffer(S * 2 * EL)
         base = ks[dens] * (2 * EL) + col[dens]
@@ -375,7 +423,7 @@ class UltrasoundSimulator:
         if p.skin_echogenicity > 0 and p.skin_thickness_mm > 0:
             jump = math.log1p(p.skin_echogenicity / max(p.tissue_echogenicity, 1e-6))
             ks2 = np.clip(np.ceil((depth + p.skin_thickness_mm) / dz), 0, S).astype(np.int64)
-            sf = skin_first & dens
+            sf = cr.skin_first & dens
             np.add.at(D, ks[sf] * (2 * EL) + EL + col[sf], jump)
             sf2 = sf & (ks2 < S)
             i2 = ks2[sf2] * (2 * EL) + EL + col[sf2]
@@ -397,21 +445,28 @@ class UltrasoundSimulator:
             if e != c0 and self._w_rays[e] > 0:
                 diffuse += expo[:, e * L : (e + 1) * L] * self._w_rays[e]
         diffuse *= self._speckle_row_scale
+        return integ, diffuse, col, EL
 
-        tk["profiles"] = time.perf_counter()
-        # ---- specular echoes (and their reverberations), splatted at sub-sample depth
+    def _specular(self, cr: _Crossings, integ: np.ndarray, col: np.ndarray,
+                  EL: int) -> tuple[np.ndarray, np.ndarray]:
+        """Specular echoes (and their reverberations), splatted at sub-sample depth: the flat
+        image indices and amplitudes to add."""
+        p = self.params
+        L, S = p.lines, p.samples
+        dz = self._dz
+        depth, l_idx = cr.depth, cr.l_idx
         # two-way path attenuation (as an amplitude factor) to each crossing: exp(-c A)
-        ks_prev = np.clip(ks - 1, 0, S - 1)
-        g = np.exp(np.minimum(self._log_level(integ, ks_prev, col, EL) - self._lnamp[med_before], 0.0))
-        wr = self._w_rays[e_idx]
-        cos_n = cosang ** p.specular_exponent
-        sel = changed & (wr > 0)
+        ks_prev = np.clip(cr.ks - 1, 0, S - 1)
+        g = np.exp(np.minimum(self._log_level(integ, ks_prev, col, EL) - self._lnamp[cr.med_before], 0.0))
+        wr = self._w_rays[cr.e_idx]
+        cos_n = cr.cosang ** p.specular_exponent
+        sel = cr.changed & (wr > 0)
         ech_d = [depth[sel]]
-        ech_a = [self._spec_scale * rc[sel] * cos_n[sel] * g[sel] * wr[sel]]
+        ech_a = [self._spec_scale * cr.rc[sel] * cos_n[sel] * g[sel] * wr[sel]]
         ech_l = [l_idx[sel]]
         ech_g = [g[sel]]
         if p.layer_reflection > 0 and p.layer_depths_mm:
-            sf = skin_first & (wr > 0)
+            sf = cr.skin_first & (wr > 0)
             for dl in p.layer_depths_mm:
                 dd = depth[sf] + dl
                 kk = np.clip(np.ceil(dd / dz), 0, S - 1).astype(np.int64)
@@ -433,27 +488,36 @@ class UltrasoundSimulator:
                                    np.concatenate(parts_l))
         pos = d_all / dz
         ok = (pos >= 0) & (pos < S - 1) & (a_all != 0)
-        pos, a_all, l_all, d_all = pos[ok], a_all[ok], l_all[ok], d_all[ok]
+        pos, a_all, l_all = pos[ok], a_all[ok], l_all[ok]
         s0 = np.floor(pos).astype(np.int64)
         fr = pos - s0
         idx0 = s0 * L + l_all
         idx2 = np.concatenate([idx0, idx0 + L])
         w2 = np.concatenate([1.0 - fr, fr])
         a2 = (np.concatenate([a_all, a_all]) * w2).astype(np.float32)
+        return idx2, a2
 
-        tk["specular"] = time.perf_counter()
-        # ---- reflectivity = speckle * diffuse profile + specular echoes; then the PSF (baseband IQ)
+    def _speckle(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The scatterer field on the image plane (real and imaginary parts, (S, L))."""
+        p = self.params
+        R3, t3 = T[:3, :3], T[:3, 3]
         o_mri = R3 @ np.array([self._x_lines[0], 0.0, 0.0]) + t3
         f_re = f_im = None
         for z_e, w_e in self._speckle_planes:
             a_re, a_im = self._field.sample_plane(o_mri + z_e * R3[:, 2], R3[:, 0] * self._su,
-                                                  R3[:, 1] * dz, (S, L))
+                                                  R3[:, 1] * self._dz, (p.samples, p.lines))
             if f_re is None:
                 f_re, f_im = a_re * w_e, a_im * w_e
             else:
                 f_re += a_re * w_e
                 f_im += a_im * w_e
-        tk["speckle"] = time.perf_counter()
+        return f_re, f_im
+
+    def _echo_power(self, f_re: np.ndarray, f_im: np.ndarray, diffuse: np.ndarray,
+                    idx2: np.ndarray, a2: np.ndarray, frame_index: int) -> np.ndarray:
+        """Reflectivity (speckle x diffuse level + specular echoes) through the PSF (baseband IQ),
+        plus electronic noise; returns the detected power (S, L)."""
+        p = self.params
         noise = self._noise[frame_index % p.noise_frames]
         one = np.ones(1, np.float32)
         power = None
@@ -469,26 +533,30 @@ class UltrasoundSimulator:
                 power = cv2.multiply(iq, iq)
             else:
                 power += cv2.multiply(iq, iq)
+        return power
 
-        tk["psf"] = time.perf_counter()
-        # ---- detection, gain, TGC, log compression, 8 bit
+    def _display(self, power: np.ndarray) -> np.ndarray:
+        """Detection, gain, TGC, log compression, 8 bit."""
         power += np.float32(1e-30)
         gray = cv2.log(power)
         gray *= self._disp_a
         gray += self._disp_b
         np.clip(gray, 0.0, 255.0, out=gray)
-        bmode = gray.astype(np.uint8)
-        t2 = time.perf_counter()
+        return gray.astype(np.uint8)
 
-        # ---- truth on the central ray of each line
+    def _truth(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Truth on the central ray of each line: bone surface row, its (u, v), bone and shadow masks."""
+        p = self.params
+        L, n = p.lines, cr.n
+        med_after, med_before, depth = cr.med_after, cr.med_before, cr.depth
         c = self._center_ray
-        on_c = e_idx == c
-        entry = on_c & changed & (med_after == BONE) & (med_before != BONE)
+        on_c = cr.e_idx == c
+        entry = on_c & cr.changed & (med_after == BONE) & (med_before != BONE)
         d_en = np.full(L, np.inf)
         d_ex = np.full(L, np.inf)
         if np.any(entry):
             idx = np.flatnonzero(entry)
-            lines_e = l_idx[idx]
+            lines_e = cr.l_idx[idx]
             uniq, firsts = np.unique(lines_e, return_index=True)
             ie = idx[firsts]
             d_en[uniq] = depth[ie]
@@ -496,28 +564,31 @@ class UltrasoundSimulator:
             nxt = np.minimum.accumulate(nonbone[::-1])[::-1]
             j = np.append(nxt, n)[ie + 1]
             valid = j < n
-            valid[valid] &= ray[j[valid]] == ray[ie[valid]]
+            valid[valid] &= cr.ray[j[valid]] == cr.ray[ie[valid]]
             d_ex[uniq[valid]] = depth[j[valid]]
         in_view = (d_en >= 0) & (d_en < p.depth_mm)
         d_en[~in_view] = np.inf
-        sv = dz
-        surf = np.where(in_view, d_en / sv, np.nan)
+        surf = np.where(in_view, d_en / self._dz, np.nan)
         cols = np.flatnonzero(in_view)
         uv = np.stack([cols.astype(float), surf[cols]], axis=1)
         shadow = self._rows >= d_en[None, :]
         bone_mask = shadow & (self._rows < d_ex[None, :])
-        t3_ = time.perf_counter()
-        tk["display"] = t2
-        names, prev = list(tk), t1
-        stages = {}
-        for k in names:
-            stages[f"physics_{k}"] = tk[k] - prev
-            prev = tk[k]
-        return SimFrame(
-            bmode=bmode, pixel_spacing_mm=(self._su, sv), mri_T_probetip=T.copy(),
-            mri_T_image=T @ default_probetip_T_image(p.field_width_mm),
-            bone_surface_px=surf, bone_surface_uv=uv, bone_mask=bone_mask, shadow_mask=shadow,
-            frame_index=int(frame_index), seed=p.seed,
-            timings_s={"raycast": t1 - t0, "physics": t2 - t1, "truth": t3_ - t2,
-                       "total": t3_ - t0, **stages},
-        )
+        return surf, uv, bone_mask, shadow
+
+
+@dataclass
+class _Crossings:
+    """The ordered ray-mesh crossings of one frame (one entry per crossing)."""
+
+    n: int
+    ray: np.ndarray  # ray index = elevation ray * lines + line
+    depth: np.ndarray  # below the transducer face, mm
+    ks: np.ndarray  # first sample at or below the crossing
+    e_idx: np.ndarray  # elevation ray
+    l_idx: np.ndarray  # scan line
+    med_before: np.ndarray  # medium code before the crossing
+    med_after: np.ndarray
+    changed: np.ndarray  # the medium changes (an interface)
+    rc: np.ndarray  # amplitude reflection coefficient
+    cosang: np.ndarray  # |cos| of the incidence angle
+    skin_first: np.ndarray  # the ray's first entry into tissue (the skin)

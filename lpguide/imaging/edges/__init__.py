@@ -94,7 +94,7 @@ METHODS: dict[str, Callable[..., EdgeResult]] = {
     "threshold": edges_threshold,
 }
 
-#: The method that measures best on the twin (``benchmarks/edges.py``).
+#: The method that measures best on the twin (``lpguide bench --only edges``).
 DEFAULT_METHOD = "dp"
 
 

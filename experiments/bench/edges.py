@@ -5,30 +5,27 @@ interspinous spaces, random lateral offsets, console gains 40/60/80), runs every
 :mod:`lpguide.imaging.edges` on each, scores it against the truth bone surface
 (:func:`lpguide.imaging.scoring.edge_scores`, tolerance 1 mm) and prints a table: mean error
 mm, recall, precision, ms per frame, plus the speed of the per-pixel-loop thesis version against
-the vectorised one. Writes ``benchmarks/results/edges.json`` and the pictures
-``docs/edges_stages.jpg`` (the thesis method's stages), ``docs/edges_methods.jpg`` (every
-method on one twin frame with its score) and ``docs/edges_real.jpg`` (every method on real
-frames of the PLUS SpinePhantomFreehand sequence).
+the vectorised one. With ``--pictures``: ``docs/edges_stages.jpg`` (the thesis method's stages),
+``docs/edges_methods.jpg`` (every method on one twin frame with its score) and
+``docs/edges_real.jpg`` (every method on real frames of the PLUS SpinePhantomFreehand sequence).
 
-    .venv/bin/python benchmarks/edges.py [--frames 40] [--seed 1] [--loop-frames 2] [--fine]
+    lpguide bench --only edges [--quick] [--pictures]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from experiments.bench.core import Context, Row
 from lpguide.imaging.edges import METHODS, edges_thesis, thesis_debug_picture
 from lpguide.imaging.scoring import edge_scores
-from lpguide.io_utils import atomic_write
+from lpguide.paths import REPO_ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 FAST = ["thesis", "dp", "canny", "threshold"]
 COLORS = {"thesis": (0, 0, 255), "dp": (0, 255, 255), "canny": (255, 0, 255),
           "threshold": (255, 160, 0), "truth": (0, 255, 0)}
@@ -182,20 +179,12 @@ def _no_nan(x):
     return x
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--loop-frames", type=int, default=2,
-                    help="frames timed with the per-pixel-loop thesis version (slow)")
-    ap.add_argument("--fine", action="store_true", help="full-resolution phantom mesh (slow build)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "edges.json"))
-    ap.add_argument("--no-pictures", action="store_true")
-    args = ap.parse_args()
-
+def bench_edges(ctx: Context) -> tuple[list[Row], dict]:
+    """Every detector on seeded twin frames against the truth; the thesis loop vs its vectorised form."""
+    n_frames, n_loop, seed = ctx.size("edges_frames"), ctx.size("edges_loop_frames"), ctx.seed + 1
     t0 = time.perf_counter()
-    frames, info = make_frames(args.frames, args.seed, args.fine)
-    print(f"simulated {len(frames)} frames in {time.perf_counter() - t0:.1f} s")
+    frames, info = make_frames(n_frames, seed, False)
+    sim_s = time.perf_counter() - t0
     est: dict[str, list[np.ndarray]] = {m: [] for m in FAST}
     ms: dict[str, list[float]] = {m: [] for m in FAST}
     for m in FAST:  # warm up (the compiled kernels load on first use)
@@ -215,66 +204,63 @@ def main() -> None:
         s["gross_error_fraction_over_3mm"] = float(np.mean(e[np.isfinite(e)] > 3.0))
         s["ms_per_frame"] = float(np.mean(ms[m]))
         summary[m] = s
-    # loop vs vectorised thesis
-    nl = max(0, min(args.loop_frames, len(frames)))
-    loop = {}
-    if nl:
-        tl, tv, same = 0.0, 0.0, True
-        for f in frames[:nl]:
-            t1 = time.perf_counter()
-            a = METHODS["thesis_loop"](f.bmode, f.pixel_spacing_mm)
-            tl += time.perf_counter() - t1
-            t1 = time.perf_counter()
-            b = edges_thesis(f.bmode, f.pixel_spacing_mm)
-            tv += time.perf_counter() - t1
-            same &= bool(np.allclose(a.rows, b.rows, equal_nan=True, atol=1e-9))
-        loop = {"frames": nl, "loop_ms_per_frame": 1e3 * tl / nl,
-                "vectorised_ms_per_frame": 1e3 * tv / nl, "speedup": tl / max(tv, 1e-12),
-                "identical_rows": same}
-
-    print(f"\n{'method':<12}{'error mm':>10}{'median mm':>11}{'>3 mm':>7}{'recall':>9}"
-          f"{'precision':>11}{'ms/frame':>10}")
+    loop = _loop_vs_vectorised(frames[:max(0, min(n_loop, len(frames)))])
+    rows = []
     for m, s in summary.items():
-        print(f"{m:<12}{s['edge_error_mm_mean']:>10.3f}{s['edge_error_mm_median']:>11.3f}"
-              f"{s['gross_error_fraction_over_3mm']:>7.3f}{s['edge_recall']:>9.3f}"
-              f"{s['edge_precision']:>11.3f}{s['ms_per_frame']:>10.1f}")
+        rows += [Row("edges", f"{m}: error vs truth, mean", s["edge_error_mm_mean"], "mm", n=len(frames)),
+                 Row("edges", f"{m}: recall", s["edge_recall"], "", higher_is_better=True),
+                 Row("edges", f"{m}: precision", s["edge_precision"], "", higher_is_better=True),
+                 Row("edges", f"{m}: time per frame", s["ms_per_frame"], "ms")]
     if loop:
-        print(f"\nthesis per-pixel loop {loop['loop_ms_per_frame']:.0f} ms/frame vs vectorised "
-              f"{loop['vectorised_ms_per_frame']:.1f} ms/frame: {loop['speedup']:.0f}x "
-              f"(identical: {loop['identical_rows']})")
+        rows.append(Row("edges", "thesis vectorised", loop["vectorised_ms_per_frame"], "ms",
+                        "thesis per-pixel loop", loop["loop_ms_per_frame"], n=loop["frames"]))
     f0 = frames[0]
     out = {
-        "benchmark": "edges", "frames": len(frames), "seed": args.seed,
+        "frames": len(frames), "seed": seed, "simulate_s": round(sim_s, 2),
         "image_shape_px": list(f0.bmode.shape), "pixel_spacing_mm": list(f0.pixel_spacing_mm),
-        "tolerance_mm": 1.0, "phantom": "kyoto-lp2a" + ("" if args.fine else " (1 mm mesh)"),
+        "tolerance_mm": 1.0, "phantom": "kyoto-lp2a (1 mm mesh)",
         "pooling": "over the points of all frames, in-plane distance to the other curve "
                    "(lpguide.imaging.scoring.edge_scores): error over the detected points of "
                    "frames with bone, recall over the true surface points, precision over the "
                    "detected points; the gross fraction on the column-wise depth difference",
         "methods": summary, "thesis_loop_vs_vectorised": loop, "poses": info,
-        "python": platform.python_version(), "machine": platform.machine(),
     }
-    if not args.no_pictures:
-        pics = {}
-        iv = next((i for i, d in enumerate(info) if d["orientation"] == "vertical"
-                   and "/" in d["level"]), 1)
-        ih = next((i for i, d in enumerate(info) if d["orientation"] == "horizontal"
-                   and d["gain"] == 60), 0)
-        pics["docs/edges_stages.jpg"] = _write(ROOT / "docs/edges_stages.jpg",
-                                               stages_picture(frames[ih]))
-        pics["docs/edges_methods.jpg"] = _write(
-            ROOT / "docs/edges_methods.jpg",
-            np.vstack([methods_picture(frames[ih]), methods_picture(frames[iv])]))
-        real, meta = real_picture()
-        if real is not None:
-            pics["docs/edges_real.jpg"] = _write(ROOT / "docs/edges_real.jpg", real)
-            out["real"] = meta
-        out["pictures_bytes"] = pics
-        print("\npictures:", ", ".join(f"{k} ({v // 1024} KB)" for k, v in pics.items()))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(Path(args.out), json.dumps(_no_nan(out), indent=2, allow_nan=False) + "\n")
-    print(f"wrote {args.out}")
+    if ctx.pictures:
+        out["pictures_bytes"] = _pictures(frames, info, out)
+    return rows, _no_nan(out)
 
 
-if __name__ == "__main__":
-    main()
+def _loop_vs_vectorised(frames: list) -> dict:
+    """The thesis method as the per-pixel loop it describes against the vectorised one."""
+    if not frames:
+        return {}
+    tl, tv, same = 0.0, 0.0, True
+    for f in frames:
+        t1 = time.perf_counter()
+        a = METHODS["thesis_loop"](f.bmode, f.pixel_spacing_mm)
+        tl += time.perf_counter() - t1
+        t1 = time.perf_counter()
+        b = edges_thesis(f.bmode, f.pixel_spacing_mm)
+        tv += time.perf_counter() - t1
+        same &= bool(np.allclose(a.rows, b.rows, equal_nan=True, atol=1e-9))
+    n = len(frames)
+    return {"frames": n, "loop_ms_per_frame": 1e3 * tl / n, "vectorised_ms_per_frame": 1e3 * tv / n,
+            "speedup": tl / max(tv, 1e-12), "identical_rows": same}
+
+
+def _pictures(frames: list, info: list[dict], out: dict) -> dict[str, int]:
+    """docs/edges_stages.jpg, edges_methods.jpg and (with the PLUS data) edges_real.jpg."""
+    pics = {}
+    iv = next((i for i, d in enumerate(info) if d["orientation"] == "vertical"
+               and "/" in d["level"]), 1)
+    ih = next((i for i, d in enumerate(info) if d["orientation"] == "horizontal"
+               and d["gain"] == 60), 0)
+    pics["docs/edges_stages.jpg"] = _write(ROOT / "docs/edges_stages.jpg", stages_picture(frames[ih]))
+    pics["docs/edges_methods.jpg"] = _write(
+        ROOT / "docs/edges_methods.jpg",
+        np.vstack([methods_picture(frames[ih]), methods_picture(frames[iv])]))
+    real, meta = real_picture()
+    if real is not None:
+        pics["docs/edges_real.jpg"] = _write(ROOT / "docs/edges_real.jpg", real)
+        out["real"] = meta
+    return pics

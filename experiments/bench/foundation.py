@@ -1,23 +1,26 @@
-"""Seconds and peak memory of building and segmenting a phantom at full MRI resolution.
+"""``foundation``: seconds and peak memory of building a phantom, synthesising its MRI, segmenting
+it and scoring the surface, at the thesis' MRI resolution (``--quick``: 0.6 x 0.6 x 1.0 mm).
 
-Each stage runs in its own process so its peak resident memory is its own. Prints a table and
-writes ``benchmarks/results/foundation.json`` (or ``--out``). Timings are reported, never asserted.
+Each stage runs in its own process so its peak resident memory is its own.
 
-    .venv/bin/python benchmarks/foundation.py [--phantom kyoto-lp2a] [--voxel 0.293,0.293,1.0]
+    lpguide bench --only foundation [--quick]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import subprocess
 import sys
 import tempfile
 import textwrap
-from pathlib import Path
 
-from lpguide.io_utils import atomic_write
+from experiments.bench.core import Context, Row
+
+PHANTOM = "kyoto-lp2a"
+VOXEL = {True: "0.6,0.6,1.0", False: "0.293,0.293,1.0"}  # quick, full
+STAGES = {"phantom": "phantom build", "mri": "MRI synthesis + DICOM write",
+          "segment": "segmentation (read, threshold, islands, marching cubes, STL, PCD)",
+          "score": "surface distances against the true bone"}
 
 STAGE = textwrap.dedent("""
     import json, resource, sys, time
@@ -53,32 +56,25 @@ STAGE = textwrap.dedent("""
 """)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--phantom", default="kyoto-lp2a")
-    ap.add_argument("--voxel", default="0.293,0.293,1.0")
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "foundation.json")
-    args = ap.parse_args()
-    results = {"phantom": args.phantom, "voxel_mm": args.voxel, "python": platform.python_version(),
-               "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores"}
+def bench_foundation(ctx: Context) -> tuple[list[Row], dict]:
+    """Each stage in its own process: seconds and peak resident memory."""
+    from lpguide.errors import LpguideError
+
+    voxel = VOXEL[ctx.quick]
+    results = {"phantom": PHANTOM, "voxel_mm": voxel}
     with tempfile.TemporaryDirectory() as work:
-        for stage in ["phantom", "mri", "segment", "score"]:
-            res = subprocess.run([sys.executable, "-c", STAGE, stage, args.phantom, work, args.voxel],
+        for stage in STAGES:
+            res = subprocess.run([sys.executable, "-c", STAGE, stage, PHANTOM, work, voxel],
                                  capture_output=True, text=True)
             if res.returncode != 0:
-                print(f"benchmark: stage {stage} failed:\n{res.stderr[-2000:]}", file=sys.stderr)
-                return 1
+                raise LpguideError(f"benchmark foundation: stage {stage} failed: "
+                                   f"{res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}")
             results[stage] = json.loads(res.stdout.strip().splitlines()[-1])
-    print(f"{'stage':10s} {'seconds':>9s} {'peak MiB':>9s}  notes")
-    for stage in ["phantom", "mri", "segment", "score"]:
-        r = dict(results[stage])
-        s, m = r.pop("seconds"), r.pop("peak_rss_mib")
-        print(f"{stage:10s} {s:9.2f} {m:9.1f}  {', '.join(f'{k}={v}' for k, v in r.items())}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(args.out, json.dumps(results, indent=2) + "\n")
-    print(f"written {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    rows = []
+    for stage, label in STAGES.items():
+        r = results[stage]
+        rows += [Row("foundation", f"{label}: time", r["seconds"], "s"),
+                 Row("foundation", f"{label}: peak memory", r["peak_rss_mib"], "MiB")]
+    rows.append(Row("foundation", "segmented surface vs true bone, mean distance",
+                    results["score"]["assd_mm"], "mm"))
+    return rows, results

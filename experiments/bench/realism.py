@@ -7,18 +7,18 @@ sibling PLUS spine dataset's config) and its dynamic range is assumed to be 60 d
 frames: the kyoto-lp2a phantom, horizontal (transverse) and vertical probe over L1..L4 (depth 4 in,
 the real frames' depth range), default settings (seed 0).
 
-Prints a table, writes ``docs/us_realism.json`` and the picture ``docs/us_real_vs_sim.jpg``
-(real | simulated, and their histograms below), and the documentation pictures
-``docs/us_frames_grid.jpg`` (transverse frame over L3: depth 4/5/6 in (rows) x gain 30/60/90
-(columns)) and ``docs/us_vertical_horizontal.jpg`` (vertical = sagittal over L3/L4 and
-horizontal = transverse over L3, 5 in, gain 60).
+Rows: each statistic of the simulated frames beside the real ones. With ``--pictures`` it also
+writes ``docs/us_realism.json``, the picture ``docs/us_real_vs_sim.jpg`` (real | simulated, and
+their histograms below), and the documentation pictures ``docs/us_frames_grid.jpg`` (transverse
+frame over L3: depth 4/5/6 in (rows) x gain 30/60/90 (columns)) and
+``docs/us_vertical_horizontal.jpg`` (vertical = sagittal over L3/L4 and horizontal = transverse
+over L3, 5 in, gain 60).
 
-    .venv/bin/python benchmarks/ultrasound_realism.py [--coarse]
+    lpguide bench --only realism [--quick] [--pictures]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -26,11 +26,13 @@ import cv2
 import numpy as np
 import SimpleITK as sitk
 
+from experiments.bench.core import Context, Row
 from lpguide.io_utils import atomic_write
+from lpguide.paths import REPO_ROOT
 
 REAL_MM_PER_PX = 0.085
 REAL_DR_DB = 60.0
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 
 
 def measure(frames: list[np.ndarray], sv_mm: float, dr_db: float, truth_rows=None) -> dict:
@@ -89,20 +91,15 @@ def draw_hist(hists: list[np.ndarray], labels: list[str], size=(600, 220)) -> np
     return img
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--coarse", action="store_true", help="1 mm phantom mesh (fast build)")
-    ap.add_argument("--out-json", default=str(ROOT / "docs" / "us_realism.json"))
-    ap.add_argument("--out-png", default=str(ROOT / "docs" / "us_real_vs_sim.jpg"))
-    args = ap.parse_args()
-
+def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
+    """The twin's default frames beside the real PLUS spine-phantom frames, statistic by statistic."""
     from sim.phantom.library import build_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
 
     real = real_frames()
     real_m, real_h = measure(real, REAL_MM_PER_PX, REAL_DR_DB)
-
-    phantom = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if args.coarse else None)
+    coarse = ctx.quick
+    phantom = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if coarse else None)
     params = UltrasoundParams(depth_in=4, seed=0)
     sim = UltrasoundSimulator(phantom, params)
     frames, truth = [], []
@@ -117,25 +114,29 @@ def main() -> None:
                 truth.append(f.bone_surface_px)
     sv = params.pixel_spacing_mm[1]
     sim_m, sim_h = measure(frames, sv, params.dynamic_range_db, truth)
-
     table = {"real": {"source": "plus-spine-us/SpinePhantomFreehand.igs.mha",
                       "assumed_mm_per_px": REAL_MM_PER_PX, "assumed_dynamic_range_db": REAL_DR_DB,
                       "image_size_px": list(real[0].shape[::-1]), **real_m},
-             "sim": {"phantom": "kyoto-lp2a" + (" (coarse)" if args.coarse else ""),
+             "sim": {"phantom": "kyoto-lp2a" + (" (coarse)" if coarse else ""),
                      "params": {"depth_in": 4, "seed": 0, "gain": params.gain,
                                 "frequency_mhz": params.frequency_mhz},
                      "image_size_px": [params.lines, params.samples], **sim_m},
              "rayleigh_speckle_snr": 1.91}
     keys = ["speckle_snr_8bit", "speckle_snr_linear", "bone_shadow_contrast_db_detected",
-            "bone_shadow_contrast_db_truth", "gray_mean", "gray_median", "gray_p95",
-            "gray_fraction_zero", "gray_fraction_255"]
-    print(f"{'measure':<36}{'real':>10}{'sim':>10}")
-    for k in keys:
-        fmt = lambda v: "-" if v is None else f"{v:10.3f}"  # noqa: E731
-        print(f"{k:<36}{fmt(real_m.get(k)):>10}{fmt(sim_m.get(k)):>10}")
-    atomic_write(Path(args.out_json), json.dumps(table, indent=2) + "\n")
+            "gray_mean", "gray_median", "gray_p95", "gray_fraction_zero", "gray_fraction_255"]
+    rows = [Row("realism", f"twin {k}", sim_m[k], "", "real frames", real_m.get(k), n=len(frames),
+                ratio=False)
+            for k in keys if sim_m.get(k) is not None]
+    if ctx.pictures:
+        atomic_write(ROOT / "docs" / "us_realism.json", json.dumps(table, indent=2) + "\n")
+        _comparison_picture(real, real_h, frames, sim_h, params, ROOT / "docs" / "us_real_vs_sim.jpg")
+        figures(sim, phantom, ROOT / "docs")
+    return rows, table
 
-    # picture: real | sim, both at 0.1 mm per px over the top 50 mm, histograms below
+
+def _comparison_picture(real, real_h, frames, sim_h, params, path: Path) -> None:
+    """real | sim, both at 0.1 mm per px over the top 50 mm, histograms below."""
+
     def panel(g: np.ndarray, mm_px: tuple[float, float], label: str) -> np.ndarray:
         H = int(min(g.shape[0] * mm_px[1], 50.0) / 0.1)
         rows = int(round(H * 0.1 / mm_px[1]))
@@ -150,9 +151,7 @@ def main() -> None:
     pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT, value=0)  # noqa: E731
     top = np.hstack([pad(a), np.zeros((h, 12, 3), np.uint8), pad(b)])
     hist = draw_hist([real_h, sim_h], ["real", "simulated"], (top.shape[1], 220))
-    cv2.imwrite(args.out_png, np.vstack([top, hist]))
-    print(f"wrote {args.out_json} and {args.out_png}")
-    figures(sim, phantom, Path(args.out_png).parent)
+    cv2.imwrite(str(path), np.vstack([top, hist]))
 
 
 def _frame_picture(bmode: np.ndarray, spacing: tuple[float, float], mm_per_px: float,
@@ -196,8 +195,4 @@ def figures(sim, phantom, docs: Path) -> None:
     pics = [_frame_picture(fv.bmode, fv.pixel_spacing_mm, 0.15, "vertical (sagittal) over L3/L4, cranial left"),
             _frame_picture(fh.bmode, fh.pixel_spacing_mm, 0.15, "horizontal (transverse) over L3")]
     cv2.imwrite(str(docs / "us_vertical_horizontal.jpg"), _grid([pics]))
-    print(f"wrote {docs / 'us_frames_grid.jpg'} and {docs / 'us_vertical_horizontal.jpg'}")
 
-
-if __name__ == "__main__":
-    main()

@@ -4,7 +4,7 @@ Real data, no twin: the PLUS toolkit's ``SpinePhantomFreehand`` tracked sequence
 spine phantom, 820 x 616 px, ``MF`` orientation) and ``SpinePhantomFreehandReconstructed.mha``,
 the volume PLUS reconstructed from those frames (0.5 mm voxels, in the ``Reference`` frame). For
 every frame, each edge method of :mod:`lpguide.imaging.edges` (except the slow ``thesis_loop``) is
-run on the frame as stored (full 820 x 616 px, as ``benchmarks/edges.py`` draws them; PLUS
+run on the frame as stored (full 820 x 616 px, as the ``edges`` benchmark draws them; PLUS
 calibrated and reconstructed the full frame too), and its bone pixels ``(u, v)`` are mapped into
 the volume with PLUS's own chain
 
@@ -39,18 +39,14 @@ agreement of each frame's own pixels with the volume sampled at them is reported
 (``frame_volume_agreement``) and so is the fraction of edge points whose own frame pixel is
 above the same threshold.
 
-Writes ``benchmarks/results/plus_reconstruction.json`` and ``docs/plus_reconstruction.jpg``
-(slices of the volume with the ``dp`` points of a 2 mm slab around each slice drawn over it).
+With ``--pictures``: ``docs/plus_reconstruction.jpg`` (slices of the volume with the ``dp``
+points of a 2 mm slab around each slice drawn over it).
 
-    .venv/bin/python benchmarks/plus_reconstruction.py [--every 1] [--seed 0] [--no-picture]
+    lpguide bench --only plus [--quick] [--pictures]
 """
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import json
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,14 +56,14 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import threshold_otsu
 
+from experiments.bench.core import Context, Row
 from lpguide.geometry.transforms import apply, compose, invert
 from lpguide.imaging.edges import METHODS
-from lpguide.io_utils import atomic_write
-from lpguide.paths import shared_data_dir
+from lpguide.paths import REPO_ROOT, shared_data_dir
 from lpguide.plus.device_set import image_to_probe, read_device_set
 from lpguide.plus.sequence import read_metaimage_header, read_plus_sequence, reorient_to_mf
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 PLUS_DIR = shared_data_dir() / "plus-spine-us"
 SEQ_FILE = "SpinePhantomFreehand.igs.mha"
 XML_FILE = "PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"
@@ -381,27 +377,6 @@ def evaluate(data: SpineData, frames: list[int], methods: list[str], *, seed: in
 # Report
 
 
-def print_table(res: dict) -> None:
-    names = list(res["bright"])
-    head = f"{'method':<10}{'points':<14}{'n':>7}{'excl':>6}"
-    for b in names:
-        head += f"{'bright ' + b:>12}{'<=1mm ' + b:>12}"
-    head += f"{'median':>8}"
-    print(head)
-
-    def line(method: str, kind: str, r: dict) -> str:
-        s = f"{method:<10}{kind:<14}{r['n_used']:>7d}"
-        s += f"{r['n_outside_frame_region'] + r['n_outside_volume']:>6d}"
-        for b in names:
-            s += f"{r[f'bright_fraction_{b}']:>12.3f}{r[f'near_bright_fraction_{b}']:>12.3f}"
-        return s + f"{r['median_intensity']:>8.0f}"
-
-    for m, rs in res["methods"].items():
-        for kind, r in rs.items():
-            print(line(m, kind, r))
-    print(line("-", "random", res["random"]))
-
-
 def _gray(slice2d: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.clip(slice2d, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
 
@@ -449,40 +424,31 @@ def picture(data: SpineData, pts: PointSet, method: str = "dp", zoom: int = 3) -
     return np.vstack(rows)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--every", type=int, default=1, help="use every k-th frame")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the random baselines")
-    ap.add_argument("--data", default=str(PLUS_DIR))
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" /
-                                         "plus_reconstruction.json"))
-    ap.add_argument("--picture", default=str(ROOT / "docs" / "plus_reconstruction.jpg"))
-    ap.add_argument("--no-picture", action="store_true")
-    args = ap.parse_args()
-
+def bench_plus(ctx: Context) -> tuple[list[Row], dict]:
+    """Each detector's bone points through PLUS's chain onto PLUS's reconstruction, beside the
+    random, same-depth and shifted baselines."""
+    every = ctx.size("plus_every")
     t0 = time.perf_counter()
-    data = load(Path(args.data))
+    data = load(PLUS_DIR)
     t_load = time.perf_counter() - t0
-    frames = list(range(0, len(data.images), max(1, args.every)))
+    frames = list(range(0, len(data.images), max(1, every)))
     methods = edge_methods()
     t1 = time.perf_counter()
-    res = evaluate(data, frames, methods, seed=args.seed)
+    res = evaluate(data, frames, methods, seed=ctx.seed)
     t_eval = time.perf_counter() - t1
     vol = data.volume
-    print(f"{len(frames)} frames of {data.files['sequence']}, volume {vol.array.shape[::-1]} voxels "
-          f"of {vol.spacing_mm.tolist()} mm; bright: "
-          + ", ".join(f"{k} > {v['threshold']:.0f} ({100 * v['volume_fraction_of_nonzero']:.1f}% "
-                      f"of non-zero voxels)" for k, v in res["bright"].items()))
-    fva = res["frame_volume_agreement"]
-    print(f"frame pixels vs volume at them: r = {fva['pearson_r']:.3f}, median |diff| "
-          f"{fva['median_abs_difference']:.1f} over {fva['pixels']} pixels\n")
-    print_table(res)
-    print("\nms per frame: " + ", ".join(f"{m} {t:.0f}" for m, t in
-                                         res["timing_ms_per_frame"].items()))
+    rand = res["random"]["bright_fraction_otsu"]
+    rows = []
+    for m, rs in res["methods"].items():
+        rows.append(Row("plus", f"{m}: points on bright voxels (Otsu)", rs["edge"]["bright_fraction_otsu"],
+                        "", "random pixels below the skin", rand, higher_is_better=True,
+                        n=rs["edge"]["n_used"]))
+        if "deeper_3mm" in rs:
+            rows.append(Row("plus", f"{m}: the same points 3 mm deeper",
+                            rs["deeper_3mm"]["bright_fraction_otsu"], "", n=rs["deeper_3mm"]["n_used"]))
     out = {
-        "benchmark": "plus_reconstruction", "data": data.files, "frames": frames,
-        "frames_every": args.every, "seed": args.seed, "image_shape_px": list(data.images.shape[1:]),
-        "pixel_spacing_mm": list(data.spacing_mm),
+        "data": data.files, "frames": frames, "frames_every": every, "seed": ctx.seed,
+        "image_shape_px": list(data.images.shape[1:]), "pixel_spacing_mm": list(data.spacing_mm),
         "volume": {"size_voxels": list(vol.array.shape[::-1]), "spacing_mm": vol.spacing_mm.tolist(),
                    "origin_mm": vol.origin_mm.tolist(), "direction": vol.direction.tolist(),
                    "nonzero_fraction": float(np.mean(vol.array > 0))},
@@ -490,44 +456,34 @@ def main() -> None:
                  "(PLUS's affine calibration, pixel index = pixel centre)",
         "sampling": "trilinear in voxel index space; points outside the grid of voxel centres "
                     "excluded (n_outside_volume)",
-        "definitions": {
-            "bright_fraction_<def>": "fraction of used points whose sampled value is > the "
-                                     "definition's threshold",
-            "near_bright_fraction_<def>": f"fraction whose nearest voxel is within {NEAR_MM} mm "
-                                          "(centre to centre) of a bright voxel",
-            "frame_pixel_bright_fraction_<def>": "fraction whose own frame pixel (bilinear) is > "
-                                                 "the threshold (the volume is made of these frames)",
-            "skin_line": f"top row of the B-mode region (pixels non-zero in some frame) + "
-                         f"{SKIN_MARGIN_MM} mm, per column",
-            "random": f"{RANDOM_PER_FRAME} uniform random pixels per frame of the B-mode region "
-                      "below the skin line",
-            "same_depth": "per detected point a random B-mode-region pixel on the same row",
-            "deeper_3mm / shallower_3mm": f"detected points moved {SHIFT_MM} mm along +v / -v; "
-                                          "those leaving the region below the skin line excluded "
-                                          "(n_outside_frame_region)",
-            "n_zero_voxel": "used points whose sampled value is 0 (not reached, or black)",
-        },
-        "edge_input": "each frame as stored (820 x 616, MF), no crop, as benchmarks/edges.py",
-        "edges_py_sha256": hashlib.sha256(
-            (ROOT / "lpguide" / "imaging" / "edges.py").read_bytes()).hexdigest(),
+        "definitions": DEFINITIONS,
+        "edge_input": "each frame as stored (820 x 616, MF), no crop, as the edges benchmark",
         **res,
         "timing_s": {"load": t_load, "evaluate": t_eval},
-        "python": platform.python_version(), "machine": platform.machine(),
     }
-    if not args.no_picture:
+    if ctx.pictures:
         pts, _ = detect(data, "dp", frames)
-        pic = picture(data, pts, "dp")
-        Path(args.picture).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(args.picture, pic, [cv2.IMWRITE_JPEG_QUALITY, 88])
-        out["picture"] = {"file": str(Path(args.picture).relative_to(ROOT))
-                          if Path(args.picture).is_relative_to(ROOT) else args.picture,
-                          "slab_mm": SLAB_MM, "method": "dp"}
-        print(f"wrote {args.picture} ({Path(args.picture).stat().st_size // 1024} KB)")
+        path = ROOT / "docs" / "plus_reconstruction.jpg"
+        cv2.imwrite(str(path), picture(data, pts, "dp"), [cv2.IMWRITE_JPEG_QUALITY, 88])
+        out["picture"] = {"file": "docs/plus_reconstruction.jpg", "slab_mm": SLAB_MM, "method": "dp"}
     out["timing_s"]["total"] = time.perf_counter() - t0
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(Path(args.out), json.dumps(out, indent=2, allow_nan=False) + "\n")
-    print(f"wrote {args.out}; {out['timing_s']['total']:.1f} s in all")
+    return rows, out
 
 
-if __name__ == "__main__":
-    main()
+DEFINITIONS = {
+    "bright_fraction_<def>": "fraction of used points whose sampled value is > the "
+                             "definition's threshold",
+    "near_bright_fraction_<def>": f"fraction whose nearest voxel is within {NEAR_MM} mm "
+                                  "(centre to centre) of a bright voxel",
+    "frame_pixel_bright_fraction_<def>": "fraction whose own frame pixel (bilinear) is > "
+                                         "the threshold (the volume is made of these frames)",
+    "skin_line": f"top row of the B-mode region (pixels non-zero in some frame) + "
+                 f"{SKIN_MARGIN_MM} mm, per column",
+    "random": f"{RANDOM_PER_FRAME} uniform random pixels per frame of the B-mode region "
+              "below the skin line",
+    "same_depth": "per detected point a random B-mode-region pixel on the same row",
+    "deeper_3mm / shallower_3mm": f"detected points moved {SHIFT_MM} mm along +v / -v; "
+                                  "those leaving the region below the skin line excluded "
+                                  "(n_outside_frame_region)",
+    "n_zero_voxel": "used points whose sampled value is 0 (not reached, or black)",
+}
