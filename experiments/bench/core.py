@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -71,6 +73,36 @@ class Row:
         d = asdict(self)
         d["speedup"] = self.speedup
         return d
+
+
+_TRAMPOLINE = """
+import json, os, subprocess, sys
+p = subprocess.Popen(sys.argv[2:])
+_, status, ru = os.wait4(p.pid, 0)
+with open(sys.argv[1], "w") as f:
+    json.dump({"returncode": os.waitstatus_to_exitcode(status), "maxrss_kib": ru.ru_maxrss}, f)
+"""
+
+
+def run_measured(cmd: list[str]) -> dict:
+    """Run ``cmd`` and measure its own peak resident memory and wall time.
+
+    Linux keeps a process's peak RSS across ``execve``, and a child forked from a large process
+    (this runner, after other benchmarks) starts with the parent's, so ``cmd`` is started by a
+    small Python trampoline, from which it forks. Returns ``returncode``, ``stdout``,
+    ``stderr`` (text), ``peak_rss_mib`` and ``wall_s``.
+    """
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("r", suffix=".json") as rep:
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, "-c", _TRAMPOLINE, rep.name, *cmd],
+                             capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        info = json.loads(open(rep.name).read() or "{}")
+    return {"returncode": info.get("returncode", res.returncode), "stdout": res.stdout,
+            "stderr": res.stderr, "peak_rss_mib": round(info.get("maxrss_kib", 0) / 1024, 1),
+            "wall_s": round(wall, 2)}
 
 
 def _ms(t0: float) -> float:

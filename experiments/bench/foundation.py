@@ -9,12 +9,11 @@ Each stage runs in its own process so its peak resident memory is its own.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import tempfile
 import textwrap
 
-from experiments.bench.core import Context, Row
+from experiments.bench.core import Context, Row, run_measured
 
 PHANTOM = "kyoto-lp2a"
 VOXEL = {True: "0.6,0.6,1.0", False: "0.293,0.293,1.0"}  # quick, full
@@ -64,12 +63,12 @@ def bench_foundation(ctx: Context) -> tuple[list[Row], dict]:
     results = {"phantom": PHANTOM, "voxel_mm": voxel}
     with tempfile.TemporaryDirectory() as work:
         for stage in STAGES:
-            res = subprocess.run([sys.executable, "-c", STAGE, stage, PHANTOM, work, voxel],
-                                 capture_output=True, text=True)
-            if res.returncode != 0:
+            # started from a small trampoline: its peak memory is its own (run_measured)
+            res = run_measured([sys.executable, "-c", STAGE, stage, PHANTOM, work, voxel])
+            if res["returncode"] != 0:
                 raise LpguideError(f"benchmark foundation: stage {stage} failed: "
-                                   f"{res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}")
-            results[stage] = json.loads(res.stdout.strip().splitlines()[-1])
+                                   f"{res['stderr'].strip().splitlines()[-1:] or res['returncode']}")
+            results[stage] = json.loads(res["stdout"].strip().splitlines()[-1])
     rows = []
     for stage, label in STAGES.items():
         r = results[stage]

@@ -12,15 +12,13 @@ length. Reported, never asserted.
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import yaml
 
-from experiments.bench.core import Context, Row
+from experiments.bench.core import Context, Row, run_measured
 
 WORK = Path("/tmp/lpguide-process-memory")
 FRAMES = {True: (20, 60), False: (100, 1000)}  # quick, full
@@ -40,18 +38,14 @@ def simulate(n: int, work: Path, voxel: list[float]) -> Path:
 
 def process_peak(ds: Path, out: Path) -> dict:
     """Wall time and peak RSS of ``lpguide process`` as its own process."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "lpguide_cli.main", "process", str(ds), "--mri",
-                             str(ds / "phantom"), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    if os.waitstatus_to_exitcode(status) != 0:
+    r = run_measured([sys.executable, "-m", "lpguide_cli.main", "process", str(ds), "--mri",
+                      str(ds / "phantom"), "--out", str(out)])
+    if r["returncode"] != 0:
         from lpguide.errors import LpguideError
 
         raise LpguideError(f"benchmark memory: process failed on {ds}: "
-                           f"{proc.stderr.read().decode().strip().splitlines()[-1:]}")
-    return {"peak_rss_mib": round(usage.ru_maxrss / 1024, 1), "wall_s": round(wall, 1)}
+                           f"{r['stderr'].strip().splitlines()[-1:]}")
+    return {"peak_rss_mib": r["peak_rss_mib"], "wall_s": round(r["wall_s"], 1)}
 
 
 def bench_memory(ctx: Context) -> tuple[list[Row], dict]:
