@@ -6,27 +6,14 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+from lpguide.config import PipelineConfig
 from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
-from lpguide.pipeline import PipelineConfig
 
-__all__ = ["RUN_KIND", "pipeline_config", "run_scenario", "run_warnings"]
+__all__ = ["RUN_KIND", "run_scenario", "run_warnings"]
 
 #: The output kind of a run's folder (:mod:`lpguide.io_utils` markers): ``run``, ``demo`` and
 #: every run of a sweep.
 RUN_KIND = "run"
-
-
-def pipeline_config(edge_method: str = "auto", registration: str = "robust", local: str = "6dof", *,
-                    marker_tolerance_mm: float | None = None,
-                    max_pose_offset_ms: float | None = None) -> PipelineConfig:
-    """The pipeline's settings from a scenario's ``pipeline`` section or the CLI's options
-    (``edge_method="auto"`` is the default method, ``dp``); checked on construction."""
-    from lpguide.integrity import TrackingLimits
-
-    return PipelineConfig(edge_method="dp" if edge_method == "auto" else edge_method,
-                          registration=registration, local_optimisation=local,
-                          tracking=TrackingLimits(marker_tolerance_mm=marker_tolerance_mm,
-                                                  max_pose_offset_ms=max_pose_offset_ms))
 
 
 def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
@@ -47,8 +34,7 @@ def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
 
     s = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
     inputs = ([scenario] if isinstance(scenario, (str, Path)) else []) + scenario_inputs(s)
-    p = s["pipeline"]
-    cfg = pipeline_config(p["edge_method"], p["registration"], p["local_optimisation"])
+    cfg = PipelineConfig.from_dict(s["pipeline"])
     check_output_dir(out, RUN_KIND, inputs=inputs)
     with atomic_output_dir(out, RUN_KIND, inputs=inputs) as tmp:
         (tmp / "scenario.yaml").write_text(render_yaml(s))

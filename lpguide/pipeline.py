@@ -37,7 +37,7 @@ from __future__ import annotations
 import copy
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -45,8 +45,9 @@ import numpy as np
 import trimesh
 
 from lpguide.calibration import world_T_image
+from lpguide.config import PipelineConfig
 from lpguide.dataset import open_dataset
-from lpguide.errors import InputError, UsageError
+from lpguide.errors import InputError
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import invert
 from lpguide.guidance import (
@@ -59,7 +60,6 @@ from lpguide.guidance import (
 from lpguide.imaging.edges import detect_edges
 from lpguide.integrity.tracking import (
     TrackingGuard,
-    TrackingLimits,
     check_dataset_tracking,
     reason_group,
 )
@@ -69,40 +69,6 @@ from lpguide.pointcloud import accumulate, frame_edges, save_pcd
 from lpguide.progress import progress
 from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
 from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
-
-LOCAL_MODES = ("off", "in-plane", "6dof")
-
-
-@dataclass
-class PipelineConfig:
-    """Pipeline settings (the scenario's ``pipeline`` section maps onto these).
-
-    Checked on construction (:class:`~lpguide.errors.UsageError` naming the setting), so that a
-    bad option stops a command before any work. ``tracking`` holds the limits of the tracking
-    checks (:class:`lpguide.integrity.TrackingLimits`).
-    """
-
-    edge_method: str = "dp"
-    registration: str = "robust"  # thesis | robust | landmark-free
-    local_optimisation: str = "6dof"  # off | in-plane (thesis Algorithm 1) | 6dof (windowed filter)
-    tracking: TrackingLimits = field(default_factory=TrackingLimits)
-
-    def __post_init__(self) -> None:
-        from lpguide.imaging.edges import METHODS
-        from lpguide.registration import VARIANTS
-
-        for name, value, allowed in (("edge_method", self.edge_method, tuple(METHODS)),
-                                     ("registration", self.registration, VARIANTS),
-                                     ("local_optimisation", self.local_optimisation, LOCAL_MODES)):
-            if value not in allowed:
-                raise UsageError(f"pipeline {name} {value!r}: unknown (choose one of "
-                                 f"{', '.join(allowed)})")
-        if not isinstance(self.tracking, TrackingLimits):
-            raise UsageError("pipeline tracking: expected TrackingLimits")
-
-    def to_dict(self) -> dict:
-        """JSON-ready settings."""
-        return asdict(self)
 
 
 def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
@@ -220,7 +186,8 @@ class DynamicGuidance:
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         self.bone = MeshScene(bone)
         self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
-        self.gate = GuidanceGate(ref_points_mri=np.array(list(targets.values())) if targets else None)
+        self.gate = GuidanceGate(config.gate,
+                                 ref_points_mri=np.array(list(targets.values())) if targets else None)
         self._T = np.asarray(world_T_mri, float).copy()  # the estimate when no tracker keeps it
         # load the compiled kernels now, so that the first live frame is not the slow one
         detect_edges(np.zeros((96, 48), np.uint8), calib.pixel_spacing_mm, method=config.edge_method)
@@ -228,8 +195,10 @@ class DynamicGuidance:
         if config.local_optimisation == "6dof":
             pivot = np.array(list(targets.values())).mean(0) if targets else bone.centroid
             # the surface the probe on the back can see (rocked by up to 25 deg), 0.5 mm apart
-            pts, nrm = posterior_visible_cloud(bone, spacing_mm=0.5, tilts_deg=(-25.0, 25.0))
-            self.tracker = Local6DofTracker(self._T, pts, nrm, pivot,
+            tc = config.tracker
+            pts, nrm = posterior_visible_cloud(bone, spacing_mm=tc.surface_spacing_mm,
+                                               tilts_deg=(-tc.surface_tilt_deg, tc.surface_tilt_deg))
+            self.tracker = Local6DofTracker(self._T, pts, nrm, pivot, config=tc,
                                             registration_frames=registration_frames)
 
     @property
@@ -417,7 +386,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     warnings += tracking.warnings
     usable = tracking.usable
     reg_usable = [i for i in reg_rows if usable[i]]
-    if len(reg_usable) < max(3, len(reg_rows) // 10):
+    checks = config.sweep
+    if len(reg_usable) < max(checks.min_usable_frames, int(checks.min_usable_fraction * len(reg_rows))):
         groups = tracking.groups(reg_rows)
         first = next((tracking.reasons[i] for i in reg_rows if tracking.reasons[i]), "")
         raise InputError(ds.path / "poses.csv",
@@ -441,12 +411,13 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         us_landmarks, lm_warnings = _landmark_captures(protocol, {e.index: e for e in edges}, usable,
                                                        tracking.reasons)
         warnings += lm_warnings
-        if len(cloud) < 50:
+        if len(cloud) < config.sweep.min_points:
             raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
         t_edges = time.perf_counter() - t0
         mri_lm = landmarks.alignment_centres
         reg = register(cloud, mesh, us_landmarks or None, mri_lm if us_landmarks else None,
-                       variant=config.registration)
+                       variant=config.registration, spacing_mm=config.icp.surface_spacing_mm,
+                       max_corr_mm=config.icp.max_corr_mm, min_fitness=config.icp.min_fitness)
         t_reg = time.perf_counter() - t0
         resid = reg.history.get("landmark_residuals_mm") or {}
         for level in reg.history.get("landmark_outliers") or []:

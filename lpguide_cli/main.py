@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from lpguide import __version__
+from lpguide.config import EDGE_METHODS, LOCAL_MODES, REGISTRATION_VARIANTS
 from lpguide.errors import LpguideError
 from lpguide.io_utils import dumps_json
 from sim.mri_params import THESIS_VOXEL_MM
@@ -123,9 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("dataset", type=Path)
     pr.add_argument("--mri", required=True, type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom")
     pr.add_argument("--out", required=True, type=Path)
-    pr.add_argument("--edge-method", default="dp", help="dp | thesis | thesis_loop | canny | threshold (default dp)")
-    pr.add_argument("--registration", default="robust", choices=("thesis", "robust", "landmark-free"))
-    pr.add_argument("--local", default="6dof", choices=("off", "in-plane", "6dof"),
+    pr.add_argument("--config", type=Path, default=None, metavar="YAML",
+                    help="pipeline settings: a scenario file (its pipeline section) or a mapping of the "
+                         "pipeline.* keys of 'lpguide scenario defaults'; the options below override it")
+    pr.add_argument("--edge-method", default=None, choices=EDGE_METHODS, help="default dp")
+    pr.add_argument("--registration", default=None, choices=REGISTRATION_VARIANTS, help="default robust")
+    pr.add_argument("--local", default=None, choices=LOCAL_MODES,
                     help="per-frame refinement: off, in-plane (thesis Algorithm 1) or 6dof (default)")
     pr.add_argument("--marker-tolerance", type=_positive_float, default=None, metavar="MM",
                     help="allowed error of each cuff marker distance, mm (default: 5x the tracker noise "
@@ -296,11 +300,12 @@ def print_process_summary(summary: dict, out: Path) -> None:
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    from experiments.run import pipeline_config
+    from lpguide.config import load_pipeline_config
     from lpguide.pipeline import process
 
-    cfg = pipeline_config(args.edge_method, args.registration, args.local,
-                          marker_tolerance_mm=args.marker_tolerance, max_pose_offset_ms=args.max_pose_offset)
+    cfg = load_pipeline_config(args.config, {
+        "edge_method": args.edge_method, "registration": args.registration, "local_optimisation": args.local,
+        "tracking.marker_tolerance_mm": args.marker_tolerance, "tracking.max_pose_offset_ms": args.max_pose_offset})
     summary = process(args.dataset, args.mri, args.out, cfg)
     print_process_summary(summary, args.out)
     return 0

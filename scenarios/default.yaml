@@ -44,6 +44,47 @@ motion:
   breathing_amplitude_mm: 0.0  # breathing motion amplitude, mm
   breathing_period_s: 4.0  # breathing period, s
 pipeline:
-  edge_method: auto  # bone edge method
+  edge_method: auto  # bone edge method (auto = dp)
   registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)
   local_optimisation: 6dof  # per-frame refinement (in-plane: the thesis' Algorithm 1, carried; 6dof: a filter over a window of frames in 6 DoF, plus each frame's in-plane view)
+  icp:
+    max_corr_mm: 3.0  # final ICP correspondence distance, mm
+    min_fitness: 0.75  # robust variant: below this fitness the landmark-free initialisation is tried too
+    surface_spacing_mm: 1.0  # spacing of the MRI surface points matched, mm
+  sweep:
+    min_usable_frames: 3  # fewest registration frames with a usable pose
+    min_usable_fraction: 0.1  # smallest fraction of the sweep's frames with a usable pose
+    min_points: 50  # fewest bone points in the ultrasound cloud
+  tracking:
+    marker_tolerance_mm: null  # fixed tolerance on each cuff marker distance, mm (null: 5x the measured distance noise, within the min and max)
+    min_marker_tolerance_mm: 1.0  # lower bound of the derived tolerance, mm
+    max_marker_tolerance_mm: 5.0  # upper bound of the derived tolerance, mm
+    noise_factor: 5.0  # derived tolerance / distance noise
+    max_pose_offset_ms: null  # largest image time minus pose time, ms (null: one tracker period + the stated latency + the slack)
+    clock_slack_ms: 2.0  # clock jitter allowed on both sides, ms
+    max_scale_error: 0.2  # a cuff this fraction larger or smaller than the calibration's is a units error
+  tracker:
+    window_frames: 4  # frames whose edge points are fitted together
+    sigma_point_mm: 1.0  # error of one edge point along the surface normal, mm
+    pose_sigma_mm: 0.5  # tracking error a frame's points share, mm
+    pose_sigma_deg: 0.3  # tracking rotation error a frame's points share, deg
+    prior_sigma_mm: 0.5  # trust in the registration, mm (without the sweep's frame count)
+    prior_sigma_deg: 0.5  # trust in the registration, deg
+    process_mm_per_sqrt_s: 0.1  # random-walk patient motion, mm per sqrt(s)
+    process_deg_per_sqrt_s: 0.02  # random-walk patient rotation, deg per sqrt(s)
+    max_corr_mm: 5.0  # largest point-to-surface match, mm
+    huber_mm: 1.0  # Huber weight threshold of the residuals, mm
+    iterations: 8  # Gauss-Newton iterations per frame
+    column_step: 4  # use every k-th edge column
+    gate_chi2: 22.46  # reject an update whose Mahalanobis norm is above this (chi-square, 6 dof; 22.46 = p 0.999)
+    lost_after_rejections: 3  # rejected updates in a row that withhold guidance
+    surface_spacing_mm: 0.5  # spacing of the posterior-visible MRI surface points, mm
+    surface_tilt_deg: 25.0  # probe rocking (each way) the visible surface allows for, deg
+  gate:
+    min_fitness: 0.5  # registration fitness (inlier fraction) below this withholds
+    max_rmse_mm: 2.0  # registration inlier RMSE above this withholds, mm
+    max_frames_without_bone: 10  # more consecutive frames without bone edges withhold
+    max_seconds_without_bone: 1.0  # longer without a frame with bone edges withholds, s
+    max_jump_mm: 5.0  # a larger frame-to-frame move of the targets under world_T_mri withholds, mm
+    max_jump_deg: 5.0  # a larger frame-to-frame rotation of world_T_mri withholds, deg
+    recover_frames: 5  # consecutive good frames needed to show guidance again

@@ -98,12 +98,28 @@ SPEC: dict[str, Key] = {
     "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
     "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
     "motion.breathing_period_s": Key(_MO.breathing_period_s, NUM, "breathing period, s", lo=0.5, hi=30),
-    # pipeline
-    "pipeline.edge_method": Key("auto", str, "bone edge method", choices=("auto", "thesis", "dp", "canny", "threshold")),
-    "pipeline.registration": Key("robust", str, "registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)", choices=("thesis", "robust", "landmark-free")),
-    "pipeline.local_optimisation": Key("6dof", str, "per-frame refinement (in-plane: the thesis' Algorithm 1, carried; 6dof: a filter over a window of frames in 6 DoF, plus each frame's in-plane view)", choices=("off", "in-plane", "6dof")),
+    # pipeline: the pipeline's own settings (lpguide.config), added below
 }
+
+
+def _pipeline_keys() -> dict[str, Key]:
+    """The ``pipeline.*`` keys, from the pipeline's own declarations (:func:`lpguide.config.pipeline_schema`)."""
+    from lpguide.config import pipeline_schema
+
+    out = {}
+    for e in pipeline_schema():
+        t = NUM if e["type"] in (int, float) and e["type"] is not bool else e["type"]
+        if e["type"] is int:
+            t = int
+        out[f"pipeline.{e['key']}"] = Key(e["default"], t, e["doc"], lo=e["lo"], hi=e["hi"],
+                                          choices=e["choices"], nullable=e["nullable"])
+    return out
+
+
+SPEC.update(_pipeline_keys())
 SECTIONS = sorted({k.split(".")[0] for k in SPEC if "." in k})
+#: Every mapping level a key can sit under (``pipeline``, ``pipeline.gate``, ...).
+SECTION_PATHS = sorted({k.rsplit(".", i)[0] for k in SPEC for i in range(1, k.count(".") + 1)})
 
 
 def defaults() -> dict:
@@ -125,7 +141,7 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     out = {}
     for k, v in d.items():
         path = f"{prefix}{k}"
-        if isinstance(v, dict) and path in SECTIONS:
+        if isinstance(v, dict) and path in SECTION_PATHS:
             out.update(_flatten(v, path + "."))
         else:
             out[path] = v
@@ -199,8 +215,10 @@ def validate(raw: dict, where: str = "scenario") -> dict:
     out = defaults()
     for path, value in _flatten(raw).items():
         if path not in SPEC:
-            section = path.split(".")[0]
-            if section in SECTIONS:
+            section = path.rsplit(".", 1)[0] if "." in path else ""
+            while section and section not in SECTION_PATHS:
+                section = section.rsplit(".", 1)[0] if "." in section else ""
+            if section:
                 known = sorted(k for k in SPEC if k.startswith(section + "."))
             else:
                 known = sorted([k for k in SPEC if "." not in k] + SECTIONS)
@@ -329,14 +347,17 @@ def render_yaml(values: dict | None = None) -> str:
     values = values or defaults()
     flat = _flatten(values)
     lines = ["# lpguide scenario: every key with its default; see sim/scenario.py (SPEC).", ""]
-    section = None
+    opened: list[str] = []  # the sections open at the current line, outermost first
     for path, key in SPEC.items():
-        head, _, name = path.rpartition(".")
-        if head != section and head:
-            lines.append(f"{head}:")
-            section = head
-        indent = "  " if head else ""
+        *head, name = path.split(".")
+        common = 0
+        while common < min(len(opened), len(head)) and opened[common] == head[common]:
+            common += 1
+        opened = opened[:common]
+        for part in head[common:]:
+            lines.append(f"{'  ' * len(opened)}{part}:")
+            opened.append(part)
         text = yaml.safe_dump(flat[path], default_flow_style=True).strip()
         text = text.removesuffix("...").strip()
-        lines.append(f"{indent}{name or path}: {text}  # {key.doc}")
+        lines.append(f"{'  ' * len(opened)}{name}: {text}  # {key.doc}")
     return "\n".join(lines) + "\n"

@@ -220,7 +220,7 @@ def no_work(monkeypatch):
 
 @pytest.mark.parametrize("args, needle", [
     (["process", "{ds}", "--mri", "{ds}/phantom", "--out", "{root}/r", "--edge-method", "bogus"],
-     "edge_method 'bogus'"),
+     "--edge-method: invalid choice: 'bogus'"),
     (["process", "{ds}", "--mri", "{root}/nonexistent", "--out", "{root}/r"], "no such MRI folder"),
     (["record", "--frames", "replay:{ds}", "--poses", "replay:{ds}", "--out", "{root}/r",
       "--max-frames", "-3"], "--max-frames"),

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from lpguide.config import GateThresholds
 from lpguide.geometry.transforms import (
     apply,
     rotation_error_deg,
@@ -14,30 +15,6 @@ from lpguide.geometry.transforms import (
 
 # --------------------------------------------------------------------------------------------------
 # Trust
-
-
-@dataclass
-class GateThresholds:
-    """When guidance is withheld (every limit inclusive of the good side).
-
-    Attributes
-    ----------
-    min_fitness : registration fitness (inlier fraction) below this withholds.
-    max_rmse_mm : inlier RMSE above this withholds, mm.
-    max_frames_without_bone : more consecutive frames without bone edges withhold.
-    max_seconds_without_bone : longer without a frame with bone edges withholds, s.
-    max_jump_mm : a larger frame-to-frame move of the reference points under ``world_T_mri``, mm.
-    max_jump_deg : a larger frame-to-frame rotation of ``world_T_mri``, deg.
-    recover_frames : consecutive good frames (with bone edges) needed to show guidance again.
-    """
-
-    min_fitness: float = 0.5
-    max_rmse_mm: float = 2.0
-    max_frames_without_bone: int = 10
-    max_seconds_without_bone: float = 1.0
-    max_jump_mm: float = 5.0
-    max_jump_deg: float = 5.0
-    recover_frames: int = 5
 
 
 @dataclass

@@ -48,7 +48,8 @@ from typing import Any
 import numpy as np
 
 from lpguide.calibration import ProbeCalibration
-from lpguide.errors import InputError, UsageError
+from lpguide.config import TrackingLimits
+from lpguide.errors import InputError
 
 __all__ = [
     "TrackingGuard",
@@ -73,47 +74,6 @@ def triad_distances(markers: np.ndarray) -> np.ndarray:
     """The three pairwise distances (m1-m2, m1-m3, m2-m3), mm, of (..., 3, 3) marker positions."""
     m = np.asarray(markers, float)
     return np.stack([np.linalg.norm(m[..., a, :] - m[..., b, :], axis=-1) for a, b in PAIRS], -1)
-
-
-@dataclass(frozen=True)
-class TrackingLimits:
-    """Limits of the tracking checks (``None``: derived from the data, see the module docstring).
-
-    Attributes
-    ----------
-    marker_tolerance_mm : fixed tolerance on each marker distance, mm; None: ``noise_factor`` x
-        the distance noise measured in the data, clipped to [min, max].
-    min_marker_tolerance_mm, max_marker_tolerance_mm : bounds of the derived tolerance, mm.
-    noise_factor : tolerance / distance noise.
-    max_pose_offset_ms : largest ``image_time - pose_time`` allowed, ms; None: one tracker
-        period + the stated latency + ``clock_slack_ms``.
-    clock_slack_ms : allowance for clock jitter on both sides, ms.
-    max_scale_error : a cuff more than this fraction larger or smaller than the calibration's
-        is a units (or calibration) error for the whole dataset.
-    """
-
-    marker_tolerance_mm: float | None = None
-    min_marker_tolerance_mm: float = 1.0
-    max_marker_tolerance_mm: float = 5.0
-    noise_factor: float = 5.0
-    max_pose_offset_ms: float | None = None
-    clock_slack_ms: float = 2.0
-    max_scale_error: float = 0.2
-
-    def __post_init__(self) -> None:
-        for name in ("marker_tolerance_mm", "max_pose_offset_ms"):
-            v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise UsageError(f"tracking limit {name} = {v!r}: must be a positive number")
-        for name in ("min_marker_tolerance_mm", "max_marker_tolerance_mm", "noise_factor",
-                     "max_scale_error"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise UsageError(f"tracking limit {name} = {v!r}: must be a positive number")
-        if not (math.isfinite(self.clock_slack_ms) and self.clock_slack_ms >= 0):
-            raise UsageError(f"tracking limit clock_slack_ms = {self.clock_slack_ms!r}: must be >= 0")
-        if self.min_marker_tolerance_mm > self.max_marker_tolerance_mm:
-            raise UsageError("tracking limits: min_marker_tolerance_mm > max_marker_tolerance_mm")
 
 
 def _swap_hint(d: np.ndarray, ref: np.ndarray, tol: float) -> str:

@@ -3,45 +3,15 @@ estimate with a random-walk motion model), beyond the thesis' in-plane Algorithm
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lpguide.config import Local6DofConfig
 from lpguide.geometry.transforms import invert
 from lpguide.registration.in_plane import LocalResult
 
 # -----------------------------------------------------------------------------------------------
 # 6 degrees of freedom from a window of recent frames, fused with the registration (a filter)
-
-
-@dataclass
-class Local6DofConfig:
-    """Settings of :class:`Local6DofTracker` (mm, deg, s).
-
-    The defaults model a patient lying still on the table: the registration is trusted to about
-    ``prior_sigma_mm`` / ``prior_sigma_deg``; the patient may creep by a random walk of
-    ``process_mm_per_sqrt_s`` / ``process_deg_per_sqrt_s`` (about 0.8 mm and 0.15 deg a minute);
-    each bone edge point is good to ``sigma_point_mm`` along the surface normal (edge error,
-    segmentation, and the elevation slice's smear together); and every point of a frame shares
-    that frame's tracking error, ``pose_sigma_mm`` / ``pose_sigma_deg`` (the marker noise
-    levered out to the image), which bounds what a frame can tell however many points it has.
-    """
-
-    window_frames: int = 4
-    sigma_point_mm: float = 1.0
-    pose_sigma_mm: float = 0.5
-    pose_sigma_deg: float = 0.3
-    prior_sigma_mm: float = 0.5
-    prior_sigma_deg: float = 0.5
-    process_mm_per_sqrt_s: float = 0.1
-    process_deg_per_sqrt_s: float = 0.02
-    max_corr_mm: float = 5.0
-    huber_mm: float = 1.0
-    iterations: int = 8
-    column_step: int = 4
-    gate_chi2: float = 22.46  # chi-square, 6 dof, p = 0.999
-    lost_after_rejections: int = 3
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

@@ -1,0 +1,303 @@
+"""The pipeline's settings, in one place: :class:`PipelineConfig` and its sections.
+
+Every number the pipeline decides with lives here or in a section declared with
+:func:`lpguide.settings.setting` (its documentation and allowed range):
+
+- ``edge_method``, ``registration``, ``local_optimisation``: the methods;
+- ``icp`` (:class:`IcpSettings`): the registration's correspondence distance, fitness fallback,
+  surface sampling;
+- ``sweep`` (:class:`SweepChecks`): how much of the registration sweep must be usable;
+- ``tracking`` (:class:`lpguide.integrity.TrackingLimits`): the tracking checks;
+- ``tracker`` (:class:`lpguide.registration.Local6DofConfig`): the 6-DoF filter;
+- ``gate`` (:class:`lpguide.guidance.GateThresholds`): when guidance is withheld.
+
+:func:`pipeline_schema` lists every setting with its default, type, range and documentation;
+the scenario schema (``sim/scenario.py``) builds its ``pipeline.*`` keys from it, so that
+``lpguide scenario defaults`` documents them and a scenario (or ``lpguide process --config``) sets
+any of them, while the settings stay the pipeline's own (the twin does not define them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from lpguide.errors import UsageError
+from lpguide.settings import check_settings, setting
+
+__all__ = ["GateThresholds", "IcpSettings", "LOCAL_MODES", "Local6DofConfig", "PipelineConfig",
+           "SweepChecks", "TrackingLimits", "load_pipeline_config", "pipeline_schema"]
+
+LOCAL_MODES = ("off", "in-plane", "6dof")
+EDGE_METHODS = ("dp", "thesis", "thesis_loop", "canny", "threshold")
+REGISTRATION_VARIANTS = ("robust", "thesis", "landmark-free")
+
+
+@dataclass(frozen=True)
+class GateThresholds:
+    """When guidance is withheld (every limit inclusive of the good side).
+
+    Attributes
+    ----------
+    min_fitness : registration fitness (inlier fraction) below this withholds.
+    max_rmse_mm : inlier RMSE above this withholds, mm.
+    max_frames_without_bone : more consecutive frames without bone edges withhold.
+    max_seconds_without_bone : longer without a frame with bone edges withholds, s.
+    max_jump_mm : a larger frame-to-frame move of the reference points under ``world_T_mri``, mm.
+    max_jump_deg : a larger frame-to-frame rotation of ``world_T_mri``, deg.
+    recover_frames : consecutive good frames (with bone edges) needed to show guidance again.
+    """
+
+    min_fitness: float = setting(0.5, "registration fitness (inlier fraction) below this withholds",
+                                 lo=0, hi=1)
+    max_rmse_mm: float = setting(2.0, "registration inlier RMSE above this withholds, mm", lo=0, hi=50)
+    max_frames_without_bone: int = setting(10, "more consecutive frames without bone edges withhold",
+                                           lo=0, hi=10000)
+    max_seconds_without_bone: float = setting(1.0, "longer without a frame with bone edges withholds, s",
+                                              lo=0, hi=3600)
+    max_jump_mm: float = setting(5.0, "a larger frame-to-frame move of the targets under world_T_mri "
+                                      "withholds, mm", lo=0, hi=1000)
+    max_jump_deg: float = setting(5.0, "a larger frame-to-frame rotation of world_T_mri withholds, deg",
+                                  lo=0, hi=180)
+    recover_frames: int = setting(5, "consecutive good frames needed to show guidance again", lo=1, hi=1000)
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.gate")
+
+
+@dataclass(frozen=True)
+class Local6DofConfig:
+    """Settings of :class:`Local6DofTracker` (mm, deg, s).
+
+    The defaults model a patient lying still on the table: the registration is trusted to about
+    ``prior_sigma_mm`` / ``prior_sigma_deg``; the patient may creep by a random walk of
+    ``process_mm_per_sqrt_s`` / ``process_deg_per_sqrt_s`` (about 0.8 mm and 0.15 deg a minute);
+    each bone edge point is good to ``sigma_point_mm`` along the surface normal (edge error,
+    segmentation, and the elevation slice's smear together); and every point of a frame shares
+    that frame's tracking error, ``pose_sigma_mm`` / ``pose_sigma_deg`` (the marker noise
+    levered out to the image), which bounds what a frame can tell however many points it has.
+    """
+
+    window_frames: int = setting(4, "frames whose edge points are fitted together", lo=1, hi=100)
+    sigma_point_mm: float = setting(1.0, "error of one edge point along the surface normal, mm",
+                                    lo=0.01, hi=50)
+    pose_sigma_mm: float = setting(0.5, "tracking error a frame's points share, mm", lo=0.001, hi=50)
+    pose_sigma_deg: float = setting(0.3, "tracking rotation error a frame's points share, deg",
+                                    lo=0.001, hi=30)
+    prior_sigma_mm: float = setting(0.5, "trust in the registration, mm (without the sweep's frame "
+                                         "count)", lo=0.001, hi=100)
+    prior_sigma_deg: float = setting(0.5, "trust in the registration, deg", lo=0.001, hi=90)
+    process_mm_per_sqrt_s: float = setting(0.1, "random-walk patient motion, mm per sqrt(s)", lo=0, hi=100)
+    process_deg_per_sqrt_s: float = setting(0.02, "random-walk patient rotation, deg per sqrt(s)",
+                                            lo=0, hi=10)
+    max_corr_mm: float = setting(5.0, "largest point-to-surface match, mm", lo=0.1, hi=100)
+    huber_mm: float = setting(1.0, "Huber weight threshold of the residuals, mm", lo=0.01, hi=100)
+    iterations: int = setting(8, "Gauss-Newton iterations per frame", lo=1, hi=100)
+    column_step: int = setting(4, "use every k-th edge column", lo=1, hi=64)
+    gate_chi2: float = setting(22.46, "reject an update whose Mahalanobis norm is above this (chi-square, "
+                                      "6 dof; 22.46 = p 0.999)", lo=0.1, hi=1e6)
+    lost_after_rejections: int = setting(3, "rejected updates in a row that withhold guidance", lo=1, hi=1000)
+    surface_spacing_mm: float = setting(0.5, "spacing of the posterior-visible MRI surface points, mm",
+                                        lo=0.05, hi=10)
+    surface_tilt_deg: float = setting(25.0, "probe rocking (each way) the visible surface allows for, deg",
+                                      lo=0, hi=80)
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.tracker")
+
+
+@dataclass(frozen=True)
+class TrackingLimits:
+    """Limits of the tracking checks (``None``: derived from the data, see the module docstring).
+
+    Attributes
+    ----------
+    marker_tolerance_mm : fixed tolerance on each marker distance, mm; None: ``noise_factor`` x
+        the distance noise measured in the data, clipped to [min, max].
+    min_marker_tolerance_mm, max_marker_tolerance_mm : bounds of the derived tolerance, mm.
+    noise_factor : tolerance / distance noise.
+    max_pose_offset_ms : largest ``image_time - pose_time`` allowed, ms; None: one tracker
+        period + the stated latency + ``clock_slack_ms``.
+    clock_slack_ms : allowance for clock jitter on both sides, ms.
+    max_scale_error : a cuff more than this fraction larger or smaller than the calibration's
+        is a units (or calibration) error for the whole dataset.
+    """
+
+    marker_tolerance_mm: float | None = setting(
+        None, "fixed tolerance on each cuff marker distance, mm (null: 5x the measured distance "
+              "noise, within the min and max)", lo=0.01, hi=100)
+    min_marker_tolerance_mm: float = setting(1.0, "lower bound of the derived tolerance, mm", lo=0.01, hi=100)
+    max_marker_tolerance_mm: float = setting(5.0, "upper bound of the derived tolerance, mm", lo=0.01, hi=100)
+    noise_factor: float = setting(5.0, "derived tolerance / distance noise", lo=0.5, hi=100)
+    max_pose_offset_ms: float | None = setting(
+        None, "largest image time minus pose time, ms (null: one tracker period + the stated "
+              "latency + the slack)", lo=0.001, hi=1e6)
+    clock_slack_ms: float = setting(2.0, "clock jitter allowed on both sides, ms", lo=0, hi=1e4)
+    max_scale_error: float = setting(0.2, "a cuff this fraction larger or smaller than the calibration's "
+                                          "is a units error", lo=0.001, hi=10)
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.tracking")
+        if self.min_marker_tolerance_mm > self.max_marker_tolerance_mm:
+            raise UsageError("pipeline.tracking: min_marker_tolerance_mm > max_marker_tolerance_mm")
+
+
+@dataclass(frozen=True)
+class IcpSettings:
+    """The registration's ICP (:func:`lpguide.registration.register`)."""
+
+    max_corr_mm: float = setting(3.0, "final ICP correspondence distance, mm", lo=0.1, hi=100)
+    min_fitness: float = setting(0.75, "robust variant: below this fitness the landmark-free "
+                                       "initialisation is tried too", lo=0, hi=1)
+    surface_spacing_mm: float = setting(1.0, "spacing of the MRI surface points matched, mm",
+                                        lo=0.1, hi=20)
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.icp")
+
+
+@dataclass(frozen=True)
+class SweepChecks:
+    """How much of the registration sweep must be usable before registering."""
+
+    min_usable_frames: int = setting(3, "fewest registration frames with a usable pose", lo=1, hi=10000)
+    min_usable_fraction: float = setting(0.1, "smallest fraction of the sweep's frames with a usable "
+                                              "pose", lo=0, hi=1)
+    min_points: int = setting(50, "fewest bone points in the ultrasound cloud", lo=3, hi=10**7)
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.sweep")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every setting of the pipeline (the scenario's ``pipeline`` section maps onto these).
+
+    Checked on construction (:class:`~lpguide.errors.UsageError` naming the setting), so that a
+    bad option stops a command before any work. ``edge_method="auto"`` is the default method.
+    """
+
+    edge_method: str = setting("dp", "bone edge method (auto = dp)", choices=EDGE_METHODS + ("auto",))
+    registration: str = setting("robust", "registration variant (thesis: landmarks + point-to-point "
+                                          "ICP; robust: + roll search, point-to-plane Tukey ICP on the "
+                                          "visible surface)", choices=REGISTRATION_VARIANTS)
+    local_optimisation: str = setting("6dof", "per-frame refinement (in-plane: the thesis' Algorithm 1, "
+                                              "carried; 6dof: a filter over a window of frames in 6 DoF, "
+                                              "plus each frame's in-plane view)", choices=LOCAL_MODES)
+    icp: IcpSettings = field(default_factory=IcpSettings)
+    sweep: SweepChecks = field(default_factory=SweepChecks)
+    tracking: TrackingLimits = field(default_factory=TrackingLimits)
+    tracker: Local6DofConfig = field(default_factory=Local6DofConfig)
+    gate: GateThresholds = field(default_factory=GateThresholds)
+
+    def __post_init__(self) -> None:
+        if self.edge_method == "auto":
+            object.__setattr__(self, "edge_method", "dp")
+        check_settings(self, "pipeline")
+        for f in dataclasses.fields(self):
+            if f.metadata.get("doc") is None and not isinstance(getattr(self, f.name),
+                                                                type(f.default_factory())):
+                raise UsageError(f"pipeline.{f.name}: expected {type(f.default_factory()).__name__}")
+
+    def to_dict(self) -> dict:
+        """JSON-ready settings, nested like the scenario's ``pipeline`` section."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None, where: str = "pipeline") -> PipelineConfig:
+        """Settings from a nested mapping (the scenario's ``pipeline`` section); missing keys take
+        the defaults, an unknown key is a :class:`UsageError` naming it."""
+        return _build(cls, d or {}, where)
+
+
+def _build(cls, d: Mapping[str, Any], where: str):
+    if not isinstance(d, Mapping):
+        raise UsageError(f"{where}: expected a mapping of settings, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in d if k not in fields]
+    if unknown:
+        raise UsageError(f"{where}.{unknown[0]}: unknown setting (known: {', '.join(fields)})")
+    kw = {}
+    for name, value in d.items():
+        f = fields[name]
+        if f.metadata.get("doc") is None:  # a section
+            kw[name] = _build(type(f.default_factory()), value, f"{where}.{name}")
+        else:
+            kw[name] = value
+    return cls(**kw)
+
+
+def pipeline_schema() -> list[dict[str, Any]]:
+    """Every setting: ``key`` (dotted, below ``pipeline``), ``default``, ``type``, ``lo``, ``hi``,
+    ``choices``, ``nullable``, ``doc``; sections in declaration order."""
+    out: list[dict[str, Any]] = []
+
+    def walk(cls, prefix: str) -> None:
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("doc") is None:
+                walk(type(f.default_factory()), f"{prefix}{f.name}.")
+                continue
+            m = f.metadata
+            default = f.default
+            kind = type(default) if default is not None else float
+            out.append({"key": prefix + f.name, "default": "auto" if f.name == "edge_method" else default,
+                        "type": kind, "lo": m["lo"], "hi": m["hi"], "choices": m["choices"],
+                        "nullable": m["nullable"], "doc": m["doc"]})
+
+    walk(PipelineConfig, "")
+    return out
+
+
+def load_pipeline_config(path, overrides: Mapping[str, Any] | None = None) -> PipelineConfig:
+    """Settings from a YAML file, then ``overrides`` (dotted keys below ``pipeline``, e.g.
+    ``{"tracking.max_pose_offset_ms": 40}``; None values are skipped).
+
+    The file is either a scenario (its ``pipeline`` section is read, the rest ignored) or a bare
+    mapping of pipeline settings (``registration: thesis``, ``gate: {recover_frames: 3}``). A
+    missing or unreadable file is an :class:`~lpguide.errors.InputError`, a bad setting a
+    :class:`UsageError` naming the file and the key.
+    """
+    from pathlib import Path
+
+    import yaml
+
+    from lpguide.errors import InputError
+
+    d: dict = {}
+    where = "pipeline"
+    if path is not None:
+        path = Path(path)
+        try:
+            raw = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            raise InputError(path, "no such settings file") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise InputError(path, f"cannot read the settings file ({type(err).__name__})") from None
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            raise InputError(path, "not valid YAML" + (f" at line {mark.line + 1}" if mark else "")) from None
+        raw = raw or {}
+        if not isinstance(raw, dict):
+            raise InputError(path, f"expected a mapping of pipeline settings, got {type(raw).__name__}")
+        d = raw["pipeline"] if "pipeline" in raw else raw
+        if not isinstance(d, dict):
+            raise InputError(path, "pipeline: expected a mapping of settings")
+        d = _deep_copy(d)
+        where = f"{path}: pipeline"
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        *head, last = key.split(".")
+        node = d
+        for h in head:
+            node = node.setdefault(h, {})
+            if not isinstance(node, dict):
+                raise UsageError(f"{where}.{h}: expected a mapping of settings")
+        node[last] = value
+    return PipelineConfig.from_dict(d, where)
+
+
+def _deep_copy(d: Mapping) -> dict:
+    return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in d.items()}
