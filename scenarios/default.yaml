@@ -43,6 +43,8 @@ motion:
   drift_deg_per_min: 0.0  # slow patient rotation, deg/min
   breathing_amplitude_mm: 0.0  # breathing motion amplitude, mm
   breathing_period_s: 4.0  # breathing period, s
+faults:
+  tracking: []  # tracking faults injected into the recorded poses.csv, in order (sim/faults.py TRACKING_FAULTS: swap-m1-m2, metres, stale-pose, marker-jump, marker-jump-normal, pose-time-old, pose-time-new, occlusion-0.5, nan-cell, truncated-last-row); [] = none
 pipeline:
   edge_method: auto  # bone edge method (auto = dp)
   registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)

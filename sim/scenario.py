@@ -5,7 +5,7 @@ defaults are documented (``lpguide scenario defaults`` prints them). Unknown key
 silently ignored; every error names the key, its value and what is allowed, and exits with code 2.
 
 Sections: ``seed``, ``phantom``, ``placement``, ``mri``, ``ultrasound``, ``tracking``, ``protocol``,
-``motion``, ``pipeline`` (key names shared with the sweeps: ``ultrasound.depth_in``, ``.gain``,
+``motion``, ``faults``, ``pipeline`` (key names shared with the sweeps: ``ultrasound.depth_in``, ``.gain``,
 ``.frequency_mhz``, ``.lines``, ``tracking.marker_noise_mm``, ``.rate_hz``, ``.latency_ms``,
 ``.occlusion_rate``, ``protocol.dynamic_frames``, ...).
 """
@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from lpguide.errors import InputError, UsageError
+from sim.faults import TRACKING_FAULTS
 from sim.motion import MotionParams
 from sim.mri_params import MRIParams
 from sim.tracking import TrackingParams
@@ -98,6 +99,9 @@ SPEC: dict[str, Key] = {
     "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
     "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
     "motion.breathing_period_s": Key(_MO.breathing_period_s, NUM, "breathing period, s", lo=0.5, hi=30),
+    # faults: what a real recording can carry, injected into the recorded files (sim/faults.py)
+    "faults.tracking": Key([], list, "tracking faults injected into the recorded poses.csv, in order "
+                           "(sim/faults.py TRACKING_FAULTS: " + ", ".join(TRACKING_FAULTS) + "); [] = none"),
     # pipeline: the pipeline's own settings (lpguide.config), added below
 }
 
@@ -227,6 +231,9 @@ def validate(raw: dict, where: str = "scenario") -> dict:
     for lvl in out["protocol"]["landmark_captures"]:
         if lvl not in ("L1", "L2", "L3", "L4", "L5"):
             raise UsageError(f"{where}: protocol.landmark_captures contains {lvl!r} (allowed: L1..L5)")
+    for name in out["faults"]["tracking"]:
+        if name not in TRACKING_FAULTS:
+            raise UsageError(f"{where}: faults.tracking contains {name!r} (allowed: {', '.join(TRACKING_FAULTS)})")
     _check_phantom_name(out["phantom"]["name"], where)
     check_memory(out, where)
     return out

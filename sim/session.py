@@ -27,6 +27,7 @@ from lpguide.hardware.types import ScreenFrame
 from lpguide.io_utils import MARKER_NAME, atomic_output_dir, check_output_dir, to_jsonable
 from lpguide.progress import progress
 from lpguide.recorder import record
+from sim.faults import inject
 from sim.motion import PatientMotion, motion_params_from_scenario
 from sim.phantom.library import build_phantom
 from sim.phantom.model import Phantom
@@ -219,6 +220,8 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
         for item in (tmp / "dataset.partial").iterdir():
             item.rename(tmp / item.name)
         (tmp / "dataset.partial").rmdir()
+        for name in scenario["faults"]["tracking"]:  # as a faulty rig or export would leave them
+            inject(tmp, name)
         timings = export_phantom(run.phantom, tmp / "phantom", voxel=scenario["mri"]["voxel_mm"],
                                  mri_seed=scenario["seed"],
                                  mri_params={"noise_sigma": scenario["mri"]["noise_sigma"],
@@ -229,6 +232,7 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
         summary = {"n_frames": rec["n_frames"], "n_frames_registration": phase.count("registration"),
                    "n_frames_dynamic": phase.count("dynamic"),
                    "landmark_frames": run.session["protocol"]["landmark_frames"], "seeds": run.seeds,
+                   "faults_injected": list(scenario["faults"]["tracking"]),
                    "phantom_s": round(run.phantom_s, 2), "simulate_record_s": round(t_record, 2),
                    **timings, "total_s": round(time.perf_counter() - t0, 2)}
         (tmp / "truth" / "summary.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")

@@ -399,3 +399,25 @@ def test_inspect_reads_plus_files(capsys):
     code, out, _ = run(capsys, "inspect", seq, "--json")
     d = json.loads(out)
     assert d["kind"] == "plus" and d["transforms"]["ProbeToTracker"] == {"ok": 21, "invalid": 0}
+
+
+def test_scenario_faults_are_injected_into_the_recording(tmp_path, source):
+    """``faults.tracking`` in a scenario: the simulated recording carries the fault (poses.csv in
+    metres here), its truth sidecar says so, and the truth itself is untouched."""
+    import csv
+
+    from sim.scenario import validate
+    from sim.session import simulate_scenario
+
+    out = tmp_path / "ds"
+    summary = simulate_scenario(validate({**TINY, "faults": {"tracking": ["metres"]}}), out,
+                                show_progress=False)
+    assert summary["faults_injected"] == ["metres"]
+
+    def col(ds, name):
+        with open(ds / "poses.csv", newline="") as f:
+            return np.array([float(r[name]) for r in csv.DictReader(f) if r[name]])
+
+    assert np.allclose(col(out, "m1_x_mm"), col(source, "m1_x_mm") * 1e-3)
+    with np.load(out / "truth" / "frames.npz") as a, np.load(source / "truth" / "frames.npz") as b:
+        assert np.array_equal(a["world_T_probetip"], b["world_T_probetip"])

@@ -57,10 +57,15 @@ def _cases() -> list:
         sweep = load_sweep(path)
 
         def values(run):  # the seed only changes random draws; the loader checks every seed
+            if sweep.mode == "cases":  # a case's keys; its injected faults are test_faults' own
+                keys = sweep.cases[run.values["case"]]
+                return {(k, json.dumps(v)) for k, v in keys.items() if k != "faults.tracking"}
             return {(k, json.dumps(v)) for k, v in run.values.items() if k != "seed"}
 
         # every value of every axis at least once, in few runs (greedy set cover)
         wanted = set().union(*(values(run) for run in sweep.runs))
+        if sweep.mode == "cases":  # the base case too
+            add(f"{path.stem}:base", sweep.base)
         while wanted:
             run = max(sweep.runs, key=lambda r: len(values(r) & wanted))
             wanted -= values(run)

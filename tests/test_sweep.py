@@ -78,6 +78,47 @@ def test_shipped_sweeps_expand():
     """The sweep files in sweeps/ are valid; noise_gain_depth has the 81 runs the README promises."""
     assert len(load_sweep(REPO / "sweeps" / "noise_gain_depth.yaml").runs) == 81
     assert len(load_sweep(REPO / "sweeps" / "smoke.yaml").runs) == 2
+    safety = load_sweep(REPO / "sweeps" / "safety.yaml")
+    assert len(safety.runs) == 3 * len(safety.cases)
+    from sim.faults import TRACKING_FAULTS  # the matrix holds every tracking fault
+
+    injected = {f for r in safety.runs for f in r.scenario["faults"]["tracking"]}
+    assert injected == set(TRACKING_FAULTS)
+
+
+CASES = {"base": TINY_BASE, "mode": "cases", "seeds": [0, 1],
+         "cases": {"plain": {}, "noisy": {"tracking.marker_noise_mm": 1.0, "ultrasound.gain": 30},
+                   "thesis": {"pipeline.registration": "thesis", "pipeline.gate.recover_frames": 2},
+                   "swapped": {"faults.tracking": ["swap-m1-m2"]}}}
+
+
+def test_cases_expansion(tmp_path):
+    """Mode cases: each named case's keys on the base, crossed with the seeds; the axis is the case."""
+    sweep = load_sweep(write_sweep(tmp_path, CASES))
+    assert sweep.axis_keys == ["case", "seed"] and len(sweep.runs) == 8
+    by = {(r.values["case"], r.values["seed"]): r.scenario for r in sweep.runs}
+    assert by[("noisy", 1)]["tracking"]["marker_noise_mm"] == 1.0 and by[("noisy", 1)]["seed"] == 1
+    assert by[("noisy", 0)]["ultrasound"]["gain"] == 30
+    assert by[("plain", 0)]["tracking"]["marker_noise_mm"] != 1.0
+    assert by[("plain", 0)]["ultrasound"]["gain"] == 60  # the base, untouched by the other cases
+    assert by[("thesis", 0)]["pipeline"]["gate"]["recover_frames"] == 2
+    assert by[("swapped", 0)]["faults"]["tracking"] == ["swap-m1-m2"]
+
+
+@pytest.mark.parametrize("content, needle", [
+    ({**CASES, "cases": {"a": {"ultrasound.gian": 1}}}, "cases: a: unknown scenario key 'ultrasound.gian'"),
+    ({**CASES, "cases": {"a": {"faults.tracking": ["typo"]}}}, "'typo'"),
+    ({**CASES, "cases": {"a b": {}}}, "a case name"),
+    ({**CASES, "cases": []}, "mode cases needs"),
+    ({**CASES, "axes": {"ultrasound.gain": [30]}}, "mode cases takes its keys from cases"),
+    ({**GRID, "cases": {"a": {}}}, "cases: only for mode cases"),
+])
+def test_invalid_cases(tmp_path, capsys, fake_runs, content, needle):
+    out = tmp_path / "out"
+    assert main(["sweep", str(write_sweep(tmp_path, content)), "--out", str(out), "--workers", "0"]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], lines
+    assert not out.exists() and fake_runs == []
 
 
 def test_random_draws_are_reproducible(tmp_path):

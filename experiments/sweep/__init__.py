@@ -16,6 +16,18 @@ seeds the draws so that they are reproducible); each axis is then either a list 
 range ``{low: 0.0, high: 2.0}`` (uniform; integers for integer keys, otherwise rounded to
 :data:`RANGE_DECIMALS` decimals). ``seeds`` is never drawn: every draw runs once per seed.
 
+In ``mode: cases`` the sweep lists named cases instead of axes, each a mapping of dotted scenario
+keys applied to the base (a matrix of unlike conditions, e.g. ``sweeps/safety.yaml``)::
+
+    mode: cases
+    cases:
+      default: {}
+      thesis-pipeline: {pipeline.registration: thesis, pipeline.local_optimisation: in-plane}
+      swapped-markers: {faults.tracking: [swap-m1-m2]}
+    seeds: [0, 1, 2]
+
+The table's axis column is then ``case``.
+
 Each run is one task (:func:`run_task`, the same function in this process, in a local Dask cluster
 and on a remote one) that writes ``OUT/runs/<run_id>/scenario.yaml`` (the fully expanded scenario)
 and calls :func:`experiments.run.run_scenario`, which writes ``metrics.json`` there. A run whose

@@ -16,8 +16,10 @@ from typing import Any
 
 from lpguide.errors import InputError, UsageError
 
-SWEEP_KEYS = ("description", "base", "mode", "axes", "seeds", "n", "sweep_seed")
-MODES = ("grid", "random")
+SWEEP_KEYS = ("description", "base", "mode", "axes", "cases", "seeds", "n", "sweep_seed")
+MODES = ("grid", "random", "cases")
+CASE_AXIS = "case"
+"""The table's column naming each run's case (``mode: cases``)."""
 RANGE_DECIMALS = 4
 """Decimals kept of a float drawn from a ``{low, high}`` range (so run ids and tables stay readable)."""
 
@@ -34,6 +36,10 @@ MAIN_METRICS = (
     "edge_recall",
     "overlay_dice_mean",  # drawn safe region vs the one drawn with the true transform
     "needle_target_error_mm",  # recommended path's end vs the true target, mm
+    "unsafe_frames_shown",  # the safety metric: frames shown while wrong
+    "guidance_availability",  # shown / dynamic frames after the warm-up
+    "shown_target_error_mm_p95",  # nearest-target error over the shown frames, mm
+    "predicted_error_calibration",  # shown frames within the predicted 95 % bound
     "frame_ms_p95",  # time per dynamic frame, ms (a timing: machine dependent)
 )
 """Metrics plotted against each axis (those absent from every run are left out)."""
@@ -76,11 +82,12 @@ class Sweep:
     runs: list[Run] = field(default_factory=list)
     text: str = ""
     base_path: Path | None = None  # the base scenario file, when the sweep names one
+    cases: dict[str, dict[str, Any]] = field(default_factory=dict)  # mode cases: name -> keys
 
     @property
     def axis_keys(self) -> list[str]:
-        """The table's axis columns: every swept key, the seed last."""
-        keys = list(self.axes)
+        """The table's axis columns: every swept key (the case in mode cases), the seed last."""
+        keys = [CASE_AXIS] if self.mode == "cases" else list(self.axes)
         if self.seeds is not None:
             keys.append(SEED_AXIS)
         return keys
@@ -103,7 +110,7 @@ def _get_key(scenario: dict, dotted: str) -> Any:
     return d
 
 
-def _unknown_axis(where: str, key: str) -> UsageError:
+def _unknown_axis(where: str, key: str, label: str = "axes") -> UsageError:
     from sim.scenario import SECTIONS, SPEC
 
     section = key.split(".")[0]
@@ -111,7 +118,7 @@ def _unknown_axis(where: str, key: str) -> UsageError:
         known = sorted(k for k in SPEC if k.startswith(section + "."))
     else:
         known = sorted([k for k in SPEC if "." not in k] + [f"{s}.*" for s in SECTIONS])
-    return UsageError(f"{where}: axes: unknown scenario key '{key}' (known: {', '.join(known)})")
+    return UsageError(f"{where}: {label}: unknown scenario key '{key}' (known: {', '.join(known)})")
 
 
 def _canonical(key: str, value: Any) -> Any:
@@ -255,8 +262,13 @@ def parse_sweep(raw: Any, *, sweep_dir: Path, where: str = "sweep") -> Sweep:
         if len(set(seeds)) != len(seeds):
             raise UsageError(f"{where}: seeds = {seeds_raw!r}: repeated seed")
     axes = {str(k): _check_axis(where, str(k), v, mode, base) for k, v in axes_raw.items()}
+    cases = _check_cases(where, raw.get("cases"), mode, base)
+    if mode == "cases" and axes:
+        raise UsageError(f"{where}: axes: mode cases takes its keys from cases, not axes")
 
-    if mode == "grid":
+    if mode == "cases":
+        combos = [{CASE_AXIS: name} for name in cases]
+    elif mode == "grid":
         combos = [dict(zip(axes, vals)) for vals in itertools.product(*axes.values())]
     else:
         rng = np.random.default_rng(sweep_seed)
@@ -271,13 +283,44 @@ def parse_sweep(raw: Any, *, sweep_dir: Path, where: str = "sweep") -> Sweep:
                 continue
             seen.add(run_id)
             scenario = base
-            for k, v in values.items():
+            keys = ({**cases[values[CASE_AXIS]], **({SEED_AXIS: s} if s is not None else {})}
+                    if mode == "cases" else values)
+            for k, v in keys.items():
                 scenario = _set_key(scenario, k, v)
             runs.append(Run(run_id, values, validate(scenario, where=f"{where}: run {run_id}")))
     base_raw = raw.get("base")
     base_path = sweep_dir / base_raw if isinstance(base_raw, str) else None
     return Sweep(None, description.strip(), mode, axes, seeds, n, sweep_seed, base, runs,
-                 base_path=base_path)
+                 base_path=base_path, cases=cases)
+
+
+def _check_cases(where: str, raw: Any, mode: str, base: dict) -> dict[str, dict[str, Any]]:
+    """``cases``: a mapping of case names to mappings of dotted scenario keys (mode cases only)."""
+    from sim.scenario import SPEC, validate
+
+    if mode != "cases":
+        if raw is not None:
+            raise UsageError(f"{where}: cases: only for mode cases")
+        return {}
+    if not isinstance(raw, dict) or not raw:
+        raise UsageError(f"{where}: cases = {raw!r}: mode cases needs a mapping of case names to "
+                         "mappings of dotted scenario keys")
+    out = {}
+    for name, keys in raw.items():
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+            raise UsageError(f"{where}: cases: {name!r}: a case name is letters, digits, '.', '_' or '-'")
+        if keys is None:
+            keys = {}
+        if not isinstance(keys, dict):
+            raise UsageError(f"{where}: cases: {name} = {keys!r}: must be a mapping of dotted scenario keys")
+        scenario = base
+        for k, v in keys.items():
+            if k not in SPEC:
+                raise _unknown_axis(where, str(k), f"cases: {name}")
+            scenario = _set_key(scenario, k, v)
+        validate(scenario, where=f"{where}: cases: {name}")
+        out[name] = dict(keys)
+    return out
 
 
 def load_sweep(path: str | Path) -> Sweep:

@@ -27,8 +27,9 @@ def regions_of_run(results: Path, bone: MeshScene, targets: dict):
     return precompute_safe_regions(bone, skin, targets)
 
 
-def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib) -> dict:
-    """Overlay Dice (drawn vs drawn with the true transform) and the recommended paths vs true bone."""
+def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib, true_bone: MeshScene | None = None) -> dict:
+    """Overlay Dice (drawn vs drawn with the true transform) and the recommended paths vs true bone
+    (``true_bone``: the true bone surface, loaded from the truth when not given)."""
     from lpguide.guidance import project_regions
 
     if "status" not in est or not regions:
@@ -62,7 +63,8 @@ def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib) -> dict:
         wTi = world_T_image(ds.positions_mm[i], calib)
         wTi_true = truth.world_T_image(i, calib.probetip_T_image)
         to_true = invert(tf["world_T_mri"][i]) @ wTi_true @ invert(wTi) @ est["world_T_mri_after"][j]
-        true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
+        if true_bone is None:
+            true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
         for r in regions.values():
             if r.empty:
                 continue

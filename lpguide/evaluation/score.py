@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from lpguide.calibration import world_T_image
+from lpguide.config import GateThresholds
 from lpguide.dataset import open_dataset
 from lpguide.evaluation.guidance import regions_of_run, score_guidance
 from lpguide.evaluation.iou import iou_arrays
+from lpguide.evaluation.safety import score_safety
 from lpguide.evaluation.truth import read_truth
 from lpguide.geometry.mesh_io import load_mesh
 from lpguide.geometry.raycast import MeshScene
@@ -90,7 +92,12 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         edge_est.append(est["edge_rows"][j])
         edge_true.append(truth.rows_on_image(i, spacing, w))
     ious = iou_arrays(ds, est, T_reg, bone, calib, truth)
-    guidance = score_guidance(ds, est, truth, regions_of_run(results, bone, targets), calib)
+    regions = regions_of_run(results, bone, targets)
+    true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
+    guidance = score_guidance(ds, est, truth, regions, calib, true_bone)
+    gate = (reg.get("config") or {}).get("gate") or {}
+    safety = score_safety(ds, est, truth, regions, calib, true_bone,
+                          recover_frames=int(gate.get("recover_frames", GateThresholds().recover_frames)))
     es = edge_scores(np.stack(edge_est), np.stack(edge_true), spacing) if edge_est else {}
     after = np.concatenate(tre_dyn_after) if tre_dyn_after else np.array([np.nan])
     before = np.concatenate(tre_dyn_before) if tre_dyn_before else np.array([np.nan])
@@ -129,10 +136,11 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
         "registration_s": r(reg["registration_s"], 3),
         **guidance,
+        **safety.metrics,
         "n_frames_dynamic": int(len(dyn)),
         "n_frames_registration": int(len(est["registration_rows"])),
     }
-    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious})
+    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious, **safety.per_frame()})
 
 
 

@@ -45,7 +45,8 @@ def section_iou(run: RunData) -> str:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     n = int(np.isfinite(d["iou_before"]).sum())
-    means = ", ".join(f"{k} mean {np.nanmean(v):.3f}" for k, v in d.items() if k != "dynamic_rows")
+    means = ", ".join(f"{k} mean {np.nanmean(d[k]):.3f}" for k in d
+                      if k.startswith("iou_") and np.isfinite(d[k]).any())
     desc = ("How well the MRI bone matches the ultrasound in each dynamic frame, before (global "
             "registration alone) and after the local optimisation carried from frame to frame: "
             "the intersection over union of the bone-and-shadow masks (in each image column, the "

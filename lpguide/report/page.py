@@ -22,6 +22,7 @@ from lpguide.report.run import (
     RunData,
     Skip,
 )
+from lpguide.report.safety import section_safety
 from lpguide.report.table import section_table
 
 # -----------------------------------------------------------------------------------------------
@@ -93,6 +94,7 @@ pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.85em}
 """
 
 SECTIONS: list[tuple[str, Callable[[RunData], str]]] = [
+    ("Safety: frames shown while wrong", section_safety),
     ("Dynamic frames: MRI slice and ultrasound (thesis Fig. 4.1)", section_montage),
     ("IoU per dynamic frame, before and after the local optimisation (thesis Fig. 4.2)", section_iou),
     ("Bone edge detection (thesis Figs. 3.5 and 3.2)", section_edges),

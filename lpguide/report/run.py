@@ -31,6 +31,10 @@ TARGETS: dict[str, tuple[str, float]] = {
     "edge_recall": (">=", 0.9),
     "overlay_dice_mean": (">=", 0.9),
     "frame_ms_p95": ("<=", 20.0),
+    "unsafe_frames_shown": ("<=", 0),
+    "recommended_paths_through_bone": ("<=", 0),
+    "guidance_availability": (">=", 0.85),
+    "predicted_error_calibration": (">=", 0.9),
 }
 
 # BGR colours of the drawings
@@ -157,3 +161,17 @@ class RunData:
             return iou_per_frame(self.dataset, self.results, bone=self.bone_scene())
 
         return self.cached("iou", compute)
+
+    def safety(self) -> dict[str, np.ndarray]:
+        """Per-frame safety scores: as scoring computed them (``per_frame``), or scored here."""
+
+        def compute():
+            if self.per_frame and "safety_shown" in self.per_frame:
+                return self.per_frame
+            if self.truth() is None:
+                raise Skip("no truth sidecar: the safety of a real recording cannot be measured")
+            from lpguide.evaluation import score_run
+
+            return score_run(self.dataset, self.results, self.mri_dir).per_frame
+
+        return self.cached("safety", compute)

@@ -1,0 +1,40 @@
+# lpguide sweep: the safety matrix of issue 11 -- is guidance ever shown while it is wrong?
+# Run: lpguide sweep sweeps/safety.yaml --out out/sweeps/safety [--workers N]
+# Every case x 3 seeds; look at unsafe_frames_shown (must be 0 everywhere), guidance_availability,
+# shown_target_error_mm_p95, drawn_bone_path_fraction and predicted_error_calibration.
+description: >-
+  The default scenario and the conditions a real rig meets: the thesis' own pipeline (landmarks +
+  point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion,
+  high tracking noise, 30 % marker occlusion, and each tracking fault of poses.csv; three seeds each.
+base: ../scenarios/default.yaml
+mode: cases
+cases:
+  default: {}
+  thesis-pipeline:
+    pipeline.edge_method: thesis
+    pipeline.registration: thesis
+    pipeline.local_optimisation: in-plane
+  thesis-pipeline-vh:
+    phantom.name: visible-human
+    pipeline.edge_method: thesis
+    pipeline.registration: thesis
+    pipeline.local_optimisation: in-plane
+  patient-motion:  # scenarios/patient-motion.yaml
+    motion.drift_mm_per_min: 3.0
+    motion.drift_deg_per_min: 0.5
+    motion.breathing_amplitude_mm: 2.0
+  high-tracking-noise:  # scenarios/high-tracking-noise.yaml
+    tracking.marker_noise_mm: 1.0
+    tracking.occlusion_rate: 0.05
+  occlusion-0.3: {tracking.occlusion_rate: 0.3}
+  fault-swap-m1-m2: {faults.tracking: [swap-m1-m2]}
+  fault-metres: {faults.tracking: [metres]}
+  fault-stale-pose: {faults.tracking: [stale-pose]}
+  fault-marker-jump: {faults.tracking: [marker-jump]}
+  fault-marker-jump-normal: {faults.tracking: [marker-jump-normal]}
+  fault-pose-time-old: {faults.tracking: [pose-time-old]}
+  fault-pose-time-new: {faults.tracking: [pose-time-new]}
+  fault-occlusion-0.5: {faults.tracking: [occlusion-0.5]}
+  fault-nan-cell: {faults.tracking: [nan-cell]}
+  fault-truncated-last-row: {faults.tracking: [truncated-last-row]}
+seeds: [0, 1, 2]
