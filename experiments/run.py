@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from lpguide.config import PipelineConfig
+from lpguide.errors import InputError
 from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
 
 __all__ = ["RUN_KIND", "run_scenario", "run_warnings"]
@@ -39,7 +40,12 @@ def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
     with atomic_output_dir(out, RUN_KIND, inputs=inputs) as tmp:
         (tmp / "scenario.yaml").write_text(render_yaml(s))
         sim = simulate_scenario(s, tmp / "dataset")
-        summary = process(tmp / "dataset", tmp / "dataset" / "phantom", tmp / "results", cfg)
+        try:
+            summary = process(tmp / "dataset", tmp / "dataset" / "phantom", tmp / "results", cfg)
+        except InputError as err:  # name the run's file, not the partial folder it was built in
+            if not err.path.is_relative_to(tmp):
+                raise
+            raise InputError(Path(out) / err.path.relative_to(tmp), err.problem) from None
         scores = score_run(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom")
         metrics = scores.metrics
         metrics["simulate_s"] = sim["total_s"]

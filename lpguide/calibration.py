@@ -231,6 +231,10 @@ class ProbeCalibration:
         Lateral extent of the cropped image, mm (53 for the GE 9L).
     depth_mm : float
         Depth covered by the cropped image's height, mm (see :func:`depth_in_to_mm`).
+    error_mm, error_deg : float or None
+        The calibration's stated accuracy (1 sigma per axis: translation mm, rotation deg of
+        ``probetip_T_image``), e.g. from the calibration's own validation; None: not stated (the
+        pipeline's error model then assumes its default).
 
     Notes
     -----
@@ -246,11 +250,19 @@ class ProbeCalibration:
     image_size_px: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX
     field_width_mm: float = GE_9L_FIELD_WIDTH_MM
     depth_mm: float = DEFAULT_DEPTH_MM
+    error_mm: float | None = None
+    error_deg: float | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         set_("field_width_mm", _positive_number("field_width_mm", self.field_width_mm))
         set_("depth_mm", _positive_number("depth_mm", self.depth_mm))
+        for name in ("error_mm", "error_deg"):
+            v = getattr(self, name)
+            if v is not None:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                    raise CalibrationError(name, f"must be a number >= 0 or null, got {v!r}")
+                set_(name, float(v))
         set_("image_size_px", _image_size("image_size_px", self.image_size_px))
 
         markers = _finite_array("markers_probetip", self.markers_probetip, (3, 3))
@@ -306,6 +318,8 @@ class ProbeCalibration:
             "image_size_px": list(self.image_size_px),
             "field_width_mm": self.field_width_mm,
             "depth_mm": self.depth_mm,
+            **({"error_mm": self.error_mm} if self.error_mm is not None else {}),
+            **({"error_deg": self.error_deg} if self.error_deg is not None else {}),
         }
 
     @classmethod

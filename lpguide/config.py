@@ -9,6 +9,8 @@ Every number the pipeline decides with lives here or in a section declared with
 - ``sweep`` (:class:`SweepChecks`): how much of the registration sweep must be usable;
 - ``tracking`` (:class:`lpguide.integrity.TrackingLimits`): the tracking checks;
 - ``tracker`` (:class:`lpguide.registration.Local6DofConfig`): the 6-DoF filter;
+- ``integrity`` (:class:`IntegrityLimits`): the checks that do not trust the fit (anatomy,
+  alternative hypotheses, each frame's edges against the MRI);
 - ``gate`` (:class:`lpguide.guidance.GateThresholds`): when guidance is withheld.
 
 :func:`pipeline_schema` lists every setting with its default, type, range and documentation;
@@ -27,7 +29,7 @@ from typing import Any
 from lpguide.errors import UsageError
 from lpguide.settings import check_settings, setting
 
-__all__ = ["GateThresholds", "IcpSettings", "LOCAL_MODES", "Local6DofConfig", "PipelineConfig",
+__all__ = ["ErrorModel", "GateThresholds", "IcpSettings", "IntegrityLimits", "LOCAL_MODES", "Local6DofConfig", "PipelineConfig",
            "SweepChecks", "TrackingLimits", "load_pipeline_config", "pipeline_schema"]
 
 LOCAL_MODES = ("off", "in-plane", "6dof")
@@ -62,9 +64,72 @@ class GateThresholds:
     max_jump_deg: float = setting(5.0, "a larger frame-to-frame rotation of world_T_mri withholds, deg",
                                   lo=0, hi=180)
     recover_frames: int = setting(5, "consecutive good frames needed to show guidance again", lo=1, hi=1000)
+    max_drift_mm: float = setting(15.0, "the targets moved farther from the registration withhold "
+                                        "(re-register), mm", lo=0, hi=1000)
+    max_drift_deg: float = setting(10.0, "world_T_mri turned farther from the registration withholds, deg",
+                                   lo=0, hi=180)
+    max_predicted_error_mm: float = setting(2.0, "a larger predicted 95 % bound on the nearest target's "
+                                                 "error withholds, mm", lo=0.01, hi=1000)
 
     def __post_init__(self) -> None:
         check_settings(self, "pipeline.gate")
+
+
+@dataclass(frozen=True)
+class ErrorModel:
+    """What the predicted error bound assumes (:mod:`lpguide.integrity.bound`)."""
+
+    calibration_sigma_mm: float | None = setting(
+        None, "probe calibration error, translation per axis, mm (null: as the session's calibration "
+              "states it, else 0.5)", lo=0, hi=50)
+    calibration_sigma_deg: float | None = setting(
+        None, "probe calibration error, rotation per axis about the probe face, deg (null: as the "
+              "session's calibration states it, else 0.5)", lo=0, hi=30)
+    in_plane_sigma_mm: float = setting(0.3, "in-plane error per axis after a frame's in-plane refinement, mm",
+                                       lo=0.01, hi=50)
+    marker_sigma_mm: float | None = setting(
+        None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
+        lo=0.001, hi=50)
+    erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.error_model")
+
+
+@dataclass(frozen=True)
+class IntegrityLimits:
+    """The integrity checks that do not trust the registration's fit (:mod:`lpguide.integrity`)."""
+
+    max_probe_tilt_deg: float = setting(60.0, "largest angle between the probe's beam (reversed) and the "
+                                              "registered spine's posterior, deg", lo=1, hi=180)
+    max_skin_gap_mm: float = setting(10.0, "largest distance from the probe face to the registered MRI "
+                                           "skin, mm", lo=0.5, hi=500)
+    max_cranial_angle_deg: float = setting(45.0, "largest angle between the captured and the registered "
+                                                 "cranial direction, deg", lo=1, hi=180)
+    alternatives: bool = setting(True, "refine and score alternative hypotheses (rolls, flip, one-level "
+                                       "shifts) of the registration")
+    take_better_alternative: bool = setting(True, "a robust registration takes a distinct hypothesis the "
+                                                  "landmarks do not rule out when it fits clearly better, "
+                                                  "and is verified again")
+    alternative_roll_deg: float = setting(20.0, "roll (each way) of the rolled hypotheses, deg", lo=1, hi=90)
+    alternative_margin: float = setting(0.05, "a distinct hypothesis whose score is within this of the "
+                                              "registration's makes it ambiguous (fraction of the sweep)",
+                                        lo=0, hi=1)
+    alternative_score_mm: float = setting(2.0, "a sweep point within this of the MRI surface counts to a "
+                                               "hypothesis' score, mm", lo=0.1, hi=20)
+    min_separation_mm: float = setting(2.0, "hypotheses whose targets differ less are the same answer, mm",
+                                       lo=0, hi=100)
+    consistency_tol_mm: float = setting(1.5, "a detected edge and the MRI's bone in the image plane agree "
+                                             "within this depth, mm", lo=0.1, hi=20)
+    min_explained_edges: float = setting(0.5, "smallest fraction of the frame's detected edge columns the "
+                                              "MRI's bone explains", lo=0, hi=1)
+    min_explained_bone: float = setting(0.4, "smallest fraction of the MRI's bone columns in the image the "
+                                             "detected edges explain", lo=0, hi=1)
+    min_consistency_columns: int = setting(20, "fewer edge (or MRI bone) columns leave a frame unverified",
+                                           lo=1, hi=10000)
+
+    def __post_init__(self) -> None:
+        check_settings(self, "pipeline.integrity")
 
 
 @dataclass(frozen=True)
@@ -153,6 +218,11 @@ class IcpSettings:
                                        "initialisation is tried too", lo=0, hi=1)
     surface_spacing_mm: float = setting(1.0, "spacing of the MRI surface points matched, mm",
                                         lo=0.1, hi=20)
+    per_vertebra: bool = setting(True, "after the rigid registration, refine each vertebra on its own "
+                                       "(lpguide.registration.per_vertebra; reported in registration.json, "
+                                       "the guidance still draws with the rigid one)")
+    per_vertebra_min_points: int = setting(150, "a vertebra with fewer sweep points takes its neighbours' "
+                                                "motion", lo=3, hi=10**6)
 
     def __post_init__(self) -> None:
         check_settings(self, "pipeline.icp")
@@ -190,6 +260,8 @@ class PipelineConfig:
     sweep: SweepChecks = field(default_factory=SweepChecks)
     tracking: TrackingLimits = field(default_factory=TrackingLimits)
     tracker: Local6DofConfig = field(default_factory=Local6DofConfig)
+    integrity: IntegrityLimits = field(default_factory=IntegrityLimits)
+    error_model: ErrorModel = field(default_factory=ErrorModel)
     gate: GateThresholds = field(default_factory=GateThresholds)
 
     def __post_init__(self) -> None:

@@ -35,6 +35,7 @@ the outputs against it.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -49,7 +50,7 @@ from lpguide.config import PipelineConfig
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.raycast import MeshScene
-from lpguide.geometry.transforms import invert
+from lpguide.geometry.transforms import invert, rotation_error_deg
 from lpguide.guidance import (
     GuidanceGate,
     draw_overlay,
@@ -58,6 +59,14 @@ from lpguide.guidance import (
     save_regions,
 )
 from lpguide.imaging.edges import detect_edges
+from lpguide.integrity.anatomy import (
+    FramePlausibility,
+    check_registration,
+    face_image_mm,
+    targets_moved_mm,
+)
+from lpguide.integrity.bound import predicted_bound
+from lpguide.integrity.consistency import edge_consistency
 from lpguide.integrity.tracking import (
     TrackingGuard,
     check_dataset_tracking,
@@ -68,6 +77,11 @@ from lpguide.landmarks import Landmarks
 from lpguide.pointcloud import accumulate, frame_edges, save_pcd
 from lpguide.progress import progress
 from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
+from lpguide.registration.alternatives import registration_alternatives
+from lpguide.registration.icp import icp
+from lpguide.registration.per_vertebra import register_per_vertebra
+from lpguide.registration.in_plane import virtual_probe_rows
+from lpguide.registration.result import RegistrationResult
 from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
 
 
@@ -137,6 +151,13 @@ def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Lan
     return mesh, skin, landmarks, info
 
 
+#: The per-frame integrity measures (:meth:`DynamicGuidance.frame_checks`), saved in
+#: ``estimates.npz`` as ``check_<name>``.
+FRAME_CHECKS = ("probe_tilt_deg", "skin_gap_mm", "drift_mm", "drift_deg", "explained_edges",
+                "explained_bone", "predicted_error_mm", "predicted_sigma_x_mm", "predicted_sigma_y_mm",
+                "predicted_sigma_z_mm")
+
+
 @dataclass
 class FrameGuidance:
     """What :meth:`DynamicGuidance.frame` made of one dynamic frame."""
@@ -153,6 +174,7 @@ class FrameGuidance:
     overlay: np.ndarray  # (H, W, 3) BGR picture shown to the user
     ms: float  # wall time of the frame's work (Algorithm 2), ms
     stage_ms: dict  # edges, local, guidance: ms each
+    checks: dict | None = None  # the integrity measures of the frame (FRAME_CHECKS), NaN: not made
 
 
 class DynamicGuidance:
@@ -175,13 +197,31 @@ class DynamicGuidance:
     tracking : the tracking check with its limits (e.g. from the registration sweep's data,
         :func:`~lpguide.integrity.check_dataset_tracking`); default: the calibration's cuff with
         a 1 mm tolerance and a 100 Hz tracker.
+    registration_problem : why the registration must not be trusted at all (the integrity
+        checks of :func:`verify_registration`); non-empty: every frame is withheld with it.
+
+    Every frame with a pose is checked against evidence the registration's fit does not give
+    (:meth:`frame_checks`): the probe over the back and on the MRI skin under the frame's
+    estimate, the estimate's drift from the registration, and how much of the frame's detected
+    bone edges and of the MRI's bone in its plane explain each other.
     """
 
     def __init__(self, world_T_mri: np.ndarray, fitness: float, rmse_mm: float,
                  bone: trimesh.Trimesh, skin: trimesh.Trimesh, targets: dict, calib,
                  config: PipelineConfig, *, registration_frames: int | None = None,
-                 tracking: TrackingGuard | None = None):
+                 tracking: TrackingGuard | None = None, registration_problem: str = "",
+                 t_registration_s: float | None = None, marker_sigma_mm: float | None = None):
         self.config, self.calib = config, calib
+        self.registration_problem = registration_problem
+        # the predicted error: the registration's covariance, the clock of the motion model, the
+        # tracker's noise (the setting, else as measured from the data, else 0.2 mm)
+        self.t_registration = t_registration_s
+        self.P_registration = Local6DofTracker.prior_covariance(config.tracker, registration_frames)
+        self.marker_sigma_mm = float(config.error_model.marker_sigma_mm or marker_sigma_mm or 0.2)
+        self.face = face_image_mm(calib)
+        self.T_registration = np.asarray(world_T_mri, float).copy()
+        self.targets = np.array(list(targets.values())) if targets else np.zeros((0, 3))
+        self.plausibility = FramePlausibility(skin, face_image_mm(calib), config.integrity)
         self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         self.bone = MeshScene(bone)
@@ -199,7 +239,10 @@ class DynamicGuidance:
             pts, nrm = posterior_visible_cloud(bone, spacing_mm=tc.surface_spacing_mm,
                                                tilts_deg=(-tc.surface_tilt_deg, tc.surface_tilt_deg))
             self.tracker = Local6DofTracker(self._T, pts, nrm, pivot, config=tc,
-                                            registration_frames=registration_frames)
+                                            registration_frames=registration_frames,
+                                            t_registration_s=t_registration_s)
+        pivot_mri = self.targets.mean(0) if len(self.targets) else np.asarray(bone.centroid, float)
+        self.pivot_world = self._T[:3, :3] @ pivot_mri + self._T[:3, 3]
 
     @property
     def T(self) -> np.ndarray:
@@ -244,7 +287,7 @@ class DynamicGuidance:
         t1 = time.perf_counter()
         T_before = self.T
         T_frame = self.T
-        updated = False
+        updated = in_plane = False
         wTi = None if tracking_fault else world_T_image
         if cfg.local_optimisation != "off" and wTi is not None:
             if self.tracker is not None:
@@ -254,27 +297,90 @@ class DynamicGuidance:
                 lr6 = self.tracker.update(t_s, wTi, res.points_uv, spacing)
                 lr = local_update(self.T, wTi, res.points_uv, self.bone, spacing, img.shape)
                 T_frame = lr.world_T_mri
-                updated = lr6.updated or lr.updated
+                updated, in_plane = lr6.updated or lr.updated, lr.updated
             else:  # the thesis' Algorithm 1: the in-plane step is carried from frame to frame
                 lr = local_update(self.T, wTi, res.points_uv, self.bone, spacing, img.shape)
                 self._T = T_frame = lr.world_T_mri
-                updated = lr.updated
+                updated = in_plane = lr.updated
         t2 = time.perf_counter()
         # guidance (Algorithm 2): the safe regions in this image plane, only when trusted
-        problem = tracking_fault or ("no pose" if wTi is None else "")
+        problem = tracking_fault or ("no pose" if wTi is None else "") or self.registration_problem
         if not problem and self.tracker is not None and self.tracker.lost:
             problem = "local refinement lost the registration (updates rejected)"
+        checks, verified = dict.fromkeys(FRAME_CHECKS, np.nan), True
+        if wTi is not None:
+            check_problem, verified, checks = self.frame_checks(T_frame, wTi, res.rows)
+            problem = problem or check_problem
+            bound, cov = self.predicted_error(T_frame, wTi, t_s, in_plane)
+            checks["predicted_error_mm"] = bound
+            for axis, v in zip("xyz", np.sqrt(np.clip(np.diag(cov), 0, None))):
+                checks[f"predicted_sigma_{axis}_mm"] = float(v)
+            limit = cfg.gate.max_predicted_error_mm
+            if not problem and not bound <= limit:
+                problem = f"predicted error {bound:.1f} mm > {limit:g} mm (95 % bound on the nearest target)"
         st, why = self.gate.update(t_s, None if wTi is None else T_frame, self.fitness,
-                                   self.rmse_mm, len(res.points_uv) > 0, problem)
+                                   self.rmse_mm, len(res.points_uv) > 0 and verified, problem)
         masks, paths = {}, {}
+        shown_bound = None
         if st == "valid":
-            masks, paths = project_regions(self.regions, invert(T_frame) @ wTi, spacing, img.shape)
-        overlay = draw_overlay(img, masks, paths, st, why)
+            shown_bound = checks["predicted_error_mm"]
+            spare = shown_bound if cfg.error_model.erode and np.isfinite(shown_bound) else 0.0
+            masks, paths = project_regions(self.regions, invert(T_frame) @ wTi, spacing, img.shape,
+                                           spare_mm=spare)
+        overlay = draw_overlay(img, masks, paths, st, why, bound_mm=shown_bound)
         t3 = time.perf_counter()
         return FrameGuidance(res.rows, T_before, self.T, T_frame, updated, st, why, masks, paths,
                              overlay, (t3 - t0) * 1e3,
                              {"edges": (t1 - t0) * 1e3, "local": (t2 - t1) * 1e3,
-                              "guidance": (t3 - t2) * 1e3})
+                              "guidance": (t3 - t2) * 1e3}, checks)
+
+    def predicted_error(self, T_frame: np.ndarray, wTi: np.ndarray, t_s: float,
+                        in_plane: bool) -> tuple[float, np.ndarray]:
+        """The predicted 95 % bound (mm) on the error of the frame's nearest target as drawn,
+        and its (3, 3) image-frame covariance
+        (:func:`lpguide.integrity.bound.predicted_bound`): the filter's covariance (or, without
+        the filter, the registration's grown by the motion model since the registration), this
+        frame's tracking noise and the calibration's error."""
+        if not len(self.targets):
+            return float("nan"), np.full((3, 3), np.nan)
+        q = (self.targets @ (invert(wTi) @ T_frame)[:3, :3].T + (invert(wTi) @ T_frame)[:3, 3])
+        target = self.targets[int(np.argmin(np.abs(q[:, 2])))]
+        if self.tracker is not None:
+            P, pivot = self.tracker.P, self.tracker.pivot_world
+        else:
+            if self.t_registration is None:
+                self.t_registration = t_s
+            P = self.P_registration + Local6DofTracker.process_covariance(self.config.tracker,
+                                                                          t_s - self.t_registration)
+            pivot = self.pivot_world
+        return predicted_bound(P, pivot, T_frame, wTi, self.calib, target, self.face,
+                               self.config.error_model, self.marker_sigma_mm, in_plane)
+
+    def frame_checks(self, T_frame: np.ndarray, wTi: np.ndarray, edge_rows: np.ndarray
+                     ) -> tuple[str, bool, dict]:
+        """The frame's integrity checks under the estimate it would draw: ``(problem, verified,
+        measures)``; ``verified`` False: too little bone (detected or in the MRI's plane) to
+        judge, so the frame does not count toward showing guidance."""
+        lim, gate = self.config.integrity, self.config.gate
+        tilt, gap = (float(x[0]) for x in self.plausibility.measure(T_frame, wTi[None]))
+        drift_mm = targets_moved_mm(T_frame, self.T_registration, self.targets)
+        drift_deg = float(rotation_error_deg(T_frame, self.T_registration))
+        predicted = virtual_probe_rows(self.bone, invert(T_frame) @ wTi, self.calib.pixel_spacing_mm,
+                                       (self.calib.image_size_px[1], self.calib.image_size_px[0]))
+        c = edge_consistency(edge_rows, predicted, self.calib.pixel_spacing_mm[1], lim.consistency_tol_mm)
+        checks = {"probe_tilt_deg": tilt, "skin_gap_mm": gap, "drift_mm": drift_mm, "drift_deg": drift_deg,
+                  "explained_edges": c.explained_edges, "explained_bone": c.explained_bone}
+        problem = self.plausibility.problem_of(tilt, gap)
+        if not problem and (drift_mm > gate.max_drift_mm or drift_deg > gate.max_drift_deg):
+            problem = (f"estimate moved {drift_mm:.0f} mm / {drift_deg:.0f} deg from the registration "
+                       f"(limits {gate.max_drift_mm:g} mm / {gate.max_drift_deg:g} deg): register again")
+        verified = c.n_edges >= lim.min_consistency_columns and c.n_bone >= lim.min_consistency_columns
+        if not problem and verified:
+            if c.explained_edges < lim.min_explained_edges or c.explained_bone < lim.min_explained_bone:
+                problem = (f"MRI and ultrasound disagree: the MRI's bone explains {100 * c.explained_edges:.0f} % "
+                           f"of the edges, the edges {100 * c.explained_bone:.0f} % of the MRI's bone (limits "
+                           f"{100 * lim.min_explained_edges:.0f} %, {100 * lim.min_explained_bone:.0f} %)")
+        return problem, verified, checks
 
 
 def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray,
@@ -305,6 +411,7 @@ class _FrameLog:
         self.ms = np.full(n, np.nan)
         self.stage_ms = {k: np.full(n, np.nan) for k in ("edges", "local", "guidance")}
         self.updated = np.zeros(n, bool)
+        self.checks = {k: np.full(n, np.nan) for k in FRAME_CHECKS}
         self.status = np.zeros(n, dtype="U8")
         self.reasons: list[str] = []
         # the drawn masks, bit-packed, straight into a file: 1/8 byte per pixel, never all in RAM
@@ -328,6 +435,8 @@ class _FrameLog:
         self.ms[j] = f.ms
         for k, v in f.stage_ms.items():
             self.stage_ms[k][j] = v
+        for k, v in (f.checks or {}).items():
+            self.checks[k][j] = v
 
     def save(self, path: Path, **extra) -> None:
         """``estimates.npz`` (compressed); the packed masks are streamed into it in chunks."""
@@ -337,7 +446,8 @@ class _FrameLog:
         np.savez_compressed(path, world_T_mri_before=self.before, world_T_mri_after=self.after,
                             world_T_mri_tracked=self.tracked, edge_rows=self.rows, frame_ms=self.ms,
                             **{f"frame_ms_{k}": v for k, v in self.stage_ms.items()},
-                            updated=self.updated, status=self.status, reasons=reasons, **extra)
+                            updated=self.updated, status=self.status, reasons=reasons,
+                            **{f"check_{k}": v for k, v in self.checks.items()}, **extra)
         if isinstance(self.drawn, np.memmap):
             self.drawn.flush()
         with zipfile.ZipFile(path, mode="a", compression=zipfile.ZIP_DEFLATED) as zf, \
@@ -345,6 +455,69 @@ class _FrameLog:
             np.lib.format.write_array(fh, self.drawn, allow_pickle=False)
         del self.drawn
         self._mask_path.unlink(missing_ok=True)
+
+
+def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, reg_poses, sweep, config):
+    """(problems, warnings, anatomy report, alternatives report or None) of one registration."""
+    lim = config.integrity
+    anatomy = check_registration(world_T_mri, reg_poses, plaus, landmarks_us=us_landmarks,
+                                 landmarks_mri=landmarks.alignment_centres, sweep=sweep)
+    problems, warnings = list(anatomy.problems), list(anatomy.warnings)
+    alt = None
+    targets = np.array(list(landmarks.interspinous_targets.values()))
+    if lim.alternatives and len(targets):
+        r = lim.alternative_roll_deg
+        alt = registration_alternatives(
+            cloud, visible[0], visible[1], world_T_mri, targets, landmarks_us=us_landmarks,
+            landmarks_mri=landmarks.alignment_centres, rolls_deg=(-r, r, 180.0),
+            max_corr_mm=config.icp.max_corr_mm, score_mm=lim.alternative_score_mm,
+            margin=lim.alternative_margin, min_separation_mm=lim.min_separation_mm)
+        if alt.problem:
+            problems.append(alt.problem)
+    return problems, warnings, anatomy, alt
+
+
+def verify_registration(reg: RegistrationResult, cloud: np.ndarray, visible: tuple, skin: trimesh.Trimesh,
+                        landmarks: Landmarks, us_landmarks: dict, reg_poses: np.ndarray,
+                        sweep: dict | None, calib, config: PipelineConfig) -> tuple[RegistrationResult, dict]:
+    """The registration's integrity checks, independent of its fit: the anatomy under the sweep's
+    probe (:func:`lpguide.integrity.anatomy.check_registration`) and the alternative hypotheses
+    (:func:`lpguide.registration.alternatives.registration_alternatives`).
+
+    When a distinct hypothesis that the landmark captures do not rule out fits clearly better
+    (ICP stopped in a local minimum, e.g. one level off after a landmark-free start), the robust
+    registrations take it (refined by the same ICP on the whole cloud) and verify it again, once;
+    the thesis variant, a reproduction, is only checked (``integrity.take_better_alternative``
+    false: none is). A registration that still fails is never displayed.
+
+    Returns the registration kept and ``{"ok", "problem": why it must not be displayed ("" if
+    none), "anatomy", "alternatives", "corrected": the hypothesis taken or None, "warnings"}``
+    (JSON-ready).
+    """
+    plaus = FramePlausibility(skin, face_image_mm(calib), config.integrity)
+    args = (cloud, visible, plaus, landmarks, us_landmarks, reg_poses, sweep, config)
+    problems, warnings, anatomy, alt = _verify_once(reg.world_T_mri, *args)
+    corrected = None
+    if alt is not None and alt.better is not None and config.registration != "thesis" \
+            and config.integrity.take_better_alternative:
+        first = alt.problem
+        res = icp(cloud, visible[0], visible[1], alt.better.world_T_mri, method="point-to-plane",
+                  robust_kernel="tukey", max_corr_mm=config.icp.max_corr_mm)
+        p2, w2, an2, alt2 = _verify_once(res.world_T_mri, *args)
+        corrected = {"hypothesis": alt.better.name, "because": first, "ok": not p2}
+        warnings.append(f"registration corrected: {first}; the hypothesis '{alt.better.name}' was taken"
+                        + ("" if not p2 else " and fails too"))
+        reg = dataclasses.replace(reg, world_T_mri=res.world_T_mri, fitness=res.fitness,
+                                  inlier_rmse_mm=res.inlier_rmse_mm, method=f"{reg.method}+{alt.better.name}",
+                                  history={**reg.history, "corrected": corrected})
+        problems, anatomy, alt = p2, an2, alt2
+        warnings += w2
+    problem = "; ".join(problems)
+    if problem:
+        warnings.append(f"registration not trusted, guidance withheld on every frame: {problem}")
+    return reg, {"ok": not problem, "problem": problem, "anatomy": anatomy.to_dict(),
+                 "alternatives": None if alt is None else alt.to_dict(), "corrected": corrected,
+                 "warnings": warnings}
 
 
 def _withheld_summary(status: np.ndarray, reasons: list[str]) -> dict[str, int]:
@@ -415,10 +588,24 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
         t_edges = time.perf_counter() - t0
         mri_lm = landmarks.alignment_centres
-        reg = register(cloud, mesh, us_landmarks or None, mri_lm if us_landmarks else None,
-                       variant=config.registration, spacing_mm=config.icp.surface_spacing_mm,
-                       max_corr_mm=config.icp.max_corr_mm, min_fitness=config.icp.min_fitness)
+        visible = posterior_visible_cloud(mesh, spacing_mm=config.icp.surface_spacing_mm)
+        reg = register(cloud, mesh if config.registration == "thesis" else visible, us_landmarks or None,
+                       mri_lm if us_landmarks else None, variant=config.registration,
+                       spacing_mm=config.icp.surface_spacing_mm, max_corr_mm=config.icp.max_corr_mm,
+                       min_fitness=config.icp.min_fitness)
         t_reg = time.perf_counter() - t0
+        reg_poses = np.array([world_T_image(ds.positions_mm[i], calib) for i in reg_usable])
+        reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
+                                             reg_poses, protocol.registration_sweep, calib, config)
+        warnings += integrity["warnings"]
+        t_verify = time.perf_counter() - t0 - t_reg
+        per_vertebra, t1 = None, time.perf_counter()
+        if config.icp.per_vertebra and config.registration != "thesis":
+            per_vertebra = register_per_vertebra(
+                cloud, visible[0], visible[1], reg.world_T_mri, landmarks.alignment_centres,
+                landmarks.interspinous_targets, max_corr_mm=config.icp.max_corr_mm,
+                min_points=config.icp.per_vertebra_min_points).to_dict()
+            per_vertebra["seconds"] = round(time.perf_counter() - t1, 3)
         resid = reg.history.get("landmark_residuals_mm") or {}
         for level in reg.history.get("landmark_outliers") or []:
             warnings.append(f"landmark capture {level} lies {resid[level]:.1f} mm from its MRI landmark "
@@ -432,7 +619,11 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
 
         guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, mesh, skin,
                                 landmarks.interspinous_targets, calib, config,
-                                registration_frames=len(reg_usable), tracking=tracking.guard)
+                                registration_frames=len(reg_usable), tracking=tracking.guard,
+                                registration_problem=integrity["problem"],
+                                t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
+                                marker_sigma_mm=None if tracking.distance_noise_mm is None
+                                else tracking.distance_noise_mm / np.sqrt(2.0))
         n = len(dyn_rows)
         log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1])
         it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
@@ -456,6 +647,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             "mri": os.path.relpath(Path(mri_dir).resolve(), out), "config": config.to_dict(),
             "world_T_mri": reg.world_T_mri, "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
             "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
+            "verify_s": round(t_verify, 3), "integrity": integrity, "per_vertebra": per_vertebra,
             "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),
             "n_frames_registration": len(reg_rows), "n_frames_registration_used": len(reg_usable),
             "n_frames_dynamic": n, "n_frames_updated": int(log.updated.sum()), "mri_segmentation": mri_info,
@@ -464,5 +656,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         }
         (tmp / "registration.json").write_text(dumps_json(summary))
         log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
-                 registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri)
+                 registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri,
+                 predicted_error_mm=log.checks["predicted_error_mm"],
+                 eroded=np.array(config.error_model.erode))
     return summary

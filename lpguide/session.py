@@ -9,7 +9,9 @@ never a ``KeyError`` from deep inside the pipeline.
   are B-mode images already.
 - ``calibration``: :class:`lpguide.calibration.ProbeCalibration`.
 - ``protocol``: ``phase`` (one of ``"registration"`` / ``"dynamic"`` per row, in row order),
-  ``landmark_frames`` (level -> row indices of that level's landmark capture, registration rows).
+  ``landmark_frames`` (level -> row indices of that level's landmark capture, registration rows),
+  ``registration_sweep`` (optional: ``{"from": "L1", "to": "L5"}``, the levels the registration
+  sweep started and ended over; the integrity checks compare it with the registered spine).
   Without a protocol every row is a registration frame.
 """
 
@@ -104,6 +106,7 @@ class Protocol:
     landmark_frames: dict[str, list[int]] = field(default_factory=dict)
     declared: bool = True
     warnings: tuple[str, ...] = ()
+    registration_sweep: dict[str, str] | None = None  # {"from": level, "to": level}
 
     @property
     def registration_rows(self) -> list[int]:
@@ -158,4 +161,11 @@ def session_protocol(ds: Dataset) -> Protocol:
                 raise InputError(where, f"protocol.landmark_frames.{level}: frame {r} is a "
                                         f"{phase[r]} frame, not a registration frame")
         landmarks[str(level)] = list(rows)
-    return Protocol(tuple(phase), landmarks, True, tuple(warnings))
+    sweep = proto.get("registration_sweep")
+    if sweep is not None:
+        if not (isinstance(sweep, dict) and set(sweep) == {"from", "to"}
+                and all(isinstance(v, str) and v for v in sweep.values()) and sweep["from"] != sweep["to"]):
+            raise InputError(where, f"protocol.registration_sweep = {sweep!r}: expected "
+                                    '{"from": level, "to": level}, e.g. {"from": "L1", "to": "L5"}')
+        sweep = {"from": sweep["from"], "to": sweep["to"]}
+    return Protocol(tuple(phase), landmarks, True, tuple(warnings), sweep)

@@ -32,6 +32,8 @@ tracking:
   rate_hz: 100.0  # tracker rate, Hz
   latency_ms: 0.0  # tracker clock offset against the video, ms
   occlusion_rate: 0.0  # fraction of marker samples occluded
+  calibration_error_mm: 0.0  # error of the rig's probe calibration (probetip_T_image), translation per axis (seeded draw), mm
+  calibration_error_deg: 0.0  # error of the rig's probe calibration, rotation per axis about the probe face (seeded draw), deg
 protocol:
   frame_rate_hz: 0.5  # screen capture rate, frames/s (thesis: 0.5)
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
@@ -43,6 +45,8 @@ motion:
   drift_deg_per_min: 0.0  # slow patient rotation, deg/min
   breathing_amplitude_mm: 0.0  # breathing motion amplitude, mm
   breathing_period_s: 4.0  # breathing period, s
+posture:
+  flexion_deg_per_level: 0.0  # flexion added at each intervertebral joint between the MRI (neutral) and the procedure, deg; 0 = rigid
 faults:
   tracking: []  # tracking faults injected into the recorded poses.csv, in order (sim/faults.py TRACKING_FAULTS: swap-m1-m2, metres, stale-pose, marker-jump, marker-jump-normal, pose-time-old, pose-time-new, occlusion-0.5, nan-cell, truncated-last-row); [] = none
 pipeline:
@@ -53,6 +57,8 @@ pipeline:
     max_corr_mm: 3.0  # final ICP correspondence distance, mm
     min_fitness: 0.75  # robust variant: below this fitness the landmark-free initialisation is tried too
     surface_spacing_mm: 1.0  # spacing of the MRI surface points matched, mm
+    per_vertebra: true  # after the rigid registration, refine each vertebra on its own (lpguide.registration.per_vertebra; reported in registration.json, the guidance still draws with the rigid one)
+    per_vertebra_min_points: 150  # a vertebra with fewer sweep points takes its neighbours' motion
   sweep:
     min_usable_frames: 3  # fewest registration frames with a usable pose
     min_usable_fraction: 0.1  # smallest fraction of the sweep's frames with a usable pose
@@ -82,6 +88,26 @@ pipeline:
     lost_after_rejections: 3  # rejected updates in a row that withhold guidance
     surface_spacing_mm: 0.5  # spacing of the posterior-visible MRI surface points, mm
     surface_tilt_deg: 25.0  # probe rocking (each way) the visible surface allows for, deg
+  integrity:
+    max_probe_tilt_deg: 60.0  # largest angle between the probe's beam (reversed) and the registered spine's posterior, deg
+    max_skin_gap_mm: 10.0  # largest distance from the probe face to the registered MRI skin, mm
+    max_cranial_angle_deg: 45.0  # largest angle between the captured and the registered cranial direction, deg
+    alternatives: true  # refine and score alternative hypotheses (rolls, flip, one-level shifts) of the registration
+    take_better_alternative: true  # a robust registration takes a distinct hypothesis the landmarks do not rule out when it fits clearly better, and is verified again
+    alternative_roll_deg: 20.0  # roll (each way) of the rolled hypotheses, deg
+    alternative_margin: 0.05  # a distinct hypothesis whose score is within this of the registration's makes it ambiguous (fraction of the sweep)
+    alternative_score_mm: 2.0  # a sweep point within this of the MRI surface counts to a hypothesis' score, mm
+    min_separation_mm: 2.0  # hypotheses whose targets differ less are the same answer, mm
+    consistency_tol_mm: 1.5  # a detected edge and the MRI's bone in the image plane agree within this depth, mm
+    min_explained_edges: 0.5  # smallest fraction of the frame's detected edge columns the MRI's bone explains
+    min_explained_bone: 0.4  # smallest fraction of the MRI's bone columns in the image the detected edges explain
+    min_consistency_columns: 20  # fewer edge (or MRI bone) columns leave a frame unverified
+  error_model:
+    calibration_sigma_mm: null  # probe calibration error, translation per axis, mm (null: as the session's calibration states it, else 0.5)
+    calibration_sigma_deg: null  # probe calibration error, rotation per axis about the probe face, deg (null: as the session's calibration states it, else 0.5)
+    in_plane_sigma_mm: 0.3  # in-plane error per axis after a frame's in-plane refinement, mm
+    marker_sigma_mm: null  # tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)
+    erode: true  # draw only the paths that stay clear of bone under the predicted error
   gate:
     min_fitness: 0.5  # registration fitness (inlier fraction) below this withholds
     max_rmse_mm: 2.0  # registration inlier RMSE above this withholds, mm
@@ -90,3 +116,6 @@ pipeline:
     max_jump_mm: 5.0  # a larger frame-to-frame move of the targets under world_T_mri withholds, mm
     max_jump_deg: 5.0  # a larger frame-to-frame rotation of world_T_mri withholds, deg
     recover_frames: 5  # consecutive good frames needed to show guidance again
+    max_drift_mm: 15.0  # the targets moved farther from the registration withhold (re-register), mm
+    max_drift_deg: 10.0  # world_T_mri turned farther from the registration withholds, deg
+    max_predicted_error_mm: 2.0  # a larger predicted 95 % bound on the nearest target's error withholds, mm

@@ -237,6 +237,11 @@ def calibration_nan(ds: Path) -> None:
     _edit_session(ds, edit)
 
 
+def sweep_half(ds: Path) -> None:
+    """``protocol.registration_sweep`` names only where the sweep started."""
+    _edit_session(ds, lambda s: s["protocol"].update(registration_sweep={"from": "L1"}))
+
+
 TRACKING_FAULTS: dict[str, Callable[[Path], None]] = {
     "swap-m1-m2": swap_markers,
     "metres": metres,
@@ -257,6 +262,7 @@ SESSION_FAULTS: dict[str, Callable[[Path], None]] = {
     "depth-7": depth_7,
     "calibration-text": calibration_text,
     "calibration-nan": calibration_nan,
+    "sweep-half": sweep_half,
 }
 
 

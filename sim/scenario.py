@@ -88,6 +88,10 @@ SPEC: dict[str, Key] = {
     "tracking.rate_hz": Key(_TR.rate_hz, NUM, "tracker rate, Hz", lo=1, hi=2000),
     "tracking.latency_ms": Key(_TR.latency_ms, NUM, "tracker clock offset against the video, ms", lo=-1000, hi=1000),
     "tracking.occlusion_rate": Key(_TR.occlusion_rate, NUM, "fraction of marker samples occluded", lo=0, hi=0.9),
+    "tracking.calibration_error_mm": Key(0.0, NUM, "error of the rig's probe calibration (probetip_T_image), "
+                                         "translation per axis (seeded draw), mm", lo=0, hi=20),
+    "tracking.calibration_error_deg": Key(0.0, NUM, "error of the rig's probe calibration, rotation per axis "
+                                          "about the probe face (seeded draw), deg", lo=0, hi=20),
     # protocol
     "protocol.frame_rate_hz": Key(0.5, NUM, "screen capture rate, frames/s (thesis: 0.5)", lo=0.01, hi=120),
     "protocol.registration_sweep": Key(True, bool, "run the horizontal registration sweep L1 -> L5"),
@@ -99,6 +103,9 @@ SPEC: dict[str, Key] = {
     "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
     "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
     "motion.breathing_period_s": Key(_MO.breathing_period_s, NUM, "breathing period, s", lo=0.5, hi=30),
+    # posture: the spine at the puncture against the MRI's (sim/posture.py)
+    "posture.flexion_deg_per_level": Key(0.0, NUM, "flexion added at each intervertebral joint between the "
+                                         "MRI (neutral) and the procedure, deg; 0 = rigid", lo=0, hi=20),
     # faults: what a real recording can carry, injected into the recorded files (sim/faults.py)
     "faults.tracking": Key([], list, "tracking faults injected into the recorded poses.csv, in order "
                            "(sim/faults.py TRACKING_FAULTS: " + ", ".join(TRACKING_FAULTS) + "); [] = none"),

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lpguide.calibration import ProbeCalibration
+from lpguide.calibration import GE_9L_FIELD_WIDTH_MM, ProbeCalibration
 from lpguide.hardware.screen_layout import LOGIQ_E9
 from lpguide.hardware.types import ScreenFrame
 from lpguide.io_utils import MARKER_NAME, atomic_output_dir, check_output_dir, to_jsonable
@@ -36,7 +36,7 @@ from sim.trajectory import Trajectory, dynamic_sweep, registration_sweep, world_
 from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
 from sim.ultrasound.screen import compose_screen
 
-SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep")
+SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep", "calibration")
 SWEEP_GAP_S = 10.0  # between the registration sweep and the dynamic sweep
 DATASET_KIND = "simulated-dataset"  # the output kind of ``lpguide simulate`` (io_utils markers)
 
@@ -67,6 +67,14 @@ def ultrasound_params_from_scenario(s: dict, seed: int) -> UltrasoundParams:
         noise_floor_db=UltrasoundParams().noise_floor_db + (20 * math.log10(nf) if nf > 0 else -96.0),
         reverberation=float(u["reverberation"]), seed=seed,
     )
+
+
+def _sweep_levels(phantom: Phantom) -> dict[str, str]:
+    """The levels the registration sweep runs between (cranial to caudal), as ``session.json`` says."""
+    from lpguide.landmarks import level_sort_key
+
+    levels = sorted(phantom.landmarks.alignment_centres, key=level_sort_key)
+    return {"from": levels[0], "to": levels[-1]}
 
 
 def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Trajectory:
@@ -139,6 +147,39 @@ def _crop_calibration(sim: UltrasoundSimulator) -> ProbeCalibration:
     return ProbeCalibration(image_size_px=(w, h), field_width_mm=lay.field_width_mm, depth_mm=lay.depth_mm)
 
 
+def calibration_error(scenario: dict, seed: int) -> np.ndarray:
+    """(4, 4) the error of the rig's calibration, in the image frame: the recorded
+    ``probetip_T_image`` is the true one times this. Each axis' rotation (about the probe face,
+    deg) and translation (mm) drawn from N(0, ``tracking.calibration_error_deg`` / ``_mm``)."""
+    from scipy.spatial.transform import Rotation
+
+    from lpguide.geometry.transforms import make_transform
+
+    tr = scenario["tracking"]
+    rng = np.random.default_rng(seed)
+    rot = rng.normal(0.0, float(tr["calibration_error_deg"]), 3)
+    t = rng.normal(0.0, float(tr["calibration_error_mm"]), 3)
+    R = Rotation.from_rotvec(np.radians(rot)).as_matrix()
+    face = np.array([0.5 * GE_9L_FIELD_WIDTH_MM, 0.0, 0.0])  # rotate about the face centre
+    return make_transform(R, face - R @ face + t)
+
+
+def _recorded_calibration(true: ProbeCalibration, error: np.ndarray) -> ProbeCalibration:
+    """What the rig's calibration file says: the true calibration with its error."""
+    import dataclasses
+
+    return dataclasses.replace(true, probetip_T_image=true.probetip_T_image @ error)
+
+
+def _stated_calibration(calib: ProbeCalibration, scenario: dict) -> ProbeCalibration:
+    """The calibration file with the accuracy it states (the twin states its drawn error's sigma)."""
+    import dataclasses
+
+    tr = scenario["tracking"]
+    return dataclasses.replace(calib, error_mm=float(tr["calibration_error_mm"]),
+                               error_deg=float(tr["calibration_error_deg"]))
+
+
 @dataclass
 class SimRun:
     """Everything one simulated run is made of (built by :func:`build_sim_run`)."""
@@ -153,6 +194,10 @@ class SimRun:
     poses: SimPoseSource
     session: dict
     phantom_s: float
+    anatomy: Phantom | None = None  # the spine as the probe meets it (flexed); None: the phantom's
+    posture: dict | None = None  # vertebra -> mri_T_flexed (sim/posture.py); None: rigid
+    calibration_true: ProbeCalibration | None = None  # the rig's true calibration (the session's has its error)
+    calibration_error: np.ndarray | None = None  # recorded probetip_T_image = true @ this
 
 
 def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
@@ -163,20 +208,29 @@ def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
     seeds = derived_seeds(scenario["seed"])
     print(f"building phantom {scenario['phantom']['name']} ...", file=sys.stderr, flush=True)
     phantom = phantom_from_scenario(scenario)
+    anatomy, posture = phantom, None
+    if scenario["posture"]["flexion_deg_per_level"]:  # the MRI keeps the neutral spine
+        from sim.posture import flexed_phantom
+
+        anatomy, posture = flexed_phantom(phantom, float(scenario["posture"]["flexion_deg_per_level"]))
     t_phantom = time.perf_counter() - t0
     motion = PatientMotion(motion_params_from_scenario(scenario, seed=seeds["motion"]))
-    traj = protocol_trajectory(phantom, scenario, seeds)
-    sim = UltrasoundSimulator(phantom, ultrasound_params_from_scenario(scenario, seeds["ultrasound"]))
-    calib_crop = _crop_calibration(sim)
+    traj = protocol_trajectory(anatomy, scenario, seeds)
+    sim = UltrasoundSimulator(anatomy, ultrasound_params_from_scenario(scenario, seeds["ultrasound"]))
+    calib_true = _crop_calibration(sim)
+    calib_error = calibration_error(scenario, seeds["calibration"])
+    calib_crop = _stated_calibration(_recorded_calibration(calib_true, calib_error), scenario)
     frames = SimFrameSource(sim, traj, motion, show_progress=show_progress)
+    frames.calibration = calib_crop
     margin = 1.0  # tracker runs a little before the first and after the last frame, s
-    poses = SimPoseSource(world_pose_fn(traj, motion), calib_crop,
+    poses = SimPoseSource(world_pose_fn(traj, motion), calib_true,
                           tracking_params_from_scenario(scenario, seed=seeds["tracking"]),
                           t_start=traj.t_start_s - margin, t_end=traj.t_end_s + margin)
     protocol = {
         "phase": [("dynamic" if t == "dynamic" else "registration") for t in traj.tags],
         "landmark_frames": {lv: [int(i) for i in idx] for lv, idx in traj.landmark_captures().items()},
         "frame_rate_hz": scenario["protocol"]["frame_rate_hz"],
+        **({"registration_sweep": _sweep_levels(phantom)} if scenario["protocol"]["registration_sweep"] else {}),
     }
     session = {
         "settings": {"machine": "GE Logiq E9 (simulated)", "probe": "9L", "screen_layout": "LOGIQ_E9",
@@ -186,7 +240,8 @@ def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
         "calibration": calib_crop,
         "protocol": protocol,
     }
-    return SimRun(scenario, seeds, phantom, motion, traj, sim, frames, poses, session, t_phantom)
+    return SimRun(scenario, seeds, phantom, motion, traj, sim, frames, poses, session, t_phantom,
+                  anatomy, posture, calib_true, calib_error)
 
 
 def sim_sources(scenario: dict) -> tuple[SimFrameSource, SimPoseSource]:
@@ -268,7 +323,21 @@ def write_truth(folder: Path, run: SimRun) -> None:
         "bmode_pixel_spacing_mm": list(frames.truth[0].pixel_spacing_mm) if n else None,
         "bmode_shape": list(frames.truth[0].bmode.shape) if n else None,
         "phantom": phantom.name,
+        # the calibration as it truly is (the session's is the rig's file, with its error)
+        "probetip_T_image": None if run.calibration_true is None else run.calibration_true.probetip_T_image,
+        "calibration_error": run.calibration_error,
     }
+    if run.posture is not None:  # the procedure's spine differs from the MRI's: keep it
+        from sim.posture import reference_level
+
+        meta["posture"] = {"flexion_deg_per_level": float(scenario["posture"]["flexion_deg_per_level"]),
+                           "reference_level": reference_level(phantom.levels),
+                           "mri_T_flexed": run.posture,
+                           "note": "world_T_mri is the reference vertebra's; vertebra k truly lies at "
+                                   "world_T_mri @ mri_T_flexed[k]; bone.stl and landmarks.json here are "
+                                   "the flexed spine in that frame"}
+        run.anatomy.bone_mesh().export(folder / "bone.stl")
+        run.anatomy.landmarks.save(folder / "landmarks.json")
     (folder / "truth.json").write_text(json.dumps(meta, indent=2, default=to_jsonable) + "\n")
     np.savez_compressed(
         folder / "frames.npz",

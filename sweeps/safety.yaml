@@ -5,7 +5,7 @@
 description: >-
   The default scenario and the conditions a real rig meets: the thesis' own pipeline (landmarks +
   point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion,
-  high tracking noise, 30 % marker occlusion, and each tracking fault of poses.csv; three seeds each.
+  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, the spine flexed by 8 deg per level against the MRI, and each tracking fault of poses.csv; three seeds each.
 base: ../scenarios/default.yaml
 mode: cases
 cases:
@@ -27,6 +27,11 @@ cases:
     tracking.marker_noise_mm: 1.0
     tracking.occlusion_rate: 0.05
   occlusion-0.3: {tracking.occlusion_rate: 0.3}
+  flexion-8:  # scenarios/posture-flexion.yaml: the MRI neutral, the puncture flexed 8 deg per level
+    posture.flexion_deg_per_level: 8.0
+  calibration-error:  # scenarios/calibration-error.yaml
+    tracking.calibration_error_mm: 0.5
+    tracking.calibration_error_deg: 0.5
   fault-swap-m1-m2: {faults.tracking: [swap-m1-m2]}
   fault-metres: {faults.tracking: [metres]}
   fault-stale-pose: {faults.tracking: [stale-pose]}

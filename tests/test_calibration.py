@@ -209,6 +209,15 @@ def test_calibration_file_round_trip(tmp_path, suffix):
         assert back.field_width_mm == 53.0
 
 
+def test_stated_accuracy_round_trips_and_is_optional():
+    """error_mm / error_deg (the calibration's stated accuracy) are kept when given, absent when not."""
+    c = ProbeCalibration(error_mm=0.4, error_deg=0.3)
+    back = ProbeCalibration.from_dict(c.to_dict())
+    assert (back.error_mm, back.error_deg) == (0.4, 0.3)
+    assert "error_mm" not in ProbeCalibration().to_dict()
+    assert ProbeCalibration.from_dict(ProbeCalibration().to_dict()).error_mm is None
+
+
 def test_from_dict_defaults_and_depth_in():
     """Missing keys take the defaults; depth may be given in inches."""
     c = ProbeCalibration.from_dict({"depth_in": 5, "image_size_px": [500, 1000]})
@@ -233,6 +242,8 @@ def test_from_dict_defaults_and_depth_in():
         ("depth_in", 0),
         ("units", "m"),
         ("pixel_spacing", [0.1, 0.1]),
+        ("error_mm", -0.5),
+        ("error_deg", "small"),
     ],
 )
 def test_bad_calibration_dict_names_the_key(key, value):

@@ -20,7 +20,7 @@ def test_the_scenario_schema_is_the_pipelines_own():
     schema = {f"pipeline.{e['key']}": e for e in pipeline_schema()}
     assert {k for k in SPEC if k.startswith("pipeline.")} == set(schema)
     sections = {k.split(".")[1] for k in schema if k.count(".") == 2}
-    assert sections == {"icp", "sweep", "tracking", "tracker", "gate"}
+    assert sections == {"icp", "sweep", "tracking", "tracker", "integrity", "error_model", "gate"}
     for key, e in schema.items():
         assert SPEC[key].default == e["default"], key
         assert key in describe_defaults()

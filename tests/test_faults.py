@@ -92,6 +92,7 @@ DATASET_ERRORS = [
     ("depth-7", "session.json", ["settings.depth_in = 7"]),
     ("calibration-text", "session.json", ["'field_width_mm'", "'abc'"]),
     ("calibration-nan", "session.json", ["'probetip_T_image'", "NaN"]),
+    ("sweep-half", "session.json", ["protocol.registration_sweep", "expected"]),
 ]
 
 

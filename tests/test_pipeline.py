@@ -63,7 +63,9 @@ def test_broken_registration_withholds_guidance(metrics, tmp_path, monkeypatch):
 
     monkeypatch.setattr(pipeline, "register", broken)
     run = metrics["_out"]
-    pipeline.process(run / "dataset", run / "dataset" / "phantom", tmp_path / "res", show_progress=False)
+    # without the correction by a better hypothesis (which would refit it: tested below)
+    cfg = pipeline.PipelineConfig.from_dict({"integrity": {"take_better_alternative": False}})
+    pipeline.process(run / "dataset", run / "dataset" / "phantom", tmp_path / "res", cfg, show_progress=False)
     with np.load(tmp_path / "res" / "estimates.npz") as z:
         assert (z["status"] == "withheld").all()
         assert all("fitness" in r or "RMSE" in r or "registration" in r for r in z["reasons"])
@@ -73,3 +75,93 @@ def test_broken_registration_withholds_guidance(metrics, tmp_path, monkeypatch):
         green = (img[..., 1] > img[..., 2] + 40) & (img[..., 1] > img[..., 0] + 40)
         red_banner = (img[:20, :, 2] > 150) & (img[:20, :, 1] < 80)
         assert not green.any() and red_banner.mean() > 0.5
+
+
+def _wrong_registration(kind: str, targets):
+    """A motion (mri frame) that makes the registration wrong in one way, about the targets."""
+    import numpy as np
+
+    from lpguide.geometry.transforms import from_axis_angle, make_transform
+
+    P = np.array(list(targets.values()))
+    c = P.mean(0)
+    about = lambda R: make_transform(t=c) @ R @ make_transform(t=-c)  # noqa: E731
+    if kind == "flip":
+        return about(from_axis_angle([0, 0, 1], 180.0))
+    if kind == "roll":
+        return about(from_axis_angle([0, 0, 1], 15.0))
+    if kind == "shift":
+        return make_transform(t=[0, 0, float(np.median(np.abs(np.diff(P[:, 2]))))])
+    raise ValueError(kind)
+
+
+@pytest.fixture(scope="module")
+def wrong_runs(metrics, tmp_path_factory):
+    """The small run processed again with its registration made wrong (flip, 15 deg roll,
+    one-level shift) but its fitness and RMSE kept, with and without the correction by a better
+    hypothesis: ``(kind, take_better) -> (results folder, the unperturbed registration)``."""
+    import dataclasses
+
+    import lpguide.pipeline as pipeline
+    from lpguide.config import PipelineConfig
+    from lpguide.landmarks import Landmarks
+
+    run = metrics["_out"]
+    lm = Landmarks.load(run / "dataset" / "phantom" / "landmarks.json")
+    real_register = pipeline.register
+    out, original = {}, {}
+    mp = pytest.MonkeyPatch()
+    try:
+        for kind in ("flip", "roll", "shift"):
+            M = _wrong_registration(kind, lm.interspinous_targets)
+
+            def wrong(*a, _M=M, **k):
+                r = real_register(*a, **k)
+                original["T"] = r.world_T_mri
+                return dataclasses.replace(r, world_T_mri=r.world_T_mri @ _M)
+
+            mp.setattr(pipeline, "register", wrong)
+            for take in (False, True):
+                res = tmp_path_factory.mktemp(f"wrong-{kind}") / "res"
+                cfg = PipelineConfig.from_dict({"integrity": {"take_better_alternative": take}})
+                pipeline.process(run / "dataset", run / "dataset" / "phantom", res, cfg, show_progress=False)
+                out[kind, take] = res, original["T"]
+    finally:
+        mp.undo()
+    return out, lm
+
+
+@pytest.mark.parametrize("kind", ["flip", "roll", "shift"])
+def test_a_wrong_registration_that_fits_well_is_never_shown(wrong_runs, kind):
+    """Each wrong answer keeps the real registration's fitness and RMSE, so the fit-based gate
+    alone would show it: the integrity checks must withhold every frame, and say which check."""
+    import numpy as np
+
+    res, _ = wrong_runs[0][kind, False]
+    reg = json.loads((res / "registration.json").read_text())
+    assert reg["fitness"] > 0.6  # the fit says good
+    assert not reg["integrity"]["ok"] and reg["integrity"]["corrected"] is None
+    with np.load(res / "estimates.npz") as z:
+        assert (z["status"] == "withheld").all()
+        words = {"flip": "implausible", "roll": "roll", "shift": "shift"}[kind]
+        assert all(words in r for r in z["reasons"]), set(z["reasons"])
+        assert not np.unpackbits(z["drawn_mask"]).any()
+
+
+@pytest.mark.parametrize("kind", ["flip", "roll", "shift"])
+def test_a_clearly_better_hypothesis_is_taken_and_verified(wrong_runs, kind):
+    """With the correction on (the default), the hypothesis that undoes the error is taken: the
+    registration comes back to within 1 mm of the unperturbed one at every target, passes the
+    checks again, and guidance is shown."""
+    import numpy as np
+
+    from lpguide.geometry.transforms import apply
+
+    (res, T_orig), lm = wrong_runs[0][kind, True], wrong_runs[1]
+    reg = json.loads((res / "registration.json").read_text())
+    assert reg["integrity"]["ok"] and reg["integrity"]["corrected"]["ok"], reg["integrity"]
+    P = np.array(list(lm.interspinous_targets.values()))
+    moved = np.linalg.norm(apply(np.array(reg["world_T_mri"]), P) - apply(T_orig, P), axis=1)
+    assert moved.max() < 1.0, moved
+    with np.load(res / "estimates.npz") as z:
+        assert (z["status"] == "valid").any()

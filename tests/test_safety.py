@@ -68,7 +68,8 @@ def test_to_true_anatomy_is_the_identity_when_all_is_right():
 def test_drawn_where_it_truly_is_is_safe(scene):
     *_, right = scene
     shown = np.full(len(right), "valid")
-    s = _score(scene, world_T_mri_after=right, status=shown)
+    # drawn without erosion: every safe path in the plane is on screen, and none may cross bone
+    s = _score(scene, world_T_mri_after=right, status=shown, eroded=np.array(False))
     assert s.shown.all()
     assert np.nanmax(s.target_error_mm) < 1e-6
     assert s.metrics["unsafe_frames_shown"] == 0
@@ -89,9 +90,23 @@ def test_an_error_beyond_the_margin_is_unsafe_in_every_shown_frame(scene, mm, ax
 def test_a_shift_along_the_spine_puts_drawn_paths_through_bone(scene):
     *_, right = scene
     shown = np.full(len(right), "valid")
-    s = _score(scene, world_T_mri_after=right @ _shift(8.0, 2), status=shown)
+    s = _score(scene, world_T_mri_after=right @ _shift(8.0, 2), status=shown, eroded=np.array(False))
     assert s.metrics["drawn_bone_path_fraction"] > 0.05
     assert s.bone_paths.sum() > 0
+
+
+def test_erosion_by_the_predicted_bound_draws_fewer_paths_and_they_stay_clear(scene):
+    """A frame drawn eroded by its bound shows only paths with that much clearance from the
+    MRI's bone: never more paths than uneroded, and under an error inside the bound none of them
+    crosses true bone."""
+    *_, right = scene
+    shown = np.full(len(right), "valid")
+    wrong = right @ _shift(1.0, 0)
+    plain = _score(scene, world_T_mri_after=wrong, status=shown, eroded=np.array(False))
+    bound = np.full(len(right), 1.2)
+    eroded = _score(scene, world_T_mri_after=wrong, status=shown, eroded=np.array(True), predicted_error_mm=bound)
+    assert eroded.drawn_paths.sum() <= plain.drawn_paths.sum()
+    assert eroded.bone_paths.sum() == 0
 
 
 def test_withheld_frames_are_never_unsafe(scene):

@@ -65,3 +65,26 @@ def test_defaults_have_one_source():
     m = MRIParams()
     assert (tuple(s["mri"]["voxel_mm"]), s["mri"]["noise_sigma"], s["mri"]["bias_field"]) == \
         (m.voxel_mm, m.noise_sigma, m.bias_field)
+
+
+def test_calibration_error_is_seeded_and_turns_about_the_probe_face():
+    """tracking.calibration_error_*: 0 is no error; the error's rotation keeps the probe face
+    where it is, and its spread over seeds is the stated sigma."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from lpguide.geometry.transforms import apply
+    from sim.session import calibration_error
+
+    none = {"tracking": {"calibration_error_mm": 0.0, "calibration_error_deg": 0.0}}
+    assert np.allclose(calibration_error(none, 3), np.eye(4))
+    rot = {"tracking": {"calibration_error_mm": 0.0, "calibration_error_deg": 1.0}}
+    face = np.array([[26.5, 0.0, 0.0]])
+    assert np.allclose(apply(calibration_error(rot, 3), face), face)
+    assert np.allclose(calibration_error(rot, 3), calibration_error(rot, 3))
+    degs = np.array([np.degrees(Rotation.from_matrix(calibration_error(rot, s)[:3, :3]).as_rotvec())
+                     for s in range(400)])
+    assert degs.std() == pytest.approx(1.0, rel=0.1)
+    move = {"tracking": {"calibration_error_mm": 0.5, "calibration_error_deg": 0.0}}
+    t = np.array([calibration_error(move, s)[:3, 3] for s in range(400)])
+    assert t.std() == pytest.approx(0.5, rel=0.1)

@@ -56,7 +56,7 @@ def _cases() -> list:
     for path in SWEEPS:
         sweep = load_sweep(path)
 
-        def values(run):  # the seed only changes random draws; the loader checks every seed
+        def values(run, sweep=sweep):  # the seed only changes random draws; the loader checks every seed
             if sweep.mode == "cases":  # a case's keys; its injected faults are test_faults' own
                 keys = sweep.cases[run.values["case"]]
                 return {(k, json.dumps(v)) for k, v in keys.items() if k != "faults.tracking"}

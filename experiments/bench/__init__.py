@@ -16,6 +16,9 @@ and the per-frame pipeline; the others, which take minutes or real data, run wit
     :func:`lpguide.registration.register`, robust beside thesis, with its error against the
     truth; one ICP nearest-neighbour pass, Open3D's and SciPy's KD-trees beside brute force
     (identical neighbours, checked).
+``robustness`` (:mod:`.registration`)
+    Registration success over seeded trials with the landmark captures displaced by up to
+    20 mm / 20 deg, and whether each failure is caught by the integrity checks (withheld).
 ``edges`` (:mod:`.edges`)
     Every edge detector on seeded twin frames against the truth; the thesis loop vs vectorised.
 ``plus`` (:mod:`.plus`)
@@ -65,6 +68,7 @@ BENCHMARKS: dict[str, str] = {
     "guidance": "guidance:bench_guidance",
     "registration": "registration:bench_registration",
     "nn": "registration:bench_nn",
+    "robustness": "registration:bench_robustness",
     "edges": "edges:bench_edges",
     "plus": "plus:bench_plus",
     "realism": "realism:bench_realism",

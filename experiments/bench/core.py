@@ -34,6 +34,7 @@ SIZES = {
     "sweep_offsets": (1, 3),
     "registration_repeats": (1, 3),
     "nn_repeats": (1, 3),
+    "robustness_trials": (20, 100),
     "edges_frames": (12, 40),
     "edges_loop_frames": (1, 3),
     "plus_every": (4, 1),
@@ -225,7 +226,8 @@ class Context:
 
     @cached_property
     def sweep(self) -> dict[str, Any]:
-        """A registration sweep: bone points (``world``, dp edges) and landmark captures."""
+        """A registration sweep: bone points (``world``, dp edges), landmark captures and the
+        horizontal frames' image poses (``world_T_image``)."""
         from lpguide.geometry.transforms import apply
         from lpguide.imaging.edges import detect_edges
         from sim.ultrasound import probe_pose_over
@@ -233,7 +235,7 @@ class Context:
         ph, sim = self.phantom, self.simulator
         rng = np.random.default_rng(self.seed + 1)
         t0 = time.perf_counter()
-        pts, landmarks, n = [], {}, 0
+        pts, landmarks, poses, n = [], {}, [], 0
         offsets = [0.0, -8.0, 8.0][: self.size("sweep_offsets")]
         for off in offsets:
             for level in SWEEP_LEVELS:
@@ -249,7 +251,10 @@ class Context:
                     img_mm = np.column_stack([uv[:, 0] * su, uv[:, 1] * sv, np.zeros(len(uv))])
                     p = apply(self.world_T_mri @ f.mri_T_image, img_mm)
                     pts.append(p)
+                    if orient == "horizontal":
+                        poses.append(self.world_T_mri @ f.mri_T_image)
                     if off == 0.0 and orient == "horizontal" and "/" not in level:
                         landmarks[level] = p.mean(axis=0)  # as the pipeline: the frame's centroid
         self.build_s["sweep"] = round(time.perf_counter() - t0, 2)
-        return {"cloud_world": np.vstack(pts), "landmarks_world": landmarks, "frames": n}
+        return {"cloud_world": np.vstack(pts), "landmarks_world": landmarks, "frames": n,
+                "poses_world": np.array(poses)}

@@ -30,8 +30,7 @@ def _dynamic_poses(ctx: Context, n: int) -> list[np.ndarray]:
 def bench_guidance(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     """Per-frame work of the pipeline's dynamic phase (:class:`lpguide.pipeline.DynamicGuidance`,
     the code ``process`` runs), p50/p95 per stage, beside the thesis' per-frame work."""
-    from types import SimpleNamespace
-
+    from lpguide.calibration import ProbeCalibration
     from lpguide.geometry.raycast import MeshScene
     from lpguide.geometry.transforms import invert
     from lpguide.guidance import precompute_safe_regions
@@ -47,7 +46,11 @@ def bench_guidance(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     # the sweep's registration: ~1.4 mm and 0.7 deg off about the targets' centre
     c = _rigid((0.0, 0.0, 0.0), tuple(centre))
     T0 = W @ c @ _rigid((0.3, -0.3, 0.5), (1.0, -0.8, 0.5)) @ invert(c)
-    calib = SimpleNamespace(pixel_spacing_mm=frames[0].pixel_spacing_mm)
+    h, w = frames[0].bmode.shape
+    su, sv = frames[0].pixel_spacing_mm
+    # the twin's frames are exact: a calibration without error (as the twin's session.json states)
+    calib = ProbeCalibration(image_size_px=(w, h), field_width_mm=w * su, depth_mm=h * sv,
+                             error_mm=0.0, error_deg=0.0)
     mode = PipelineConfig().local_optimisation
     guides = {}
     for name in dict.fromkeys([mode, "in-plane", "6dof"]):
@@ -63,7 +66,7 @@ def bench_guidance(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     st_ms: dict[str, list[float]] = {key: [] for key in ("total", *stages, "guidance_valid",
                                                            "edges_thesis", "local_other")}
     states: dict[int, Any] = {}
-    status, updated = [], 0
+    status, reasons, updated = [], {}, 0
     for j, f in enumerate(frames):
         wTi = W @ f.mri_T_image
         t_s = j / 20.0  # 20 frames/s
@@ -71,6 +74,8 @@ def bench_guidance(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
             states[j] = main.state()
         r = main.frame(f.bmode, wTi, t_s)
         status.append(r.status)
+        if r.reason:
+            reasons[r.reason.split(":")[0]] = reasons.get(r.reason.split(":")[0], 0) + 1
         updated += r.updated
         st_ms["total"].append(r.ms)
         for key in stages:
@@ -133,7 +138,7 @@ def bench_guidance(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     detail = {
         "frames": n, "image_shape_px": list(frames[0].bmode.shape),
         "pixel_spacing_mm": list(frames[0].pixel_spacing_mm),
-        "local_optimisation": mode, "other_local_method": other,
+        "local_optimisation": mode, "other_local_method": other, "withheld_reasons": reasons,
         "stages": "lpguide.pipeline.DynamicGuidance.frame with the default PipelineConfig: "
                   "edges (dp) + local + guidance (gate + project_regions + draw_overlay) = "
                   "total; guidance_valid is guidance over the frames where the gate let the "

@@ -130,3 +130,72 @@ def bench_nn(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
                       "world_T_mri) to its nearest MRI bone point (whole surface, 1 mm); "
                       "KD-tree times include building the tree"}
     return rows, detail
+
+
+# --------------------------------------------------------------------------------------------------
+# robustness: registration success with displaced landmark captures, and every failure caught
+
+
+def _displace(landmarks: dict, rng: np.random.Generator, max_mm: float, max_deg: float) -> dict:
+    """The captures moved together by a random rigid motion about their centroid: a rotation of
+    up to ``max_deg`` about a random axis and a translation of up to ``max_mm`` in a random
+    direction (a capture sweep made over the wrong place, or with the probe rocked)."""
+    from lpguide.geometry.transforms import apply, from_axis_angle, make_transform
+
+    P = np.array(list(landmarks.values()))
+    c = P.mean(0)
+    axis, direction = rng.normal(size=3), rng.normal(size=3)
+    M = (make_transform(t=c + direction / np.linalg.norm(direction) * rng.uniform(0, max_mm))
+         @ from_axis_angle(axis / np.linalg.norm(axis), rng.uniform(0, max_deg)) @ make_transform(t=-c))
+    return dict(zip(landmarks, apply(M, P)))
+
+
+def bench_robustness(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
+    """Registration success (largest target error <= 2 mm) over seeded trials with the landmark
+    captures displaced by up to 20 mm / 20 deg; each failure must be caught by
+    :func:`lpguide.pipeline.verify_registration` (guidance withheld), never shown."""
+    from lpguide.calibration import ProbeCalibration
+    from lpguide.config import PipelineConfig
+    from lpguide.pipeline import verify_registration
+    from lpguide.registration import posterior_visible_cloud, register
+
+    sw, mesh, ph = ctx.sweep, ctx.bone_mesh, ctx.phantom
+    cfg = PipelineConfig()
+    visible = posterior_visible_cloud(mesh, spacing_mm=cfg.icp.surface_spacing_mm)
+    targets = np.array(list(ph.landmarks.interspinous_targets.values()))
+    calib = ProbeCalibration()
+    n = ctx.size("robustness_trials")
+    rng = np.random.default_rng(ctx.seed + 11)
+    trials, secs = [], []
+    for k in range(n):
+        lm = _displace(sw["landmarks_world"], rng, 20.0, 20.0)
+        t0 = time.perf_counter()
+        r = register(sw["cloud_world"], visible, lm, ph.landmarks.alignment_centres,
+                     max_corr_mm=cfg.icp.max_corr_mm, min_fitness=cfg.icp.min_fitness)
+        r, v = verify_registration(r, sw["cloud_world"], visible, ph.skin, ph.landmarks, lm,
+                                   sw["poses_world"], None, calib, cfg)
+        secs.append(time.perf_counter() - t0)
+        err = _errors(r.world_T_mri, ctx.world_T_mri, targets)
+        trials.append({"trial": k, **{key: round(val, 3) for key, val in err.items()},
+                       "success": err["target_error_mm_max"] <= 2.0, "withheld": not v["ok"],
+                       "problem": v["problem"], "corrected": (v["corrected"] or {}).get("hypothesis"),
+                       "fitness": round(r.fitness, 4), "method": r.method})
+    ok = [t["success"] for t in trials]
+    failed = [t for t in trials if not t["success"]]
+    caught = [t for t in failed if t["withheld"]]
+    false_alarms = [t for t in trials if t["success"] and t["withheld"]]
+    rows = [Row("robustness", f"success, captures displaced <= 20 mm / 20 deg ({n} trials)",
+                100.0 * np.mean(ok), "%", None, None, n=n),
+            Row("robustness", "failures withheld", 100.0 * len(caught) / len(failed) if failed else 100.0, "%",
+                None, None, n=len(failed)),
+            Row("robustness", "successes withheld (false alarms)",
+                100.0 * len(false_alarms) / max(1, sum(ok)), "%", None, None, n=sum(ok)),
+            Row("robustness", "register + verify", float(np.median(secs)), "s", None, None, n=n)]
+    detail = {"trials": trials, "success_rate": float(np.mean(ok)), "failures": len(failed),
+              "failures_withheld": len(caught), "false_alarms": len(false_alarms),
+              "corrected": sum(t["corrected"] is not None for t in trials),
+              "target_error_mm_max_median": float(np.median([t["target_error_mm_max"] for t in trials])),
+              "displacement": "captures moved together: rotation U(0, 20) deg about a random axis through "
+                              "their centroid, translation U(0, 20) mm in a random direction",
+              "success": "largest interspinous-target error <= 2 mm against the true world_T_mri"}
+    return rows, detail

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lpguide.calibration import world_T_image
+from lpguide.evaluation.safety import drawn_spare
 from lpguide.evaluation.truth import Truth
 from lpguide.geometry.mesh_io import load_mesh
 from lpguide.geometry.raycast import MeshScene
@@ -43,7 +44,8 @@ def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib, true_bone:
         if est["status"][j] != "valid" or ds.occluded[i].any():
             continue
         wTi = world_T_image(ds.positions_mm[i], calib)
-        masks, _ = project_regions(regions, invert(tf["world_T_mri"][i]) @ wTi, spacing, (h, w))
+        masks, _ = project_regions(regions, invert(tf["world_T_mri"][i]) @ wTi, spacing, (h, w),
+                                   spare_mm=drawn_spare(est, j))  # eroded like the drawn one
         true_mask = np.zeros((h, w), bool)
         for m in masks.values():
             true_mask |= m
@@ -65,11 +67,12 @@ def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib, true_bone:
         to_true = invert(tf["world_T_mri"][i]) @ wTi_true @ invert(wTi) @ est["world_T_mri_after"][j]
         if true_bone is None:
             true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
-        for r in regions.values():
+        true_t = truth.true_targets({k: r.target for k, r in regions.items()})
+        for k, r in regions.items():
             if r.empty:
                 continue
             entry, target = apply(to_true, r.recommended_entry), apply(to_true, r.target)
-            errs.append(float(np.linalg.norm(target - r.target)))
+            errs.append(float(np.linalg.norm(target - true_t[k])))
             d = target - entry
             length = float(np.linalg.norm(d))
             t, _ = true_bone.first_hit(entry[None], (d / length)[None])

@@ -43,7 +43,8 @@ from lpguide.calibration import world_T_image
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, invert
 
-__all__ = ["PATHS_PER_LEVEL", "SAFETY_MARGIN_MM", "SafetyScores", "score_safety", "to_true_anatomy"]
+__all__ = ["PATHS_PER_LEVEL", "SAFETY_MARGIN_MM", "SafetyScores", "drawn_bound", "drawn_spare",
+           "score_safety", "to_true_anatomy"]
 
 #: A shown target more than this from its true position makes the frame unsafe, mm.
 SAFETY_MARGIN_MM = 2.0
@@ -95,15 +96,16 @@ def _crosses(bone: MeshScene, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _drawn_paths(region, image_T_mri: np.ndarray, extent_mm: np.ndarray,
-                 per_level: int) -> tuple[np.ndarray, np.ndarray]:
+                 per_level: int, spare_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """The (target, end) ``mri`` points of up to ``per_level`` drawn safe paths, evenly spread:
     safe, within the slab of the image plane, and crossing the image (``extent_mm`` = its width
     and height); the others are not on the screen."""
     R, t = image_T_mri[:3, :3], image_T_mri[:3, 3]
     none = np.zeros((0, 3)), np.zeros((0, 3))
-    if region.empty or abs(R[2] @ region.target + t[2]) > SLAB_MM:
+    safe = region.safe_with(spare_mm)
+    if not safe.any() or abs(R[2] @ region.target + t[2]) > SLAB_MM:
         return none
-    band = np.flatnonzero(region.safe & (np.abs(region.ends @ R[2] + t[2]) <= SLAB_MM))
+    band = np.flatnonzero(safe & (np.abs(region.ends @ R[2] + t[2]) <= SLAB_MM))
     if len(band):
         s = np.linspace(0.0, 1.0, 9)[:, None, None]  # points along each path, image mm
         tgt, ends = R[:2] @ region.target + t[:2], region.ends[band] @ R[:2].T + t[:2]
@@ -115,6 +117,21 @@ def _drawn_paths(region, image_T_mri: np.ndarray, extent_mm: np.ndarray,
         band = band[np.unique(np.round(np.linspace(0, len(band) - 1, per_level)).astype(int))]
     ends = region.ends[band]
     return np.broadcast_to(region.target, ends.shape).copy(), ends
+
+
+def drawn_bound(est: dict) -> np.ndarray | None:
+    """(n,) the predicted 95 % bound each dynamic frame was drawn with, mm (None: the run has none)."""
+    for key in ("predicted_error_mm", "check_predicted_error_mm"):
+        if key in est:
+            return np.asarray(est[key], float)
+    return None
+
+
+def drawn_spare(est: dict, j: int) -> float:
+    """The extra clearance frame ``j``'s region was eroded by (its bound when the run eroded), mm."""
+    b = drawn_bound(est)
+    erode = bool(est["eroded"]) if "eroded" in est else b is not None
+    return float(b[j]) if erode and b is not None and np.isfinite(b[j]) else 0.0
 
 
 def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScene, *,
@@ -143,9 +160,11 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
     bone_paths, drawn_paths = np.zeros(n, int), np.zeros(n, int)
     path_hit = np.zeros(n, bool)
     within = np.full(n, np.nan)
-    predicted = est.get("predicted_error_mm")
+    predicted = drawn_bound(est)
     levels = sorted(regions)
     P = np.array([regions[k].target for k in levels]) if levels else np.zeros((0, 3))
+    true_t = truth.true_targets({k: regions[k].target for k in levels})  # the MRI's, unless flexed
+    Pt = np.array([true_t[k] for k in levels]) if levels else np.zeros((0, 3))
     spacing = np.asarray(calib.pixel_spacing_mm, float)
     w, h = calib.image_size_px
     extent = np.array([w, h]) * spacing  # the image, mm
@@ -160,8 +179,8 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
             continue
         to_true = to_true_anatomy(T_drawn, wTi, wTi_true, T_true)
         if len(P):
-            e = np.linalg.norm(apply(to_true, P) - P, axis=1)
-            z_true = apply(invert(wTi_true) @ T_true, P)[:, 2]
+            e = np.linalg.norm(apply(to_true, P) - Pt, axis=1)
+            z_true = apply(invert(wTi_true) @ T_true, Pt)[:, 2]
             err[j] = e[int(np.argmin(np.abs(z_true)))]
             if predicted is not None and np.isfinite(predicted[j]):
                 within[j] = float(err[j] <= predicted[j])
@@ -169,11 +188,12 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
         image_T_mri = invert(mri_T_image)
         mri_T_image_true = invert(T_true) @ wTi_true
         a_all, b_all = [], []
+        spare = drawn_spare(est, j)
         for k in levels:
-            a, b = _drawn_paths(regions[k], image_T_mri, extent, paths_per_level)
+            a, b = _drawn_paths(regions[k], image_T_mri, extent, paths_per_level, spare)
             a_all.append(a)
             b_all.append(b)
-            p = project_region(regions[k], mri_T_image, tuple(spacing), (h, w), SLAB_MM).path
+            p = project_region(regions[k], mri_T_image, tuple(spacing), (h, w), SLAB_MM, spare_mm=spare).path
             if p is not None:  # the drawn line, as drawn: in the image plane
                 ends = np.array([[*(p.entry_uv * spacing), 0.0], [*(p.target_uv * spacing), 0.0]])
                 ends = apply(mri_T_image_true, ends)

@@ -67,7 +67,14 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     rot_deg, trans_mm = transform_error(T_reg, T_true_reg)
     names = sorted(targets)
     P = np.array([targets[k] for k in names])
-    tre_reg = np.linalg.norm(apply(T_reg, P) - apply(T_true_reg, P), axis=1)
+    true_targets = truth.true_targets(targets)  # differ from the MRI's after a posture change
+    Pt = np.array([true_targets[k] for k in names])
+    tre_reg = np.linalg.norm(apply(T_reg, P) - apply(T_true_reg, Pt), axis=1)
+    # each target through its own level's transform, when the run registered per vertebra
+    per_v = (reg.get("per_vertebra") or {}).get("world_T_target") or {}
+    tre_pv = (np.array([np.linalg.norm(apply(np.asarray(per_v[k], float), P[j:j + 1])[0]
+                                       - apply(T_true_reg, Pt[j:j + 1])[0]) for j, k in enumerate(names)])
+              if per_v and all(k in per_v for k in names) else None)
 
     dyn = est["dynamic_rows"]
     tre_dyn_before, tre_dyn_after = [], []
@@ -81,12 +88,12 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         # in world: the maintained estimate (6dof mode: without the frame's in-plane view)
         kept = est.get("world_T_mri_tracked", est["world_T_mri_after"])[j]
         for T, acc in zip((T_reg, kept), (tre_dyn_before, tre_dyn_after)):
-            acc.append(np.linalg.norm(apply(T, P) - apply(Ttrue, P), axis=1))
+            acc.append(np.linalg.norm(apply(T, P) - apply(Ttrue, Pt), axis=1))
         # where the targets land in this frame's image (what the overlay shows): through the
         # tracked pose with the estimate, against the true pose with the true world_T_mri
         if not ds.occluded[i].any():
             wTi_est = world_T_image(ds.positions_mm[i], calib)
-            p_true = apply(invert(truth.world_T_image(i, calib.probetip_T_image)) @ Ttrue, P)
+            p_true = apply(invert(truth.world_T_image(i, calib.probetip_T_image)) @ Ttrue, Pt)
             for (_, T), acc in zip(stages, (tre_img_before, tre_img_after)):
                 acc.append(np.linalg.norm(apply(invert(wTi_est) @ T, P) - p_true, axis=1))
         edge_est.append(est["edge_rows"][j])
@@ -118,6 +125,9 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         "tre_mm_median": r(np.median(tre_reg)),
         "tre_mm_p95": r(np.percentile(tre_reg, 95)),
         "tre_mm_per_target": {k: r(v) for k, v in zip(names, tre_reg)},
+        "tre_mm_median_per_vertebra": None if tre_pv is None else r(np.median(tre_pv)),
+        "tre_mm_p95_per_vertebra": None if tre_pv is None else r(np.percentile(tre_pv, 95)),
+        "tre_mm_per_target_per_vertebra": None if tre_pv is None else {k: r(v) for k, v in zip(names, tre_pv)},
         "tre_mm_median_dynamic_before_local": r(np.median(before)),
         "tre_mm_median_after_local": r(np.median(after)),
         "tre_mm_p95_after_local": r(np.percentile(after, 95)),

@@ -38,7 +38,9 @@ class Truth:
     frames : ``frames.npz``: ``world_T_mri``, ``mri_T_probetip``, ``world_T_probetip`` (N, 4, 4),
         ``bone_surface_px`` (N, lines) simulator rows, packed ``bone_mask`` / ``shadow_mask``,
         ``tags``, ``time_s``.
-    meta : ``truth.json`` (seeds, motion, trajectory, ultrasound settings, B-mode spacing).
+    meta : ``truth.json`` (seeds, motion, trajectory, ultrasound settings, B-mode spacing,
+        ``posture`` when the procedure's spine is flexed against the MRI's: then ``bone.stl`` and
+        ``landmarks.json`` beside it are the true spine in the frame of ``world_T_mri``).
     """
 
     dataset: Path
@@ -56,8 +58,24 @@ class Truth:
                                         image_spacing, width)
 
     def world_T_image(self, i: int, probetip_T_image: np.ndarray) -> np.ndarray:
-        """The true pose of row ``i``'s image (true probe pose @ the calibration)."""
-        return self.frames["world_T_probetip"][i] @ probetip_T_image
+        """The true pose of row ``i``'s image: the true probe pose @ the true calibration (the
+        sidecar's, when the twin recorded a calibration with an error; else ``probetip_T_image``,
+        the session's)."""
+        true = self.meta.get("probetip_T_image")
+        pTi = np.asarray(true, float) if true is not None else probetip_T_image
+        return self.frames["world_T_probetip"][i] @ pTi
+
+    def true_targets(self, mri_targets: dict) -> dict:
+        """Where each interspinous target truly is, in the frame of ``world_T_mri``: the truth's
+        own landmarks when the procedure's spine differs from the MRI's (a posture change,
+        ``truth/landmarks.json``), else the MRI's."""
+        path = self.dataset / "truth" / "landmarks.json"
+        if not path.is_file():
+            return dict(mri_targets)
+        from lpguide.landmarks import Landmarks
+
+        true = Landmarks.load(path).interspinous_targets
+        return {k: true.get(k, v) for k, v in mri_targets.items()}
 
     @property
     def bone_mesh_path(self) -> Path:

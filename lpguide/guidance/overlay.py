@@ -56,6 +56,7 @@ def draw_overlay(
     status: str,
     reason: str = "",
     alpha: float = 0.35,
+    bound_mm: float | None = None,
 ) -> np.ndarray:
     """The guidance overlay on a B-mode frame (BGR uint8).
 
@@ -72,6 +73,8 @@ def draw_overlay(
     status : ``"valid"`` or ``"withheld"``.
     reason : why guidance is withheld (shown in the banner).
     alpha : opacity of the green fill.
+    bound_mm : the predicted 95 % error bound of the drawn targets (shown beside the region, and
+        the region already eroded by it), mm.
     """
     img = np.asarray(bmode)
     if img.dtype != np.uint8:
@@ -113,6 +116,8 @@ def draw_overlay(
                          f"{p.depth_mm:.0f} mm")
         elif masks.get(level) is not None and masks[level].any():
             texts.append(f"{level}: safe region")
+    if bound_mm is not None and np.isfinite(bound_mm):
+        texts.append(f"target within +-{bound_mm:.1f} mm (95 %), region eroded by it")
     y = line_h  # text last, on a dark backdrop, so that no drawing hides it
     for line in (ln for text in texts for ln in _wrap(text, w - 12, scale)):
         (tw, th), base = cv2.getTextSize(line, _FONT, scale, 1)

@@ -69,6 +69,7 @@ def project_region(
     image_shape: tuple[int, ...],
     slab_mm: float = 2.5,
     max_gap_deg: float = 4.0,
+    spare_mm: float = 0.0,
 ) -> ImageRegion:
     """The safe region cut by one image plane, rasterised; and the path to draw.
 
@@ -86,6 +87,8 @@ def project_region(
     image_shape : (H, W[, C]) of the B-mode image.
     slab_mm : half-thickness of the slab around the image plane, mm.
     max_gap_deg : larger angular gaps between in-plane samples split the fan, deg.
+    spare_mm : only paths keeping this much more clearance from bone than the region's own are
+        drawn (the predicted error eroding the region, :meth:`SafeRegion.safe_with`), mm.
 
     Returns
     -------
@@ -98,7 +101,8 @@ def project_region(
     image_T_mri = invert(np.asarray(mri_T_image, float))
     R, t = image_T_mri[:3, :3], image_T_mri[:3, 3]
     tgt = R @ region.target + t
-    if abs(tgt[2]) > slab_mm or region.empty:
+    region_safe = region.safe_with(spare_mm)
+    if abs(tgt[2]) > slab_mm or not region_safe.any():
         return ImageRegion(mask.astype(bool))
     z = region.ends @ R[2] + t[2]
     band = np.flatnonzero(np.abs(z) <= slab_mm)
@@ -108,7 +112,7 @@ def project_region(
     theta = np.arctan2(xy[:, 1] - tgt[1], xy[:, 0] - tgt[0])
     order = np.argsort(theta)
     band, xy, theta = band[order], xy[order], theta[order]
-    safe = region.safe[band]
+    safe = region_safe[band]
     scale = 1.0 / np.asarray(spacing_mm, float)
     shift = 4
     to_px = lambda p: np.round(p * scale * (1 << shift)).astype(np.int32)  # noqa: E731
@@ -131,7 +135,8 @@ def project_region(
         return ImageRegion(mask.astype(bool), None, int(len(band)))
     ze = region.recommended_entry @ R[2] + t[2]
     path = None
-    if abs(ze) <= slab_mm:
+    rec_ok = bool(region_safe[int(np.argmax(region.directions @ region.recommended_direction))])
+    if abs(ze) <= slab_mm and rec_ok:
         path = ImagePath(region.level, (R[:2] @ region.recommended_entry + t[:2]) * scale,
                          tgt_uv, region.cephalad_deg, region.left_deg, region.depth_mm)
     elif runs:
@@ -173,9 +178,10 @@ def project_regions(
     spacing_mm: tuple[float, float],
     image_shape: tuple[int, ...],
     slab_mm: float = 2.5,
+    spare_mm: float = 0.0,
 ) -> tuple[dict[str, np.ndarray], dict[str, ImagePath | None]]:
     """All levels for one frame: ``(masks, paths)`` dicts keyed by level (see :func:`project_region`)."""
-    out = {k: project_region(r, mri_T_image, spacing_mm, image_shape, slab_mm)
+    out = {k: project_region(r, mri_T_image, spacing_mm, image_shape, slab_mm, spare_mm=spare_mm)
            for k, r in regions.items()}
     return {k: v.mask for k, v in out.items()}, {k: v.path for k, v in out.items()}
 

@@ -51,6 +51,9 @@ NO_SKIN_LENGTH_MM = 100.0
 #: 22 G spinal needle, outer diameter 0.72 mm: radius rounded up, mm.
 DEFAULT_NEEDLE_RADIUS_MM = 0.45
 DEFAULT_MARGIN_MM = 1.0
+#: Extra clearances (beyond the needle radius + margin) each safe path is tested at, mm: a frame
+#: whose predicted error bound is ``b`` draws only the paths that keep at least ``b`` more.
+SPARE_STEPS_MM = (0.5, 1.0, 1.5, 2.0, 3.0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -94,6 +97,8 @@ class SafeRegion:
     t_bone : (N,) distance to the first bone hit of the central ray, mm (inf if none).
     ends : (N, 3) path end points: the skin entry (or ``NO_SKIN_LENGTH_MM`` out if none), mm.
     clearance_mm : needle radius + margin used for the safety test, mm.
+    spare_mm : (N,) the largest extra clearance of :data:`SPARE_STEPS_MM` (0 if none) each safe
+        path keeps from bone beyond ``clearance_mm``; -1 where the path is not safe, mm.
     max_angle_deg : half-angle of the sampled cap around ``axis``, deg.
     axis : (3,) axis of the sampled cap (+y, posterior).
     cone_half_angle_deg : half-angle of the largest cone of safe directions inside the cap, deg.
@@ -124,6 +129,16 @@ class SafeRegion:
     cephalad_deg: float
     left_deg: float
     skin_angle_deg: float = float("nan")
+    spare_mm: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.spare_mm is None:  # regions saved before the spare clearance was measured
+            self.spare_mm = np.where(np.asarray(self.safe, bool), 0.0, -1.0)
+
+    def safe_with(self, spare_mm: float = 0.0) -> np.ndarray:
+        """(N,) the paths safe with ``spare_mm`` more clearance than ``clearance_mm`` (a predicted
+        error eroding the region)."""
+        return self.safe if spare_mm <= 0 else self.safe & (self.spare_mm >= spare_mm - 1e-9)
 
     @property
     def safe_directions(self) -> np.ndarray:
@@ -250,6 +265,21 @@ def compute_safe_region(
         t_off, _ = bones.first_hit(o, np.tile(dirs[idx], (n_offsets, 1)))
         hit = (t_off.reshape(n_offsets, -1) < t_skin[idx]).any(axis=0)
         safe[idx[hit]] = False
+    spare = np.where(safe, 0.0, -1.0)
+    if n_offsets > 0:
+        e1, e2 = _perpendicular_basis(dirs)
+        ang = 2 * np.pi * np.arange(n_offsets) / n_offsets
+        idx = np.flatnonzero(safe)
+        for extra in SPARE_STEPS_MM:  # each step tests only the paths the previous one kept
+            if len(idx) == 0:
+                break
+            r = clearance + extra
+            ring = r * (np.cos(ang)[:, None, None] * e1[idx] + np.sin(ang)[:, None, None] * e2[idx])
+            o = (target + ring).reshape(-1, 3)
+            t_off, _ = bones.first_hit(o, np.tile(dirs[idx], (n_offsets, 1)))
+            ok = ~(t_off.reshape(n_offsets, -1) < t_skin[idx]).any(axis=0)
+            idx = idx[ok]
+            spare[idx] = extra
     length = np.where(np.isfinite(t_skin), t_skin, NO_SKIN_LENGTH_MM)
     ends = target + dirs * length[:, None]
     half, k = _largest_cone(dirs, safe, axis, max_angle_deg)
@@ -267,7 +297,7 @@ def compute_safe_region(
         max_angle_deg=float(max_angle_deg), axis=axis, cone_half_angle_deg=half,
         cone_axis=cone_axis, recommended_direction=rec_dir, recommended_entry=entry,
         depth_mm=float(length[k]), cephalad_deg=float(ceph), left_deg=float(left),
-        skin_angle_deg=skin_angle,
+        skin_angle_deg=skin_angle, spare_mm=spare,
     )
 
 
@@ -301,7 +331,7 @@ def precompute_safe_regions(
 
 
 _ARRAY_FIELDS = ("target", "directions", "safe", "t_skin", "t_bone", "ends", "axis", "cone_axis",
-                 "recommended_direction", "recommended_entry")
+                 "recommended_direction", "recommended_entry", "spare_mm")
 _NUMBER_FIELDS = ("clearance_mm", "max_angle_deg", "cone_half_angle_deg", "depth_mm",
                   "cephalad_deg", "left_deg", "skin_angle_deg")
 
@@ -322,7 +352,7 @@ def load_regions(path) -> dict[str, SafeRegion]:
     with np.load(path) as z:
         out = {}
         for level in z["levels"].tolist():
-            kw = {f: z[f"{level}/{f}"] for f in _ARRAY_FIELDS}
+            kw = {f: z[f"{level}/{f}"] for f in _ARRAY_FIELDS if f"{level}/{f}" in z.files}
             kw.update({f: float(v) for f, v in zip(_NUMBER_FIELDS, z[f"{level}/numbers"])})
             out[level] = SafeRegion(level=level, **kw)
     return out

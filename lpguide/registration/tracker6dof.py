@@ -57,28 +57,43 @@ class Local6DofTracker:
     rotations turn about (the interspinous targets' centroid: rotation and translation then
     decouple where it matters). The prior of the registration is ``prior_sigma_*``, or, given
     ``registration_frames`` (the sweep's frame count), the pose error averaged over the sweep
-    (``pose_sigma_* / sqrt(n)``, at least 0.1 mm and 0.05 deg).
+    (``pose_sigma_* / sqrt(n)``, at least 0.1 mm and 0.05 deg). ``t_registration_s``, the time
+    the registration holds for (its sweep's mean frame time), starts the motion model's clock, so
+    that the patient's motion between the sweep and the first dynamic frame is allowed for.
     """
 
     def __init__(self, world_T_mri: np.ndarray, surface_points_mri: np.ndarray,
                  surface_normals_mri: np.ndarray, pivot_mri: np.ndarray,
-                 config: Local6DofConfig | None = None, registration_frames: int | None = None):
+                 config: Local6DofConfig | None = None, registration_frames: int | None = None,
+                 t_registration_s: float | None = None):
         self.cfg = config or Local6DofConfig()
         self.T = np.asarray(world_T_mri, float).copy()
         self.q_mri = np.asarray(surface_points_mri, float)
         self.n_mri = np.asarray(surface_normals_mri, float)
         self.tree = cKDTree(self.q_mri)
         self.pivot_world = (self.T @ np.append(np.asarray(pivot_mri, float), 1.0))[:3]
-        c = self.cfg
+        self.P = self.prior_covariance(self.cfg, registration_frames)
+        self.window: list[np.ndarray] = []
+        self.t_last: float | None = t_registration_s
+        self.rejections = 0
+
+    @staticmethod
+    def prior_covariance(c: Local6DofConfig, registration_frames: int | None = None) -> np.ndarray:
+        """(6, 6) covariance of the registration (rotation rad about the pivot, translation mm):
+        ``prior_sigma_*``, or with ``registration_frames`` the tracking error averaged over the
+        sweep's frames (``pose_sigma_* / sqrt(n)``, at least 0.1 mm and 0.05 deg)."""
         sd_deg, sd_mm = c.prior_sigma_deg, c.prior_sigma_mm
         if registration_frames:
             # a sweep of n frames averages n independent tracking errors
             k = np.sqrt(float(registration_frames))
             sd_deg, sd_mm = max(c.pose_sigma_deg / k, 0.05), max(c.pose_sigma_mm / k, 0.1)
-        self.P = np.diag([np.radians(sd_deg) ** 2] * 3 + [sd_mm**2] * 3)
-        self.window: list[np.ndarray] = []
-        self.t_last: float | None = None
-        self.rejections = 0
+        return np.diag([np.radians(sd_deg) ** 2] * 3 + [sd_mm**2] * 3)
+
+    @staticmethod
+    def process_covariance(c: Local6DofConfig, dt_s: float) -> np.ndarray:
+        """(6, 6) covariance the random-walk motion model adds over ``dt_s`` seconds."""
+        q = np.array([np.radians(c.process_deg_per_sqrt_s) ** 2] * 3 + [c.process_mm_per_sqrt_s**2] * 3)
+        return np.diag(q) * max(0.0, float(dt_s))
 
     def state(self) -> tuple:
         """A copy of what :meth:`update` changes (estimate, covariance, window, clock, rejections)."""
@@ -96,11 +111,9 @@ class Local6DofTracker:
         return self.rejections >= self.cfg.lost_after_rejections
 
     def _predict(self, t_s: float) -> None:
-        c = self.cfg
         dt = 0.0 if self.t_last is None else max(0.0, t_s - self.t_last)
         self.t_last = t_s
-        q = np.array([np.radians(c.process_deg_per_sqrt_s) ** 2] * 3 + [c.process_mm_per_sqrt_s**2] * 3)
-        self.P = self.P + np.diag(q) * dt
+        self.P = self.P + self.process_covariance(self.cfg, dt)
 
     def update(self, t_s: float, world_T_image: np.ndarray, us_uv_px: np.ndarray,
                spacing_mm: tuple[float, float]) -> LocalResult:

@@ -1,0 +1,117 @@
+"""The predicted error of what a frame draws: a 95 % bound on each target's true position.
+
+A drawn target sits at ``inv(world_T_image_tracked) @ world_T_mri_frame @ p`` in the image; it
+truly is at ``inv(world_T_image_true) @ world_T_mri_true @ p``. Its error, in the image frame
+(``x`` along the array, ``y`` down the beam, ``z`` out of the plane), has three independent parts,
+each propagated linearly to a covariance:
+
+1. **the estimate** ``world_T_mri``: the 6-DoF filter's covariance ``P`` of (rotation about its
+   pivot, translation), in ``world`` (:class:`lpguide.registration.Local6DofTracker`; without the
+   filter, the registration's prior grown by the same random-walk motion model since the
+   registration: what nothing observes grows with time, so the gate knows when it is blind),
+   mapped to the target by ``J = [-skew(p - pivot), I]``;
+2. **this frame's tracking**: the markers' noise (per marker and axis, measured from the data's
+   marker distances when it can be) through the cuff's geometry and the calibration to the point
+   (the exact Jacobian of the image point with respect to the nine marker coordinates);
+3. **the probe calibration**: a fixed error of ``probetip_T_image`` (``calibration_sigma_mm`` /
+   ``_deg``: the setting, else the accuracy the session's calibration states, else 0.5 mm and
+   0.5 deg, about what a PLUS calibration achieves), rotating about the probe face.
+
+When the frame's in-plane refinement ran, the target's in-plane position was re-estimated from
+the frame's own edges: its in-plane block becomes ``in_plane_sigma_mm`` (the edge and
+segmentation error), and only the out-of-plane part of 1-3 remains. The bound is the 95 %
+quantile of the error's length under that Gaussian (:func:`quantile_norm`, from fixed normal
+samples). Settings: :class:`lpguide.config.ErrorModel`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lpguide.calibration import world_T_image
+from lpguide.config import ErrorModel
+from lpguide.geometry.transforms import apply, invert
+
+__all__ = ["DEFAULT_CALIBRATION_SIGMA", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance", "predicted_bound",
+           "quantile_norm", "tracking_covariance"]
+
+_Z = np.random.default_rng(20261215).standard_normal((4000, 3))
+
+
+def quantile_norm(cov: np.ndarray, q: float = 0.95) -> float:
+    """The ``q`` quantile of ``|e|`` for ``e ~ N(0, cov)`` (3-D), mm."""
+    cov = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
+    w, V = np.linalg.eigh(cov)
+    L = V * np.sqrt(np.clip(w, 0.0, None))
+    return float(np.quantile(np.linalg.norm(_Z @ L.T, axis=1), q))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def filter_covariance(P6: np.ndarray, pivot_world: np.ndarray, point_world: np.ndarray) -> np.ndarray:
+    """(3, 3) world covariance of a point moved by a pose error ``(omega rad, t mm) ~ N(0, P6)``
+    about ``pivot_world``."""
+    J = np.hstack([-_skew(np.asarray(point_world, float) - pivot_world), np.eye(3)])
+    return J @ np.asarray(P6, float) @ J.T
+
+
+def tracking_covariance(markers_world: np.ndarray, calib, point_image_mm: np.ndarray,
+                        marker_sigma_mm: float, eps_mm: float = 1e-3) -> np.ndarray:
+    """(3, 3) image-frame covariance of where a fixed world point is drawn, from the markers'
+    noise (``marker_sigma_mm`` per marker and axis, independent)."""
+    m = np.asarray(markers_world, float).reshape(3, 3)
+    wTi = world_T_image(m, calib)
+    q0 = np.asarray(point_image_mm, float)
+    x = apply(wTi, q0)
+    J = np.empty((3, 9))
+    for k in range(9):
+        dm = m.copy().ravel()
+        dm[k] += eps_mm
+        J[:, k] = (apply(invert(world_T_image(dm.reshape(3, 3), calib)), x) - q0) / eps_mm
+    return marker_sigma_mm**2 * (J @ J.T)
+
+
+def calibration_covariance(point_image_mm: np.ndarray, face_image_mm: np.ndarray,
+                           sigma_mm: float, sigma_deg: float) -> np.ndarray:
+    """(3, 3) image-frame covariance from a calibration error: translation ``sigma_mm`` per axis,
+    rotation ``sigma_deg`` per axis about the probe face."""
+    r = np.asarray(point_image_mm, float) - np.asarray(face_image_mm, float)
+    S = _skew(r)
+    return sigma_mm**2 * np.eye(3) + np.radians(sigma_deg) ** 2 * (S @ S.T)
+
+
+#: The calibration error assumed when neither the settings nor the calibration state one (mm, deg).
+DEFAULT_CALIBRATION_SIGMA = (0.5, 0.5)
+
+
+def calibration_sigmas(model: ErrorModel, calib) -> tuple[float, float]:
+    """(mm, deg) of the calibration error: the setting, else the calibration's stated accuracy,
+    else :data:`DEFAULT_CALIBRATION_SIGMA`."""
+    mm = model.calibration_sigma_mm
+    deg = model.calibration_sigma_deg
+    mm = mm if mm is not None else calib.error_mm if calib.error_mm is not None else DEFAULT_CALIBRATION_SIGMA[0]
+    deg = deg if deg is not None else calib.error_deg if calib.error_deg is not None else DEFAULT_CALIBRATION_SIGMA[1]
+    return float(mm), float(deg)
+
+
+def predicted_bound(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.ndarray,
+                    world_T_image_tracked: np.ndarray, calib, target_mri: np.ndarray,
+                    face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
+                    in_plane_refined: bool) -> tuple[float, np.ndarray]:
+    """The 95 % bound (mm) on the drawn target's error and its (3, 3) image-frame covariance.
+
+    The tracking part does not depend on where the probe is (the cuff moves rigidly with the
+    image), so it is computed with the cuff's markers in the probetip frame."""
+    p_world = apply(world_T_mri, target_mri)
+    R = np.asarray(world_T_image_tracked, float)[:3, :3]
+    q = apply(invert(world_T_image_tracked), p_world)
+    C = R.T @ filter_covariance(P6, pivot_world, p_world) @ R
+    if marker_sigma_mm > 0:
+        C = C + tracking_covariance(calib.markers_probetip, calib, q, marker_sigma_mm)
+    C = C + calibration_covariance(q, face_image_mm, *calibration_sigmas(model, calib))
+    if in_plane_refined:  # the in-plane position came from this frame's own edges
+        z = C[2, 2]
+        C = np.diag([model.in_plane_sigma_mm**2, model.in_plane_sigma_mm**2, z])
+    return quantile_norm(C), C
