@@ -90,6 +90,9 @@ class ErrorModel:
     marker_sigma_mm: float | None = setting(
         None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
         lo=0.001, hi=50)
+    jitter_frames: int = setting(8, "frames over which the drawn estimate's frame-to-frame jitter is "
+                                    "measured and added to the bound in every direction (0: not added)",
+                                 lo=0, hi=1000)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
 
     def __post_init__(self) -> None:
@@ -219,8 +222,10 @@ class IcpSettings:
     surface_spacing_mm: float = setting(1.0, "spacing of the MRI surface points matched, mm",
                                         lo=0.1, hi=20)
     per_vertebra: bool = setting(True, "after the rigid registration, refine each vertebra on its own "
-                                       "(lpguide.registration.per_vertebra; reported in registration.json, "
-                                       "the guidance still draws with the rigid one)")
+                                       "(lpguide.registration.per_vertebra; in registration.json)")
+    per_vertebra_apply_mm: float = setting(1.0, "when the per-vertebra registration moves a target farther "
+                                                "than this from the rigid one, the guidance draws with the "
+                                                "MRI deformed into the per-vertebra shape, mm", lo=0, hi=1000)
     per_vertebra_min_points: int = setting(150, "a vertebra with fewer sweep points takes its neighbours' "
                                                 "motion", lo=3, hi=10**6)
 

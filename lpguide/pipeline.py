@@ -65,7 +65,7 @@ from lpguide.integrity.anatomy import (
     face_image_mm,
     targets_moved_mm,
 )
-from lpguide.integrity.bound import predicted_bound
+from lpguide.integrity.bound import predicted_bound, quantile_norm
 from lpguide.integrity.consistency import edge_consistency
 from lpguide.integrity.tracking import (
     TrackingGuard,
@@ -79,8 +79,8 @@ from lpguide.progress import progress
 from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
 from lpguide.registration.alternatives import registration_alternatives
 from lpguide.registration.icp import icp
-from lpguide.registration.per_vertebra import register_per_vertebra
 from lpguide.registration.in_plane import virtual_probe_rows
+from lpguide.registration.per_vertebra import register_per_vertebra
 from lpguide.registration.result import RegistrationResult
 from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
 
@@ -243,6 +243,9 @@ class DynamicGuidance:
                                             t_registration_s=t_registration_s)
         pivot_mri = self.targets.mean(0) if len(self.targets) else np.asarray(bone.centroid, float)
         self.pivot_world = self._T[:3, :3] @ pivot_mri + self._T[:3, 3]
+        self.pivot_mri = pivot_mri
+        self._drawn_pivots: list[np.ndarray] = []  # where the last frames drew the pivot, world
+        self._normals: list[tuple[float, np.ndarray]] = []  # (time, image-plane normal) of frames seen
 
     @property
     def T(self) -> np.ndarray:
@@ -253,12 +256,13 @@ class DynamicGuidance:
     def state(self) -> tuple:
         """A copy of everything :meth:`frame` changes (estimate, filter, gate), for :meth:`restore`."""
         return (self._T.copy(), None if self.tracker is None else self.tracker.state(),
-                copy.deepcopy(self.gate))
+                copy.deepcopy(self.gate), list(self._drawn_pivots), list(self._normals))
 
     def restore(self, state: tuple) -> None:
         """Go back to a :meth:`state` (e.g. to replay a frame with other settings)."""
-        T, tracker_state, gate = state
-        self._T, self.gate = T.copy(), copy.deepcopy(gate)
+        T, tracker_state, gate, pivots, normals = state
+        self._T, self.gate, self._drawn_pivots = T.copy(), copy.deepcopy(gate), list(pivots)
+        self._normals = list(normals)
         if tracker_state is not None:
             self.tracker.restore(tracker_state)
 
@@ -340,7 +344,9 @@ class DynamicGuidance:
         and its (3, 3) image-frame covariance
         (:func:`lpguide.integrity.bound.predicted_bound`): the filter's covariance (or, without
         the filter, the registration's grown by the motion model since the registration), this
-        frame's tracking noise and the calibration's error."""
+        frame's tracking noise and the calibration's error; then, out of the plane, the drift the
+        filter has seen carried on for as long as no frame has seen this direction, and in
+        every direction the drawn estimate's recent frame-to-frame jitter."""
         if not len(self.targets):
             return float("nan"), np.full((3, 3), np.nan)
         q = (self.targets @ (invert(wTi) @ T_frame)[:3, :3].T + (invert(wTi) @ T_frame)[:3, 3])
@@ -353,8 +359,35 @@ class DynamicGuidance:
             P = self.P_registration + Local6DofTracker.process_covariance(self.config.tracker,
                                                                           t_s - self.t_registration)
             pivot = self.pivot_world
-        return predicted_bound(P, pivot, T_frame, wTi, self.calib, target, self.face,
-                               self.config.error_model, self.marker_sigma_mm, in_plane)
+        bound, C = predicted_bound(P, pivot, T_frame, wTi, self.calib, target, self.face,
+                                   self.config.error_model, self.marker_sigma_mm, in_plane)
+        # what the models above do not know (breathing, a patient moving faster than the motion
+        # model, a refinement that does not settle) shows as the drawn estimate jittering from
+        # frame to frame: its variance over the last frames is added in every direction (the
+        # unobserved ones are assumed to move as much as the observed)
+        # the patient's drift in the directions no frame has seen since: sagittal frames cannot
+        # see lateral motion, so the drift the filter has observed (its displacement at the pivot
+        # since the registration, per second) is assumed to go on unseen along this frame's normal
+        # for as long as no frame's plane has contained it (the registration sweep's did)
+        n_now = wTi[:3, 2] / np.linalg.norm(wTi[:3, 2])
+        if self.t_registration is not None and t_s > self.t_registration:
+            p_kept = self.T[:3, :3] @ self.pivot_mri + self.T[:3, 3]
+            speed = float(np.linalg.norm(p_kept - self.pivot_world)) / (t_s - self.t_registration)
+            seen = [t for t, n in self._normals if abs(float(n @ n_now)) < 0.5]
+            unseen_s = t_s - max(seen + [self.t_registration])
+            C[2, 2] += (speed * unseen_s) ** 2
+            bound = quantile_norm(C)
+        self._normals = (self._normals + [(t_s, n_now)])[-200:]
+        m = self.config.error_model.jitter_frames
+        self._drawn_pivots = (self._drawn_pivots + [T_frame[:3, :3] @ self.pivot_mri + T_frame[:3, 3]])[-m:]
+        if m >= 2 and len(self._drawn_pivots) >= 3:
+            d = np.diff(np.array(self._drawn_pivots), axis=0)
+            # E|dp|^2 = 2 sigma^2 for a motion along one axis: counted in full on every axis,
+            # since the axis it moves along may be the one this frame cannot see
+            var = float(np.mean(np.sum(d**2, axis=1))) / 2.0
+            C = C + var * np.eye(3)
+            bound = quantile_norm(C)
+        return bound, C
 
     def frame_checks(self, T_frame: np.ndarray, wTi: np.ndarray, edge_rows: np.ndarray
                      ) -> tuple[str, bool, dict]:
@@ -599,13 +632,21 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
                                              reg_poses, protocol.registration_sweep, calib, config)
         warnings += integrity["warnings"]
         t_verify = time.perf_counter() - t0 - t_reg
+        # the spine's shape at the puncture: each vertebra refined on its own; when that moves a
+        # target beyond per_vertebra_apply_mm the guidance draws with the MRI deformed into it
         per_vertebra, t1 = None, time.perf_counter()
+        guide_mesh, guide_targets = mesh, landmarks.interspinous_targets
         if config.icp.per_vertebra and config.registration != "thesis":
-            per_vertebra = register_per_vertebra(
+            pv = register_per_vertebra(
                 cloud, visible[0], visible[1], reg.world_T_mri, landmarks.alignment_centres,
                 landmarks.interspinous_targets, max_corr_mm=config.icp.max_corr_mm,
-                min_points=config.icp.per_vertebra_min_points).to_dict()
-            per_vertebra["seconds"] = round(time.perf_counter() - t1, 3)
+                min_points=config.icp.per_vertebra_min_points)
+            corr = pv.correction_mm(landmarks.interspinous_targets)
+            applied = bool(corr) and max(corr.values()) > config.icp.per_vertebra_apply_mm
+            if applied:  # not a fault of the data: the patient's spine, recorded as such
+                guide_mesh, guide_targets = pv.deform(mesh, landmarks.interspinous_targets)
+            per_vertebra = {**pv.to_dict(), "correction_mm": {k: round(v, 3) for k, v in corr.items()},
+                            "applied": applied, "seconds": round(time.perf_counter() - t1, 3)}
         resid = reg.history.get("landmark_residuals_mm") or {}
         for level in reg.history.get("landmark_outliers") or []:
             warnings.append(f"landmark capture {level} lies {resid[level]:.1f} mm from its MRI landmark "
@@ -617,8 +658,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             warnings.append(f"landmark alignment not possible ({why}): the landmark-free "
                             "initialisation was used")
 
-        guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, mesh, skin,
-                                landmarks.interspinous_targets, calib, config,
+        guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, guide_mesh, skin,
+                                guide_targets, calib, config,
                                 registration_frames=len(reg_usable), tracking=tracking.guard,
                                 registration_problem=integrity["problem"],
                                 t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
@@ -636,7 +677,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         withheld = _withheld_summary(log.status, log.reasons)
 
         save_pcd(cloud, tmp / "us_cloud.pcd")
-        mesh.export(tmp / "mri_bone.stl")
+        guide_mesh.export(tmp / "mri_bone.stl")  # the bone the guidance drew with
         skin.export(tmp / "mri_skin.stl")
         (tmp / "safe_regions.json").write_text(
             dumps_json({k: r.summary() for k, r in guide.regions.items()}))

@@ -39,6 +39,7 @@ protocol:
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
   landmark_captures: [L1, L2, L3, L4]  # levels with a landmark capture (thesis: L1-L4); [] = none
   dynamic_frames: 44  # frames of the vertical dynamic sweep (thesis: 44)
+  dynamic_transverse_every: 0  # every N-th dynamic frame transverse (probe across the spine, re-observing lateral motion); 0 = all sagittal
   pairing: latest  # pose for each frame: the thesis' latest sample, or interpolated
 motion:
   drift_mm_per_min: 0.0  # slow patient drift, mm/min
@@ -57,7 +58,8 @@ pipeline:
     max_corr_mm: 3.0  # final ICP correspondence distance, mm
     min_fitness: 0.75  # robust variant: below this fitness the landmark-free initialisation is tried too
     surface_spacing_mm: 1.0  # spacing of the MRI surface points matched, mm
-    per_vertebra: true  # after the rigid registration, refine each vertebra on its own (lpguide.registration.per_vertebra; reported in registration.json, the guidance still draws with the rigid one)
+    per_vertebra: true  # after the rigid registration, refine each vertebra on its own (lpguide.registration.per_vertebra; in registration.json)
+    per_vertebra_apply_mm: 1.0  # when the per-vertebra registration moves a target farther than this from the rigid one, the guidance draws with the MRI deformed into the per-vertebra shape, mm
     per_vertebra_min_points: 150  # a vertebra with fewer sweep points takes its neighbours' motion
   sweep:
     min_usable_frames: 3  # fewest registration frames with a usable pose
@@ -107,6 +109,7 @@ pipeline:
     calibration_sigma_deg: null  # probe calibration error, rotation per axis about the probe face, deg (null: as the session's calibration states it, else 0.5)
     in_plane_sigma_mm: 0.3  # in-plane error per axis after a frame's in-plane refinement, mm
     marker_sigma_mm: null  # tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)
+    jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound in every direction (0: not added)
     erode: true  # draw only the paths that stay clear of bone under the predicted error
   gate:
     min_fitness: 0.5  # registration fitness (inlier fraction) below this withholds

@@ -87,7 +87,7 @@ def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Tra
                                         dwell_frames=2, seed=seeds["registration_sweep"]))
     if p["dynamic_frames"] > 0:
         parts.append(dynamic_sweep(phantom, n_frames=p["dynamic_frames"], frame_rate_hz=p["frame_rate_hz"],
-                                   seed=seeds["dynamic_sweep"]))
+                                   seed=seeds["dynamic_sweep"], transverse_every=p["dynamic_transverse_every"]))
     if not parts:
         raise ValueError("the scenario's protocol has neither a registration sweep nor dynamic frames")
     return Trajectory.concatenate(parts, gap_s=SWEEP_GAP_S) if len(parts) > 1 else parts[0]

@@ -572,6 +572,7 @@ def dynamic_sweep(
     footprint_mm: tuple[float, float] = DEFAULT_FOOTPRINT_MM,
     t_start_s: float = 0.0,
     seed: int | None = 0,
+    transverse_every: int = 0,
 ) -> Trajectory:
     """The vertical dynamic sweep over the interspinous spaces (the thesis: 44 frames).
 
@@ -597,6 +598,10 @@ def dynamic_sweep(
         As in :func:`registration_sweep`.
     lateral_jitter_mm, jitter_correlation_s : float
         Standard deviation (mm, along mri x) and correlation time (s) of the lateral jitter.
+    transverse_every : int
+        Every ``transverse_every``-th frame (0: none) the probe is turned horizontal (array
+        across the spine) at the same place: a transverse view that sees the lateral motion the
+        sagittal frames cannot.
 
     Returns
     -------
@@ -633,10 +638,13 @@ def dynamic_sweep(
     d = d / np.linalg.norm(d)
     if abs(d[1]) > 0.9:
         raise ValueError(f"midline_direction {d.tolist()} is nearly antero-posterior")
-    poses = _poses_on_skin(phantom, centres, np.tile(d, (n_frames, 1)), _rotvec_probe_rad(drawn),
-                           follow_skin, footprint_mm)
+    dirs = np.tile(d, (n_frames, 1))
+    if transverse_every > 0:
+        dirs[transverse_every - 1::transverse_every] = [1.0, 0.0, 0.0]  # across the spine
+    poses = _poses_on_skin(phantom, centres, dirs, _rotvec_probe_rad(drawn), follow_skin, footprint_mm)
     params = {
         "kind": "dynamic_sweep",
+        "transverse_every": int(transverse_every),
         "phantom": phantom.name,
         "n_frames": n_frames,
         "targets": chosen,

@@ -44,9 +44,13 @@ def kyoto_coarse():
     return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}})
 
 
+# 8 dynamic frames 15 mm apart along the spine: the drawn estimate changes from frame to frame
+# and the predicted 95 % bound is about 2.1 mm (its true error's p95 1.7 mm), so the tests that
+# need frames shown allow a 3 mm bound; the safety sweeps keep the 2 mm default
 SMALL_RUN = {"phantom": {"name": "ssm-mean"},
              "protocol": {"dynamic_frames": 8, "landmark_captures": ["L2", "L3", "L4"]},
-             "mri": {"voxel_mm": [0.6, 0.6, 1.0]}}
+             "mri": {"voxel_mm": [0.6, 0.6, 1.0]},
+             "pipeline": {"gate": {"max_predicted_error_mm": 3.0}}}
 
 
 @pytest.fixture(scope="session")

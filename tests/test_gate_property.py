@@ -11,6 +11,7 @@ bone edges neither counts nor resets, until there have been too many of them or 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
@@ -116,3 +117,38 @@ class GateMachine(RuleBasedStateMachine):
 
 GateMachine.TestCase.settings = settings(max_examples=150, stateful_step_count=40, deadline=None)
 test_gate_state_machine = GateMachine.TestCase
+
+
+def test_reset_starts_over():
+    """After reset the gate needs recover_frames good frames again, from a clean count."""
+    g = GuidanceGate(TH, ref_points_mri=TARGETS)
+    for i in range(TH.recover_frames):
+        g.update(0.5 * i, np.eye(4), 0.9, 0.5, True)
+    assert g.status == "valid"
+    g.reset()
+    assert (g.status, g.reason) == ("withheld", "awaiting registration")
+    for i in range(TH.recover_frames - 1):
+        assert g.update(10 + 0.5 * i, np.eye(4), 0.9, 0.5, True)[0] == "withheld"
+    assert g.update(20.0, np.eye(4), 0.9, 0.5, True)[0] == "valid"
+    # a frame without bone right after a reset is a problem (nothing seen yet), not a free pass
+    g.reset()
+    assert g.update(30.0, np.eye(4), 0.9, 0.5, False) == ("withheld", "no bone edges seen yet")
+
+
+def test_jump_is_the_largest_move_of_any_reference_point():
+    """1 mm across plus 3 deg about the first target: the first moves 1 mm, the second also by
+    the rotation's arc; the jump is the larger of the two, not a sum over the points."""
+    from lpguide.geometry.transforms import from_axis_angle
+
+    g = GuidanceGate(GateThresholds(recover_frames=1, max_jump_deg=90.0), ref_points_mri=TARGETS)
+    b = make_transform(t=[1.0, 0.0, 0.0]) @ from_axis_angle([1.0, 0.0, 0.0], 3.0)  # about TARGETS[0]
+    mm, deg = g.jump(np.eye(4), b)
+    arc = 60.0 * 2 * np.sin(np.radians(1.5))
+    assert mm == pytest.approx(np.hypot(1.0, arc), rel=1e-6) and deg == pytest.approx(3.0)
+
+
+def test_valid_stays_valid_without_reason_through_a_short_gap_in_bone():
+    g = GuidanceGate(TH, ref_points_mri=TARGETS)
+    for i in range(TH.recover_frames):
+        g.update(0.5 * i, np.eye(4), 0.9, 0.5, True)
+    assert g.update(3.0, np.eye(4), 0.9, 0.5, False) == ("valid", "")

@@ -123,7 +123,8 @@ def wrong_runs(metrics, tmp_path_factory):
             mp.setattr(pipeline, "register", wrong)
             for take in (False, True):
                 res = tmp_path_factory.mktemp(f"wrong-{kind}") / "res"
-                cfg = PipelineConfig.from_dict({"integrity": {"take_better_alternative": take}})
+                cfg = PipelineConfig.from_dict({"integrity": {"take_better_alternative": take},
+                                                "gate": {"max_predicted_error_mm": 3.0}})  # as the small run
                 pipeline.process(run / "dataset", run / "dataset" / "phantom", res, cfg, show_progress=False)
                 out[kind, take] = res, original["T"]
     finally:

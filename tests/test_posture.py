@@ -69,3 +69,13 @@ def test_per_vertebra_registration_follows_the_flexed_spine(kyoto_coarse):
     assert max(per_v.values()) < 1.0, per_v
     assert max(rigid.values()) > 5.0, rigid
     assert per_v["L1/L2"] < rigid["L1/L2"] - 3.0
+    # the MRI deformed into the per-vertebra shape: its targets where the flexed ones are, its
+    # bone on the flexed bone (what the guidance then draws with)
+    bone_d, targets_d = pv.deform(kyoto_coarse.bone_mesh(), lm.interspinous_targets)
+    for k, p in targets_d.items():
+        assert np.linalg.norm(p - true.interspinous_targets[k]) < 1.0, k
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(np.asarray(flexed.bone_mesh().vertices)).query(np.asarray(bone_d.vertices)[::50])
+    assert np.median(d) < 1.0
+    assert pv.correction_mm(lm.interspinous_targets)["L1/L2"] > 5.0

@@ -81,6 +81,17 @@ def test_dynamic_sweep_vertical_over_targets(phantom, dyn):
     assert np.all(np.abs(dyn.poses[:, 0, 3]) < 6.0)  # over the midline, lateral jitter ~1 mm
 
 
+def test_dynamic_sweep_can_interleave_transverse_frames(phantom, dyn):
+    """transverse_every=3: frames 3, 6, ... turn the array across the spine at the same place;
+    the others stay as without it."""
+    tr = dynamic_sweep(phantom, seed=1, transverse_every=3)
+    across = np.abs(tr.poses[:, :3, 0] @ np.array([1.0, 0.0, 0.0])) > COS_10
+    assert np.array_equal(np.flatnonzero(across), np.arange(2, 44, 3))
+    keep = ~across
+    assert np.allclose(tr.poses[keep], dyn.poses[keep])
+    assert np.allclose(tr.poses[:, :3, 3], dyn.poses[:, :3, 3], atol=3.0)  # same places on the skin
+
+
 def test_tip_on_skin_and_beam_into_body(phantom, reg, dyn):
     """Every probe tip lies on the skin (< 1 mm) and its beam points anteriorly into the tissue."""
     skin = MeshScene(phantom.skin)

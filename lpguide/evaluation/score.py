@@ -76,6 +76,10 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
                                        - apply(T_true_reg, Pt[j:j + 1])[0]) for j, k in enumerate(names)])
               if per_v and all(k in per_v for k in names) else None)
 
+    # what the guidance drew with: the run's own targets (the MRI's, or deformed per vertebra
+    # when the run found the spine's shape changed), in the frame of its estimates
+    regions = regions_of_run(results, bone, targets)
+    Pd = np.array([regions[k].target if k in regions else targets[k] for k in names])
     dyn = est["dynamic_rows"]
     tre_dyn_before, tre_dyn_after = [], []
     tre_img_before, tre_img_after = [], []
@@ -87,19 +91,18 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         stages = (("before", T_reg), ("after", est["world_T_mri_after"][j]))
         # in world: the maintained estimate (6dof mode: without the frame's in-plane view)
         kept = est.get("world_T_mri_tracked", est["world_T_mri_after"])[j]
-        for T, acc in zip((T_reg, kept), (tre_dyn_before, tre_dyn_after)):
-            acc.append(np.linalg.norm(apply(T, P) - apply(Ttrue, Pt), axis=1))
+        for T, Q, acc in zip((T_reg, kept), (P, Pd), (tre_dyn_before, tre_dyn_after)):
+            acc.append(np.linalg.norm(apply(T, Q) - apply(Ttrue, Pt), axis=1))
         # where the targets land in this frame's image (what the overlay shows): through the
         # tracked pose with the estimate, against the true pose with the true world_T_mri
         if not ds.occluded[i].any():
             wTi_est = world_T_image(ds.positions_mm[i], calib)
             p_true = apply(invert(truth.world_T_image(i, calib.probetip_T_image)) @ Ttrue, Pt)
-            for (_, T), acc in zip(stages, (tre_img_before, tre_img_after)):
-                acc.append(np.linalg.norm(apply(invert(wTi_est) @ T, P) - p_true, axis=1))
+            for (_, T), Q, acc in zip(stages, (P, Pd), (tre_img_before, tre_img_after)):
+                acc.append(np.linalg.norm(apply(invert(wTi_est) @ T, Q) - p_true, axis=1))
         edge_est.append(est["edge_rows"][j])
         edge_true.append(truth.rows_on_image(i, spacing, w))
     ious = iou_arrays(ds, est, T_reg, bone, calib, truth)
-    regions = regions_of_run(results, bone, targets)
     true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
     guidance = score_guidance(ds, est, truth, regions, calib, true_bone)
     gate = (reg.get("config") or {}).get("gate") or {}

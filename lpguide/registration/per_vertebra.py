@@ -33,6 +33,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
 from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
@@ -52,6 +53,31 @@ class PerVertebra:
     world_T_target: dict[str, np.ndarray]
     n_points: dict[str, int]
     notes: list[str] = field(default_factory=list)
+    centres: dict[str, np.ndarray] = field(default_factory=dict)  # the levels' slab centres, MRI mm
+    world_T_mri: np.ndarray | None = None  # the rigid registration it started from
+
+    def correction_mm(self, targets: Mapping[str, ArrayLike]) -> dict[str, float]:
+        """How far each target moves from the rigid registration to its own level's transform, mm."""
+        T0 = self.world_T_mri
+        return {k: float(np.linalg.norm(apply(self.world_T_target[k], np.asarray(p, float)[None])[0]
+                                        - apply(T0, np.asarray(p, float)[None])[0]))
+                for k, p in targets.items() if k in self.world_T_target}
+
+    def deform(self, mesh: trimesh.Trimesh, targets: Mapping[str, ArrayLike]
+               ) -> tuple[trimesh.Trimesh, dict[str, np.ndarray]]:
+        """The MRI's bone and targets moved into the procedure's shape, in the rigid
+        registration's frame (so that ``world_T_mri`` of the rigid fit maps them into ``world``):
+        each vertex by its level's motion (the slabs), each target by its own."""
+        T0inv = invert(self.world_T_mri)
+        levels = sorted(self.centres, key=level_sort_key)
+        motion = np.stack([T0inv @ self.world_T_vertebra[k] for k in levels])
+        v = np.asarray(mesh.vertices, float)
+        lv = vertebra_slabs(v, self.centres)
+        moved = np.einsum("nij,nj->ni", motion[lv, :3, :3], v) + motion[lv, :3, 3]
+        out = trimesh.Trimesh(moved, np.asarray(mesh.faces), process=False)
+        t = {k: apply(T0inv @ self.world_T_target[k], np.asarray(p, float)[None])[0] if k in self.world_T_target
+             else np.asarray(p, float) for k, p in targets.items()}
+        return out, t
 
     def to_dict(self) -> dict:
         return {"world_T_vertebra": {k: v.tolist() for k, v in self.world_T_vertebra.items()},
@@ -113,7 +139,7 @@ def register_per_vertebra(
     if len(levels) < 2:
         return PerVertebra({k: T0.copy() for k in levels},
                            {k: T0.copy() for k in targets}, {k: 0 for k in levels},
-                           ["fewer than two levels: the rigid registration is kept"])
+                           ["fewer than two levels: the rigid registration is kept"], centres, T0)
     part = vertebra_slabs(pts, centres)
     us = np.asarray(us_world, float)
     tree = cKDTree(pts)
@@ -176,4 +202,4 @@ def register_per_vertebra(
             world_T_target[name] = blend_transforms(world_T_vertebra[a], world_T_vertebra[b], 0.5)
         else:  # e.g. L5/S1 with no S1 landmark: the lumbar side's
             world_T_target[name] = world_T_vertebra.get(a, world_T_vertebra.get(b, T0))
-    return PerVertebra(world_T_vertebra, world_T_target, counts, notes)
+    return PerVertebra(world_T_vertebra, world_T_target, counts, notes, centres, T0)
