@@ -15,6 +15,8 @@ from lpguide.geometry.transforms import invert
 from lpguide.landmarks import Landmarks
 from lpguide.session import session_calibration
 
+pytestmark = pytest.mark.shared_data  # the small run is on the ssm-mean anatomy
+
 
 def _shift(mm, axis):
     S = np.eye(4)

@@ -37,9 +37,12 @@ def _small_dataset(path):
 
 def _sim_sources(tmp):
     """The twin's pair for a small scenario (built once per test process)."""
+    from lpguide.paths import shared_data_dir
     from sim.scenario import validate
     from sim.session import sim_sources
 
+    if not (shared_data_dir() / "lumbar-ssm-mean").is_dir():
+        pytest.skip(f"shared data not found: {shared_data_dir() / 'lumbar-ssm-mean'}")
     if "sim" not in _SIM:
         _SIM["sim"] = validate({"phantom": {"name": "ssm-mean"},
                                 "protocol": {"registration_sweep": False, "dynamic_frames": 8},
