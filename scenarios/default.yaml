@@ -39,7 +39,7 @@ protocol:
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
   landmark_captures: [L1, L2, L3, L4]  # levels with a landmark capture (thesis: L1-L4); [] = none
   dynamic_frames: 44  # frames of the vertical dynamic sweep (thesis: 44)
-  dynamic_transverse_every: 0  # every N-th dynamic frame transverse (probe across the spine, re-observing lateral motion); 0 = all sagittal
+  dynamic_transverse_every: 0  # every N-th dynamic frame transverse (probe across the spine, re-observing lateral motion; experimental, see the README's safety matrix); 0 = all sagittal
   pairing: latest  # pose for each frame: the thesis' latest sample, or interpolated
 motion:
   drift_mm_per_min: 0.0  # slow patient drift, mm/min

@@ -98,7 +98,8 @@ SPEC: dict[str, Key] = {
     "protocol.landmark_captures": Key(["L1", "L2", "L3", "L4"], list, "levels with a landmark capture (thesis: L1-L4); [] = none"),
     "protocol.dynamic_frames": Key(44, int, "frames of the vertical dynamic sweep (thesis: 44)", lo=0, hi=10000),
     "protocol.dynamic_transverse_every": Key(0, int, "every N-th dynamic frame transverse (probe across the "
-                                             "spine, re-observing lateral motion); 0 = all sagittal",
+                                             "spine, re-observing lateral motion; experimental, see the README's safety "
+                                             "matrix); 0 = all sagittal",
                                              lo=0, hi=10000),
     "protocol.pairing": Key("latest", str, "pose for each frame: the thesis' latest sample, or interpolated", choices=("latest", "interpolate")),
     # motion: the true world_T_mri(t)
