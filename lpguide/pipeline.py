@@ -221,29 +221,27 @@ class DynamicGuidance:
         self.face = face_image_mm(calib)
         self.T_registration = np.asarray(world_T_mri, float).copy()
         self.targets = np.array(list(targets.values())) if targets else np.zeros((0, 3))
-        self.plausibility = FramePlausibility(skin, face_image_mm(calib), config.integrity)
+        self.plausibility = FramePlausibility(skin, self.face, config.integrity)
         self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         self.bone = MeshScene(bone)
         self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
-        self.gate = GuidanceGate(config.gate,
-                                 ref_points_mri=np.array(list(targets.values())) if targets else None)
+        self.gate = GuidanceGate(config.gate, ref_points_mri=self.targets if len(self.targets) else None)
         self._T = np.asarray(world_T_mri, float).copy()  # the estimate when no tracker keeps it
         # load the compiled kernels now, so that the first live frame is not the slow one
         detect_edges(np.zeros((96, 48), np.uint8), calib.pixel_spacing_mm, method=config.edge_method)
+        # the point the estimate turns about: the targets' centre
+        self.pivot_mri = self.targets.mean(0) if len(self.targets) else np.asarray(bone.centroid, float)
+        self.pivot_world = self._T[:3, :3] @ self.pivot_mri + self._T[:3, 3]
         self.tracker = None
         if config.local_optimisation == "6dof":
-            pivot = np.array(list(targets.values())).mean(0) if targets else bone.centroid
             # the surface the probe on the back can see (rocked by up to 25 deg), 0.5 mm apart
             tc = config.tracker
             pts, nrm = posterior_visible_cloud(bone, spacing_mm=tc.surface_spacing_mm,
                                                tilts_deg=(-tc.surface_tilt_deg, tc.surface_tilt_deg))
-            self.tracker = Local6DofTracker(self._T, pts, nrm, pivot, config=tc,
+            self.tracker = Local6DofTracker(self._T, pts, nrm, self.pivot_mri, config=tc,
                                             registration_frames=registration_frames,
                                             t_registration_s=t_registration_s)
-        pivot_mri = self.targets.mean(0) if len(self.targets) else np.asarray(bone.centroid, float)
-        self.pivot_world = self._T[:3, :3] @ pivot_mri + self._T[:3, 3]
-        self.pivot_mri = pivot_mri
         self._drawn_pivots: list[np.ndarray] = []  # where the last frames drew the pivot, world
         self._normals: list[tuple[float, np.ndarray]] = []  # (time, image-plane normal) of frames seen
 
@@ -349,8 +347,9 @@ class DynamicGuidance:
         every direction the drawn estimate's recent frame-to-frame jitter."""
         if not len(self.targets):
             return float("nan"), np.full((3, 3), np.nan)
-        q = (self.targets @ (invert(wTi) @ T_frame)[:3, :3].T + (invert(wTi) @ T_frame)[:3, 3])
-        target = self.targets[int(np.argmin(np.abs(q[:, 2])))]
+        image_T_mri = invert(wTi) @ T_frame
+        z = self.targets @ image_T_mri[2, :3] + image_T_mri[2, 3]  # each target's distance from the plane
+        target = self.targets[int(np.argmin(np.abs(z)))]
         if self.tracker is not None:
             P, pivot = self.tracker.P, self.tracker.pivot_world
         else:
@@ -698,6 +697,5 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         (tmp / "registration.json").write_text(dumps_json(summary))
         log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
                  registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri,
-                 predicted_error_mm=log.checks["predicted_error_mm"],
                  eroded=np.array(config.error_model.erode))
     return summary

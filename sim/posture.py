@@ -32,6 +32,7 @@ import trimesh
 
 from lpguide.geometry.transforms import apply, from_axis_angle, make_transform
 from lpguide.landmarks import Landmarks, level_sort_key
+from lpguide.registration.per_vertebra import blend_transforms
 from sim.phantom.model import Phantom
 
 __all__ = ["flexed_phantom", "flexion_transforms", "joint_centres", "reference_level"]
@@ -84,14 +85,7 @@ def flexion_transforms(phantom: Phantom, deg_per_level: float) -> dict[str, np.n
 def _target_transform(T: dict[str, np.ndarray], name: str) -> np.ndarray | None:
     """An interspinous target ("L3/L4") moves half-way between its two vertebrae."""
     a, _, b = name.partition("/")
-    if a not in T or b not in T:
-        return None
-    # halve the relative motion: a rigid motion between the two (exact for the flexion used here)
-    from scipy.spatial.transform import Rotation, Slerp
-
-    Ra, Rb = Rotation.from_matrix(T[a][:3, :3]), Rotation.from_matrix(T[b][:3, :3])
-    R = Slerp([0.0, 1.0], Rotation.concatenate([Ra, Rb]))(0.5).as_matrix()
-    return make_transform(R, 0.5 * (T[a][:3, 3] + T[b][:3, 3]))
+    return blend_transforms(T[a], T[b], 0.5) if a in T and b in T else None
 
 
 def flexed_landmarks(lm: Landmarks, T: dict[str, np.ndarray]) -> Landmarks:

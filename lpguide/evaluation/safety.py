@@ -121,7 +121,7 @@ def _drawn_paths(region, image_T_mri: np.ndarray, extent_mm: np.ndarray,
 
 def drawn_bound(est: dict) -> np.ndarray | None:
     """(n,) the predicted 95 % bound each dynamic frame was drawn with, mm (None: the run has none)."""
-    for key in ("predicted_error_mm", "check_predicted_error_mm"):
+    for key in ("predicted_error_mm", "check_predicted_error_mm"):  # a given bound, else the run's
         if key in est:
             return np.asarray(est[key], float)
     return None

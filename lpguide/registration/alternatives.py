@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike
 
 from lpguide.geometry.transforms import apply, from_axis_angle, invert, make_transform
 from lpguide.registration.icp import icp, o3d_cloud
+from lpguide.registration.register import landmark_residuals_mm
 
 __all__ = ["Alternative", "AlternativesReport", "registration_alternatives"]
 
@@ -72,12 +73,9 @@ class AlternativesReport:
 
 
 def _landmark_rms(T: np.ndarray, lm_us: Mapping | None, lm_mri: Mapping | None) -> float | None:
-    common = sorted(set(lm_us or {}) & set(lm_mri or {}))
-    if len(common) < 2:
-        return None
-    P = np.array([np.asarray(lm_mri[k], float) for k in common])
-    Q = np.array([np.asarray(lm_us[k], float) for k in common])
-    return float(np.sqrt(np.mean(np.sum((apply(T, P) - Q) ** 2, axis=1))))
+    """RMS distance (mm) of the captures from their registered MRI landmarks (None: < 2 common)."""
+    d = list(landmark_residuals_mm(T, lm_us, lm_mri).values())
+    return float(np.sqrt(np.mean(np.square(d)))) if len(d) >= 2 else None
 
 
 def _spine_axis(targets: np.ndarray) -> np.ndarray:

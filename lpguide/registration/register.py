@@ -57,7 +57,7 @@ from lpguide.registration.landmarks import register_landmarks
 from lpguide.registration.result import RegistrationResult, as_points
 from lpguide.registration.surface import surface_cloud
 
-__all__ = ["VARIANTS", "register"]
+__all__ = ["VARIANTS", "landmark_residuals_mm", "register"]
 
 VARIANTS = ("thesis", "robust", "landmark-free")
 LANDMARK_OUTLIER_MM = 10.0  # a capture this far from its registered MRI landmark is suspect
@@ -67,8 +67,8 @@ LANDMARK_OUTLIER_MM = 10.0  # a capture this far from its registered MRI landmar
 # The pipeline step
 
 
-def _landmark_check(T: np.ndarray, lm_us: Mapping[str, ArrayLike] | None,
-                    lm_mri: Mapping[str, ArrayLike] | None) -> dict[str, float]:
+def landmark_residuals_mm(T: np.ndarray, lm_us: Mapping[str, ArrayLike] | None,
+                          lm_mri: Mapping[str, ArrayLike] | None) -> dict[str, float]:
     """Distance (mm) per common level between the captured landmark and the mapped MRI one."""
     if not lm_us or not lm_mri:
         return {}
@@ -77,7 +77,7 @@ def _landmark_check(T: np.ndarray, lm_us: Mapping[str, ArrayLike] | None,
         return {}
     P = np.array([np.asarray(lm_mri[k], float) for k in common])
     Q = np.array([np.asarray(lm_us[k], float) for k in common])
-    return dict(zip(common, np.linalg.norm(apply(T, P) - Q, axis=1).round(3).tolist(), strict=True))
+    return dict(zip(common, np.linalg.norm(apply(T, P) - Q, axis=1).tolist(), strict=True))
 
 
 def register(
@@ -177,7 +177,7 @@ def register(
             if res is None or cand.fitness > res.fitness:
                 res = cand
     hist["icp"] = res.history
-    resid = _landmark_check(res.world_T_mri, landmarks_us, landmarks_mri)
+    resid = {k: round(v, 3) for k, v in landmark_residuals_mm(res.world_T_mri, landmarks_us, landmarks_mri).items()}
     hist["landmark_residuals_mm"] = resid
     if resid:
         limit = max(LANDMARK_OUTLIER_MM, 3.0 * float(np.median(list(resid.values()))))
