@@ -94,6 +94,8 @@ class ErrorModel:
                                     "measured and added to the bound in every direction (0: not added)",
                                  lo=0, hi=1000)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
+    split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "
+                                      "registration's prior and sets the least motion rate the filter allows for")
 
     def __post_init__(self) -> None:
         check_settings(self, "pipeline.error_model")

@@ -50,14 +50,17 @@ from lpguide.config import PipelineConfig
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.raycast import MeshScene
-from lpguide.geometry.transforms import invert, rotation_error_deg
+from lpguide.geometry.transforms import apply, invert, rotation_error_deg
 from lpguide.guidance import (
     GuidanceGate,
+    distance_to_view,
     draw_overlay,
+    nearest_target,
     precompute_safe_regions,
     project_regions,
     save_regions,
 )
+from lpguide.guidance.projection import SLAB_MM
 from lpguide.imaging.edges import detect_edges
 from lpguide.integrity.anatomy import (
     FramePlausibility,
@@ -65,7 +68,7 @@ from lpguide.integrity.anatomy import (
     face_image_mm,
     targets_moved_mm,
 )
-from lpguide.integrity.bound import predicted_bound, quantile_norm
+from lpguide.integrity.bound import predicted_covariances, quantile_norm
 from lpguide.integrity.consistency import edge_consistency
 from lpguide.integrity.tracking import (
     TrackingGuard,
@@ -81,6 +84,7 @@ from lpguide.registration.alternatives import registration_alternatives
 from lpguide.registration.icp import icp
 from lpguide.registration.in_plane import virtual_probe_rows
 from lpguide.registration.per_vertebra import register_per_vertebra
+from lpguide.registration.repeatability import SplitSweep, split_sweep
 from lpguide.registration.result import RegistrationResult
 from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
 
@@ -175,6 +179,8 @@ class FrameGuidance:
     ms: float  # wall time of the frame's work (Algorithm 2), ms
     stage_ms: dict  # edges, local, guidance: ms each
     checks: dict | None = None  # the integrity measures of the frame (FRAME_CHECKS), NaN: not made
+    level_bounds: np.ndarray | None = None  # (K,) each level's predicted 95 % bound (DynamicGuidance.levels), mm
+    drawn_levels: np.ndarray | None = None  # (K,) bool: the level's region was drawn
 
 
 class DynamicGuidance:
@@ -199,6 +205,10 @@ class DynamicGuidance:
         a 1 mm tolerance and a 100 Hz tracker.
     registration_problem : why the registration must not be trusted at all (the integrity
         checks of :func:`verify_registration`); non-empty: every frame is withheld with it.
+    sweep_split : the sweep's halves registered on their own
+        (:func:`~lpguide.registration.repeatability.split_sweep`): their difference is added to
+        the registration's prior covariance, and over their time apart sets the least motion
+        rate of the filter's model.
 
     Every frame with a pose is checked against evidence the registration's fit does not give
     (:meth:`frame_checks`): the probe over the back and on the MRI skin under the frame's
@@ -210,22 +220,35 @@ class DynamicGuidance:
                  bone: trimesh.Trimesh, skin: trimesh.Trimesh, targets: dict, calib,
                  config: PipelineConfig, *, registration_frames: int | None = None,
                  tracking: TrackingGuard | None = None, registration_problem: str = "",
-                 t_registration_s: float | None = None, marker_sigma_mm: float | None = None):
+                 t_registration_s: float | None = None, marker_sigma_mm: float | None = None,
+                 sweep_split: SplitSweep | None = None):
         self.config, self.calib = config, calib
         self.registration_problem = registration_problem
         # the predicted error: the registration's covariance, the clock of the motion model, the
         # tracker's noise (the setting, else as measured from the data, else 0.2 mm)
         self.t_registration = t_registration_s
         self.P_registration = Local6DofTracker.prior_covariance(config.tracker, registration_frames)
+        # what the sweep's halves registered on their own disagree by: the registration's error
+        # scale, and (over the time between them) the least rate the patient may be moving at
+        prior_extra = process_rate = None
+        if sweep_split is not None:
+            prior_extra = sweep_split.covariance
+            process_rate = sweep_split.delta**2 / max(sweep_split.seconds_apart, 1.0)
+            self.P_registration = self.P_registration + prior_extra
+        self.process_rate = process_rate
         self.marker_sigma_mm = float(config.error_model.marker_sigma_mm or marker_sigma_mm or 0.2)
         self.face = face_image_mm(calib)
         self.T_registration = np.asarray(world_T_mri, float).copy()
+        self.levels = list(targets) if targets else []
         self.targets = np.array(list(targets.values())) if targets else np.zeros((0, 3))
         self.plausibility = FramePlausibility(skin, self.face, config.integrity)
         self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         self.bone = MeshScene(bone)
         self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
+        # how far from the image plane a level's target may be for its region to show in it
+        self._reach_mm = np.array([self.regions[lv].reach_mm + SLAB_MM if lv in self.regions else 0.0
+                                   for lv in self.levels])
         self.gate = GuidanceGate(config.gate, ref_points_mri=self.targets if len(self.targets) else None)
         self._T = np.asarray(world_T_mri, float).copy()  # the estimate when no tracker keeps it
         # load the compiled kernels now, so that the first live frame is not the slow one
@@ -241,7 +264,8 @@ class DynamicGuidance:
                                                tilts_deg=(-tc.surface_tilt_deg, tc.surface_tilt_deg))
             self.tracker = Local6DofTracker(self._T, pts, nrm, self.pivot_mri, config=tc,
                                             registration_frames=registration_frames,
-                                            t_registration_s=t_registration_s)
+                                            t_registration_s=t_registration_s,
+                                            prior_extra=prior_extra, process_rate=process_rate)
         self._drawn_pivots: list[np.ndarray] = []  # where the last frames drew the pivot, world
         self._normals: list[tuple[float, np.ndarray]] = []  # (time, image-plane normal) of frames seen
 
@@ -310,60 +334,77 @@ class DynamicGuidance:
         if not problem and self.tracker is not None and self.tracker.lost:
             problem = "local refinement lost the registration (updates rejected)"
         checks, verified = dict.fromkeys(FRAME_CHECKS, np.nan), True
+        imprecise, limit = "", cfg.gate.max_predicted_error_mm
+        level_bounds = np.full(len(self.levels), np.nan)
         if wTi is not None:
             check_problem, verified, checks = self.frame_checks(T_frame, wTi, res.rows)
             problem = problem or check_problem
-            bound, cov = self.predicted_error(T_frame, wTi, t_s, in_plane)
-            checks["predicted_error_mm"] = bound
-            for axis, v in zip("xyz", np.sqrt(np.clip(np.diag(cov), 0, None))):
-                checks[f"predicted_sigma_{axis}_mm"] = float(v)
-            limit = cfg.gate.max_predicted_error_mm
-            if not problem and not bound <= limit:
-                problem = f"predicted error {bound:.1f} mm > {limit:g} mm (95 % bound on the nearest target)"
+            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane)
+            if k >= 0:
+                bound = float(level_bounds[k])
+                checks["predicted_error_mm"] = bound
+                for axis, v in zip("xyz", np.sqrt(np.clip(np.diag(covs[k]), 0, None))):
+                    checks[f"predicted_sigma_{axis}_mm"] = float(v)
+                if not bound <= limit:  # this frame is too uncertain; the registration is not in doubt
+                    imprecise = (f"predicted error {bound:.1f} mm > {limit:g} mm "
+                                 "(95 % bound on the nearest target)")
         st, why = self.gate.update(t_s, None if wTi is None else T_frame, self.fitness,
-                                   self.rmse_mm, len(res.points_uv) > 0 and verified, problem)
+                                   self.rmse_mm, len(res.points_uv) > 0 and verified, problem,
+                                   frame_problem=imprecise)
         masks, paths = {}, {}
         shown_bound = None
+        drawn_levels = np.zeros(len(self.levels), bool)
         if st == "valid":
+            # each level is drawn only when its own target's bound is within the margin, and
+            # eroded by that bound (a level far from the nearest one may be known less well)
             shown_bound = checks["predicted_error_mm"]
-            spare = shown_bound if cfg.error_model.erode and np.isfinite(shown_bound) else 0.0
-            masks, paths = project_regions(self.regions, invert(T_frame) @ wTi, spacing, img.shape,
-                                           spare_mm=spare)
+            drawn_levels = level_bounds <= limit
+            if not np.isfinite(level_bounds).any():  # no bound at all: every level, not eroded
+                drawn_levels[:] = True
+            levels = [lv for lv, d in zip(self.levels, drawn_levels) if d and lv in self.regions]
+            spare = {lv: float(b) if cfg.error_model.erode and np.isfinite(b) else 0.0
+                     for lv, b in zip(self.levels, level_bounds)}
+            masks, paths = project_regions({lv: self.regions[lv] for lv in levels},
+                                           invert(T_frame) @ wTi, spacing, img.shape, spare_mm=spare)
         overlay = draw_overlay(img, masks, paths, st, why, bound_mm=shown_bound)
         t3 = time.perf_counter()
         return FrameGuidance(res.rows, T_before, self.T, T_frame, updated, st, why, masks, paths,
                              overlay, (t3 - t0) * 1e3,
                              {"edges": (t1 - t0) * 1e3, "local": (t2 - t1) * 1e3,
-                              "guidance": (t3 - t2) * 1e3}, checks)
+                              "guidance": (t3 - t2) * 1e3}, checks, level_bounds, drawn_levels)
 
-    def predicted_error(self, T_frame: np.ndarray, wTi: np.ndarray, t_s: float,
-                        in_plane: bool) -> tuple[float, np.ndarray]:
-        """The predicted 95 % bound (mm) on the error of the frame's nearest target as drawn,
-        and its (3, 3) image-frame covariance
-        (:func:`lpguide.integrity.bound.predicted_bound`): the filter's covariance (or, without
-        the filter, the registration's grown by the motion model since the registration), this
-        frame's tracking noise and the calibration's error; then, out of the plane, the drift the
-        filter has seen carried on for as long as no frame has seen this direction, and in
-        every direction the drawn estimate's recent frame-to-frame jitter."""
-        if not len(self.targets):
-            return float("nan"), np.full((3, 3), np.nan)
-        image_T_mri = invert(wTi) @ T_frame
-        z = self.targets @ image_T_mri[2, :3] + image_T_mri[2, 3]  # each target's distance from the plane
-        target = self.targets[int(np.argmin(np.abs(z)))]
+    def predicted_errors(self, T_frame: np.ndarray, wTi: np.ndarray, t_s: float,
+                         in_plane: bool) -> tuple[np.ndarray, np.ndarray, int]:
+        """The predicted 95 % bound (mm) on the error of each target as drawn, their (3, 3)
+        image-frame covariances and the index of the frame's nearest target
+        (:func:`lpguide.guidance.nearest_target`): ``(bounds (K,), covariances (K, 3, 3), k)``.
+
+        Each is :func:`lpguide.integrity.bound.predicted_bound`: the filter's covariance (or,
+        without the filter, the registration's grown by the motion model since the registration),
+        this frame's tracking noise and the calibration's error; then, out of the plane, the drift
+        the filter has seen carried on for as long as no frame has seen this direction, and in
+        every direction the drawn estimate's recent frame-to-frame jitter. Call once per frame
+        (it keeps the frames' normals and drawn estimates)."""
+        K = len(self.targets)
+        if not K:
+            return np.zeros(0), np.zeros((0, 3, 3)), -1
+        extent = np.asarray(self.calib.image_size_px, float) * np.asarray(self.calib.pixel_spacing_mm, float)
+        k = nearest_target(apply(invert(wTi) @ T_frame, self.targets), extent)
         if self.tracker is not None:
             P, pivot = self.tracker.P, self.tracker.pivot_world
         else:
             if self.t_registration is None:
                 self.t_registration = t_s
-            P = self.P_registration + Local6DofTracker.process_covariance(self.config.tracker,
-                                                                          t_s - self.t_registration)
+            P = self.P_registration + Local6DofTracker.process_covariance(
+                self.config.tracker, t_s - self.t_registration, self.process_rate)
             pivot = self.pivot_world
-        bound, C = predicted_bound(P, pivot, T_frame, wTi, self.calib, target, self.face,
-                                   self.config.error_model, self.marker_sigma_mm, in_plane)
-        # what the models above do not know (breathing, a patient moving faster than the motion
-        # model, a refinement that does not settle) shows as the drawn estimate jittering from
-        # frame to frame: its variance over the last frames is added in every direction (the
-        # unobserved ones are assumed to move as much as the observed)
+        # the levels whose region can reach this image: the others are not drawn, and get no bound
+        q = apply(invert(wTi) @ T_frame, self.targets)
+        near = np.flatnonzero(distance_to_view(q, extent) <= self._reach_mm)
+        near = np.union1d(near, [k]).astype(int)
+        C = np.full((K, 3, 3), np.nan)
+        C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,
+                                        self.config.error_model, self.marker_sigma_mm, in_plane)
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
         # see lateral motion, so the drift the filter has observed (its displacement at the pivot
         # since the registration, per second) is assumed to go on unseen along this frame's normal
@@ -374,19 +415,22 @@ class DynamicGuidance:
             speed = float(np.linalg.norm(p_kept - self.pivot_world)) / (t_s - self.t_registration)
             seen = [t for t, n in self._normals if abs(float(n @ n_now)) < 0.5]
             unseen_s = t_s - max(seen + [self.t_registration])
-            C[2, 2] += (speed * unseen_s) ** 2
-            bound = quantile_norm(C)
+            C[:, 2, 2] += (speed * unseen_s) ** 2
         self._normals = (self._normals + [(t_s, n_now)])[-200:]
+        # what the models above do not know (breathing, a patient moving faster than the motion
+        # model, a refinement that does not settle) shows as the drawn estimate jittering from
+        # frame to frame: its variance over the last frames is added in every direction (the
+        # unobserved ones are assumed to move as much as the observed)
         m = self.config.error_model.jitter_frames
         self._drawn_pivots = (self._drawn_pivots + [T_frame[:3, :3] @ self.pivot_mri + T_frame[:3, 3]])[-m:]
         if m >= 2 and len(self._drawn_pivots) >= 3:
             d = np.diff(np.array(self._drawn_pivots), axis=0)
             # E|dp|^2 = 2 sigma^2 for a motion along one axis: counted in full on every axis,
             # since the axis it moves along may be the one this frame cannot see
-            var = float(np.mean(np.sum(d**2, axis=1))) / 2.0
-            C = C + var * np.eye(3)
-            bound = quantile_norm(C)
-        return bound, C
+            C = C + float(np.mean(np.sum(d**2, axis=1))) / 2.0 * np.eye(3)
+        bounds = np.full(K, np.nan)
+        bounds[near] = [quantile_norm(c) for c in C[near]]
+        return bounds, C, k
 
     def frame_checks(self, T_frame: np.ndarray, wTi: np.ndarray, edge_rows: np.ndarray
                      ) -> tuple[str, bool, dict]:
@@ -446,6 +490,9 @@ class _FrameLog:
         self.checks = {k: np.full(n, np.nan) for k in FRAME_CHECKS}
         self.status = np.zeros(n, dtype="U8")
         self.reasons: list[str] = []
+        self.level_bounds: np.ndarray | None = None  # (n, K), sized by the first frame
+        self.drawn_levels: np.ndarray | None = None
+        self.n = n
         # the drawn masks, bit-packed, straight into a file: 1/8 byte per pixel, never all in RAM
         self._mask_path = folder / ".drawn_mask.npy"
         shape = (n, height, (width + 7) // 8)
@@ -469,6 +516,11 @@ class _FrameLog:
             self.stage_ms[k][j] = v
         for k, v in (f.checks or {}).items():
             self.checks[k][j] = v
+        if f.level_bounds is not None:
+            if self.level_bounds is None:
+                self.level_bounds = np.full((self.n, len(f.level_bounds)), np.nan)
+                self.drawn_levels = np.zeros((self.n, len(f.level_bounds)), bool)
+            self.level_bounds[j], self.drawn_levels[j] = f.level_bounds, f.drawn_levels
 
     def save(self, path: Path, **extra) -> None:
         """``estimates.npz`` (compressed); the packed masks are streamed into it in chunks."""
@@ -479,7 +531,10 @@ class _FrameLog:
                             world_T_mri_tracked=self.tracked, edge_rows=self.rows, frame_ms=self.ms,
                             **{f"frame_ms_{k}": v for k, v in self.stage_ms.items()},
                             updated=self.updated, status=self.status, reasons=reasons,
-                            **{f"check_{k}": v for k, v in self.checks.items()}, **extra)
+                            **{f"check_{k}": v for k, v in self.checks.items()},
+                            **({} if self.level_bounds is None else
+                               {"level_bound_mm": self.level_bounds, "level_drawn": self.drawn_levels}),
+                            **extra)
         if isinstance(self.drawn, np.memmap):
             self.drawn.flush()
         with zipfile.ZipFile(path, mode="a", compression=zipfile.ZIP_DEFLATED) as zf, \
@@ -657,13 +712,20 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             warnings.append(f"landmark alignment not possible ({why}): the landmark-free "
                             "initialisation was used")
 
+        split = None
+        if config.error_model.split_sweep and len(landmarks.interspinous_targets):
+            # on the rigid model even when the guidance draws with the deformed one: a model with
+            # a pose per vertebra absorbs the very motion the halves' difference is to show
+            pivot = np.array(list(landmarks.interspinous_targets.values())).mean(0)
+            split = split_sweep([e.points_world for e in edges], ds.image_time_s[reg_rows], visible[0],
+                                visible[1], reg.world_T_mri, pivot, max_corr_mm=config.icp.max_corr_mm)
         guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, guide_mesh, skin,
                                 guide_targets, calib, config,
                                 registration_frames=len(reg_usable), tracking=tracking.guard,
                                 registration_problem=integrity["problem"],
                                 t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
                                 marker_sigma_mm=None if tracking.distance_noise_mm is None
-                                else tracking.distance_noise_mm / np.sqrt(2.0))
+                                else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split)
         n = len(dyn_rows)
         log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1])
         it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
@@ -688,6 +750,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             "world_T_mri": reg.world_T_mri, "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
             "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
             "verify_s": round(t_verify, 3), "integrity": integrity, "per_vertebra": per_vertebra,
+            "sweep_split": None if split is None else split.to_dict(),
             "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),
             "n_frames_registration": len(reg_rows), "n_frames_registration_used": len(reg_usable),
             "n_frames_dynamic": n, "n_frames_updated": int(log.updated.sum()), "mri_segmentation": mri_info,
@@ -697,5 +760,5 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         (tmp / "registration.json").write_text(dumps_json(summary))
         log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
                  registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri,
-                 eroded=np.array(config.error_model.erode))
+                 eroded=np.array(config.error_model.erode), levels=np.array(guide.levels, dtype=str))
     return summary

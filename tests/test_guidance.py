@@ -17,6 +17,7 @@ from lpguide.guidance import (
     draw_overlay,
     entry_in_image,
     insertion_angles,
+    nearest_target,
     path_in_world,
     precompute_safe_regions,
     project_region,
@@ -252,6 +253,41 @@ def test_gate_fitness_rmse_and_missing_registration():
     assert gate.status == "withheld"
 
 
+def test_gate_frame_only_problem_withholds_one_frame_without_reverifying():
+    """A frame too uncertain to show is withheld alone: the next good frame is shown at once, and
+    during the verification such a frame neither counts nor restarts the count; a distrust does."""
+    gate = GuidanceGate(GateThresholds(recover_frames=3))
+    (status, _), t = _feed(gate, 3, 0.0)
+    assert status == "valid"
+    status, reason = gate.update(t, np.eye(4), 0.9, 1.0, True, frame_problem="predicted error 2.5 mm")
+    assert (status, reason) == ("withheld", "predicted error 2.5 mm")
+    (status, reason), t = _feed(gate, 1, t + 0.1)
+    assert (status, reason) == ("valid", "")
+    status, _ = gate.update(t, np.eye(4), 0.9, 1.0, True, local_problem="lost")  # a distrust
+    (status, reason), t = _feed(gate, 1, t + 0.1)
+    assert status == "withheld" and "1/3" in reason
+    gate.update(t, np.eye(4), 0.9, 1.0, True, frame_problem="too uncertain")
+    (status, reason), t = _feed(gate, 1, t + 0.1)
+    assert status == "withheld" and "2/3" in reason  # neither counted nor restarted
+    gate.update(t, np.eye(4), 0.9, 1.0, True, local_problem="lost", frame_problem="too uncertain")
+    assert gate.reason == "lost"  # the distrust is the reason given
+    (status, reason), t = _feed(gate, 1, t + 0.1)
+    assert "1/3" in reason
+
+
+def test_nearest_target_is_the_one_in_the_field_of_view():
+    """In a sagittal view every target lies near the plane: the one inside the image is the one
+    shown, not a level far beyond its edge that happens to be closer to the plane; in a
+    transverse view the level in the plane wins."""
+    extent = (53.0, 127.0)
+    sagittal = np.array([[-80.0, 40.0, 0.1], [20.0, 40.0, 1.5], [110.0, 40.0, 0.5]])
+    assert nearest_target(sagittal, extent) == 1
+    transverse = np.array([[26.0, 40.0, -30.0], [26.0, 40.0, 4.0], [26.0, 40.0, 38.0]])
+    assert nearest_target(transverse, extent) == 1
+    outside = np.array([[-10.0, 40.0, 0.0], [60.0, 40.0, 0.0]])  # 10 mm vs 7 mm beyond the edges
+    assert nearest_target(outside, extent) == 1
+
+
 def test_region_in_image_speed(phantom, regions):
     """Per-frame cost of projecting all levels (printed, not asserted)."""
     mri_T_image = _mri_T_image(phantom)
@@ -262,3 +298,20 @@ def test_region_in_image_speed(phantom, regions):
         project_regions(regions, mri_T_image, SPACING, SHAPE)
     ms = (time.perf_counter() - t0) / n * 1e3
     print(f"\nregion_in_image, {len(regions)} levels, {SHAPE[1]}x{SHAPE[0]} px: {ms:.2f} ms/frame")
+
+
+def test_the_scorer_reads_what_each_level_was_drawn_with():
+    """A run that kept a bound per level is scored level by level: only the levels it drew, each
+    eroded by its own bound; a run without them falls back to the frame's bound for every level."""
+    from lpguide.evaluation.safety import drawn_levels, drawn_spare
+
+    est = {"levels": np.array(["L2/L3", "L3/L4"]), "level_bound_mm": np.array([[1.2, 2.6], [1.4, 1.1]]),
+           "level_drawn": np.array([[True, False], [True, True]]), "check_predicted_error_mm": np.array([1.2, 1.1]),
+           "eroded": np.array(True)}
+    assert drawn_levels(est, 0, ["L2/L3", "L3/L4"]) == ["L2/L3"]
+    assert drawn_levels(est, 1, ["L2/L3", "L3/L4"]) == ["L2/L3", "L3/L4"]
+    assert drawn_spare(est, 1, "L2/L3") == 1.4 and drawn_spare(est, 1, "L3/L4") == 1.1
+    assert drawn_spare({**est, "eroded": np.array(False)}, 1, "L2/L3") == 0.0
+    old = {"check_predicted_error_mm": np.array([1.7]), "eroded": np.array(True)}
+    assert drawn_levels(old, 0, ["L2/L3", "L3/L4"]) == ["L2/L3", "L3/L4"]
+    assert drawn_spare(old, 0, "L3/L4") == 1.7

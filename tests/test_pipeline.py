@@ -44,6 +44,27 @@ def test_guidance_drawn_where_the_truth_puts_it(metrics):
     assert metrics["n_frames_withheld"] < metrics["n_frames_dynamic"]
 
 
+def test_each_level_is_drawn_only_within_its_own_bound(metrics):
+    """Every level has its own predicted bound; a shown frame draws a level only when that bound is
+    within the margin, a withheld frame draws none, and the frame's bound is its nearest level's."""
+    import numpy as np
+
+    from lpguide.config import load_pipeline_config
+
+    run = metrics["_out"]
+    limit = load_pipeline_config(run / "scenario.yaml").gate.max_predicted_error_mm
+    with np.load(run / "results" / "estimates.npz") as z:
+        est = {k: z[k] for k in z.files if k != "drawn_mask"}
+    bounds, drawn, shown = est["level_bound_mm"], est["level_drawn"], est["status"] == "valid"
+    assert bounds.shape == drawn.shape == (len(shown), len(est["levels"]))
+    assert not drawn[~shown].any()
+    assert np.all(bounds[drawn] <= limit)
+    assert np.array_equal(drawn[shown], bounds[shown] <= limit)
+    frame = est["check_predicted_error_mm"]
+    ok = np.isfinite(frame)
+    assert np.all(np.any(np.isclose(bounds[ok], frame[ok, None]), axis=1))
+
+
 def test_broken_registration_withholds_guidance(metrics, tmp_path, monkeypatch):
     """A registration broken on purpose (poor fit, wrong pose): no frame shows a region, each says why."""
     import dataclasses

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lpguide.calibration import world_T_image
-from lpguide.evaluation.safety import drawn_spare
+from lpguide.evaluation.safety import drawn_levels, drawn_spare
 from lpguide.evaluation.truth import Truth
 from lpguide.geometry.mesh_io import load_mesh
 from lpguide.geometry.raycast import MeshScene
@@ -44,8 +44,9 @@ def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib, true_bone:
         if est["status"][j] != "valid" or ds.occluded[i].any():
             continue
         wTi = world_T_image(ds.positions_mm[i], calib)
-        masks, _ = project_regions(regions, invert(tf["world_T_mri"][i]) @ wTi, spacing, (h, w),
-                                   spare_mm=drawn_spare(est, j))  # eroded like the drawn one
+        drawn_here = drawn_levels(est, j, regions)  # the levels drawn, each eroded like the drawn one
+        masks, _ = project_regions({k: regions[k] for k in drawn_here}, invert(tf["world_T_mri"][i]) @ wTi,
+                                   spacing, (h, w), spare_mm={k: drawn_spare(est, j, k) for k in drawn_here})
         true_mask = np.zeros((h, w), bool)
         for m in masks.values():
             true_mask |= m

@@ -13,8 +13,8 @@ in the true ``mri`` frame (the identity when everything is right; the frame's ow
 is part of it, as the clinician's needle sees it). Per shown frame:
 
 - **target error**: ``|to_true @ target - target|`` of each level's interspinous target; the
-  frame's figure is that of its *nearest* target (smallest true out-of-plane distance), the one
-  the clinician aims at in that image;
+  frame's figure is that of its *nearest* target (truly nearest the image's field of view:
+  :func:`lpguide.guidance.nearest_target`), the one the clinician aims at in that image;
 - **drawn paths through bone**: up to :data:`PATHS_PER_LEVEL` of the safe paths drawn in the frame
   (those the overlay fills: within the slab of the image plane), evenly spread across the drawn
   fan, and the drawn path itself (recommended or in-plane), each carried into the true anatomy and
@@ -42,16 +42,15 @@ import numpy as np
 from lpguide.calibration import world_T_image
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, invert
+from lpguide.guidance.projection import SLAB_MM  # the overlay's slab half-thickness, mm
 
-__all__ = ["PATHS_PER_LEVEL", "SAFETY_MARGIN_MM", "SafetyScores", "drawn_bound", "drawn_spare",
+__all__ = ["PATHS_PER_LEVEL", "SAFETY_MARGIN_MM", "SafetyScores", "drawn_bound", "drawn_levels", "drawn_spare",
            "score_safety", "to_true_anatomy"]
 
 #: A shown target more than this from its true position makes the frame unsafe, mm.
 SAFETY_MARGIN_MM = 2.0
 #: Drawn safe paths sampled per level and frame.
 PATHS_PER_LEVEL = 50
-#: The overlay's slab half-thickness (:func:`lpguide.guidance.project_region`), mm.
-SLAB_MM = 2.5
 
 
 def to_true_anatomy(world_T_mri_drawn: np.ndarray, world_T_image_tracked: np.ndarray,
@@ -127,11 +126,26 @@ def drawn_bound(est: dict) -> np.ndarray | None:
     return None
 
 
-def drawn_spare(est: dict, j: int) -> float:
-    """The extra clearance frame ``j``'s region was eroded by (its bound when the run eroded), mm."""
+def drawn_spare(est: dict, j: int, level: str | None = None) -> float:
+    """The extra clearance frame ``j``'s region (of ``level``: its own bound, when the run kept
+    one per level) was eroded by, mm: the bound when the run eroded, else 0."""
     b = drawn_bound(est)
     erode = bool(est["eroded"]) if "eroded" in est else b is not None
+    if level is not None and "level_bound_mm" in est and "levels" in est:
+        names = [str(x) for x in est["levels"]]
+        if level in names:
+            lb = float(est["level_bound_mm"][j, names.index(level)])
+            return lb if erode and np.isfinite(lb) else 0.0
     return float(b[j]) if erode and b is not None and np.isfinite(b[j]) else 0.0
+
+
+def drawn_levels(est: dict, j: int, levels) -> list[str]:
+    """The levels whose region frame ``j`` drew: those with ``level_drawn`` set (a level whose own
+    bound exceeded the margin is not drawn), or every level for a run that kept none."""
+    if "level_drawn" in est and "levels" in est:
+        names = [str(x) for x in est["levels"]]
+        return [k for k in levels if k in names and bool(est["level_drawn"][j, names.index(k)])]
+    return list(levels)
 
 
 def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScene, *,
@@ -150,7 +164,7 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
     bone_true : the true bone surface (``truth.bone_mesh_path``) as a :class:`MeshScene`.
     recover_frames : the gate's ``recover_frames`` (the warm-up is one fewer frames).
     """
-    from lpguide.guidance import project_region
+    from lpguide.guidance import nearest_target, project_region
 
     dyn = np.asarray(est["dynamic_rows"], int)
     n = len(dyn)
@@ -180,16 +194,15 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
         to_true = to_true_anatomy(T_drawn, wTi, wTi_true, T_true)
         if len(P):
             e = np.linalg.norm(apply(to_true, P) - Pt, axis=1)
-            z_true = apply(invert(wTi_true) @ T_true, Pt)[:, 2]
-            err[j] = e[int(np.argmin(np.abs(z_true)))]
+            err[j] = e[nearest_target(apply(invert(wTi_true) @ T_true, Pt), extent)]
             if predicted is not None and np.isfinite(predicted[j]):
                 within[j] = float(err[j] <= predicted[j])
         mri_T_image = invert(T_drawn) @ wTi  # the drawn image plane in the MRI
         image_T_mri = invert(mri_T_image)
         mri_T_image_true = invert(T_true) @ wTi_true
         a_all, b_all = [], []
-        spare = drawn_spare(est, j)
-        for k in levels:
+        for k in drawn_levels(est, j, levels):
+            spare = drawn_spare(est, j, k)
             a, b = _drawn_paths(regions[k], image_T_mri, extent, paths_per_level, spare)
             a_all.append(a)
             b_all.append(b)

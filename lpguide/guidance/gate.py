@@ -27,6 +27,12 @@ class GuidanceGate:
     Frames without bone edges do not withhold while they last no longer than the limits, but do
     not count toward recovery.
 
+    Two kinds of problem withhold. A *distrust* (``local_problem`` or any of the gate's own
+    checks: evidence that the registration may be wrong) withholds and restarts the verification.
+    A *frame-only* problem (``frame_problem``: e.g. this frame's predicted error bound is above
+    the margin) withholds this frame alone: the registration stays verified and the next frame
+    without a problem is shown at once; frames withheld for it do not count toward verification.
+
     Parameters
     ----------
     thresholds : the limits.
@@ -39,6 +45,7 @@ class GuidanceGate:
     status: str = field(default="withheld", init=False)
     reason: str = field(default="awaiting registration", init=False)
     _good_run: int = field(default=0, init=False, repr=False)
+    _verified: bool = field(default=False, init=False, repr=False)
     _prev_T: np.ndarray | None = field(default=None, init=False, repr=False)
     _last_bone_t: float | None = field(default=None, init=False, repr=False)
     _frames_without_bone: int = field(default=0, init=False, repr=False)
@@ -46,7 +53,7 @@ class GuidanceGate:
     def reset(self) -> None:
         """Back to the initial, withheld state."""
         self.status, self.reason = "withheld", "awaiting registration"
-        self._good_run, self._prev_T = 0, None
+        self._good_run, self._prev_T, self._verified = 0, None, False
         self._last_bone_t, self._frames_without_bone = None, 0
 
     def jump(self, a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -84,7 +91,8 @@ class GuidanceGate:
         return ""
 
     def update(self, t_s: float, world_T_mri: ArrayLike | None, fitness: float, rmse_mm: float,
-               has_bone_edges: bool, local_problem: str = "") -> tuple[str, str]:
+               has_bone_edges: bool, local_problem: str = "",
+               frame_problem: str = "") -> tuple[str, str]:
         """Feed one frame; returns ``(status, reason)``, status ``"valid"`` or ``"withheld"``.
 
         Parameters
@@ -96,21 +104,27 @@ class GuidanceGate:
         has_bone_edges : whether bone edges were found in this frame.
         local_problem : non-empty when the per-frame refinement distrusts the registration
             (e.g. its updates keep being rejected); withholds like any other problem.
+        frame_problem : non-empty when this frame alone must not be shown though the registration
+            is not in doubt (e.g. its predicted error is too large); withholds this frame without
+            restarting the verification.
         """
         problem = self._problem(float(t_s), world_T_mri, float(fitness), float(rmse_mm),
                                 bool(has_bone_edges))
         problem = local_problem or problem
         k = self.thresholds.recover_frames
         if problem:
-            self._good_run = 0
+            self._good_run, self._verified = 0, False
             self.status, self.reason = "withheld", problem
-        elif has_bone_edges:
+            return self.status, self.reason
+        if frame_problem:
+            self.status, self.reason = "withheld", frame_problem
+            return self.status, self.reason
+        if has_bone_edges and not self._verified:
             self._good_run += 1
-            if self.status != "valid":
-                if self._good_run >= k:
-                    self.status, self.reason = "valid", ""
-                else:
-                    self.reason = f"verifying registration: {self._good_run}/{k} good frames"
-        elif self.status != "valid":
+            self._verified = self._good_run >= k
+        if self._verified:
+            self.status, self.reason = "valid", ""
+        else:
+            self.status = "withheld"
             self.reason = f"verifying registration: {self._good_run}/{k} good frames"
         return self.status, self.reason

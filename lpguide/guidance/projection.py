@@ -18,6 +18,32 @@ from lpguide.geometry.transforms import (
 )
 from lpguide.guidance.regions import SafeRegion, insertion_angles
 
+#: Half-thickness of the slab around the image plane within which a path is drawn, mm.
+SLAB_MM = 2.5
+
+
+# --------------------------------------------------------------------------------------------------
+# Which target a frame shows
+
+
+def distance_to_view(points_image_mm: ArrayLike, extent_mm: ArrayLike) -> np.ndarray:
+    """(K,) 3-D distance of each point (image frame: ``x`` along the array, ``y`` down the beam,
+    ``z`` out of the plane, mm) to the image's field of view, the rectangle
+    ``[0, extent_x] x [0, extent_y]`` of the plane (0 inside it)."""
+    q = np.asarray(points_image_mm, float).reshape(-1, 3)
+    ext = np.asarray(extent_mm, float)
+    outside = np.clip(np.maximum(-q[:, :2], q[:, :2] - ext), 0.0, None)
+    return np.hypot(np.hypot(outside[:, 0], outside[:, 1]), q[:, 2])
+
+
+def nearest_target(targets_image_mm: ArrayLike, extent_mm: ArrayLike) -> int:
+    """Index of the target nearest the image's field of view (:func:`distance_to_view`): the one
+    a clinician aims at in it. In a transverse view the level in the plane wins; in a sagittal
+    view, where every target lies near the plane, the one inside the image, not a level 80 mm
+    beyond its edge."""
+    return int(np.argmin(distance_to_view(targets_image_mm, extent_mm)))
+
+
 # --------------------------------------------------------------------------------------------------
 # Per frame: the region in one image plane
 
@@ -67,7 +93,7 @@ def project_region(
     mri_T_image: ArrayLike,
     spacing_mm: tuple[float, float],
     image_shape: tuple[int, ...],
-    slab_mm: float = 2.5,
+    slab_mm: float = SLAB_MM,
     max_gap_deg: float = 4.0,
     spare_mm: float = 0.0,
 ) -> ImageRegion:
@@ -154,7 +180,7 @@ def region_in_image(
     mri_T_image: ArrayLike,
     spacing_mm: tuple[float, float],
     image_shape: tuple[int, ...],
-    slab_mm: float = 2.5,
+    slab_mm: float = SLAB_MM,
 ) -> np.ndarray:
     """(H, W) bool mask of the level's safe region in the image (see :func:`project_region`)."""
     return project_region(region, mri_T_image, spacing_mm, image_shape, slab_mm).mask
@@ -165,7 +191,7 @@ def entry_in_image(
     mri_T_image: ArrayLike,
     spacing_mm: tuple[float, float],
     image_shape: tuple[int, ...],
-    slab_mm: float = 2.5,
+    slab_mm: float = SLAB_MM,
 ) -> np.ndarray | None:
     """(u, v) pixels of the recommended skin entry if it lies within ``slab_mm`` of the plane."""
     p = project_region(region, mri_T_image, spacing_mm, image_shape, slab_mm).path
@@ -177,11 +203,15 @@ def project_regions(
     mri_T_image: ArrayLike,
     spacing_mm: tuple[float, float],
     image_shape: tuple[int, ...],
-    slab_mm: float = 2.5,
-    spare_mm: float = 0.0,
+    slab_mm: float = SLAB_MM,
+    spare_mm: float | Mapping[str, float] = 0.0,
 ) -> tuple[dict[str, np.ndarray], dict[str, ImagePath | None]]:
-    """All levels for one frame: ``(masks, paths)`` dicts keyed by level (see :func:`project_region`)."""
-    out = {k: project_region(r, mri_T_image, spacing_mm, image_shape, slab_mm, spare_mm=spare_mm)
+    """All levels for one frame: ``(masks, paths)`` dicts keyed by level (see :func:`project_region`);
+    ``spare_mm`` one clearance for every level, or one per level (0 for a level it does not name)."""
+    def spare(k: str) -> float:
+        return float(spare_mm.get(k, 0.0)) if isinstance(spare_mm, Mapping) else float(spare_mm)
+
+    out = {k: project_region(r, mri_T_image, spacing_mm, image_shape, slab_mm, spare_mm=spare(k))
            for k, r in regions.items()}
     return {k: v.mask for k, v in out.items()}, {k: v.path for k, v in out.items()}
 

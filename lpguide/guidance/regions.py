@@ -160,6 +160,13 @@ class SafeRegion:
         """True when no safe path was found."""
         return not bool(self.safe.any())
 
+    @property
+    def reach_mm(self) -> float:
+        """How far from its target the region reaches: its farthest safe path's skin end, mm (a
+        plane farther than this, plus the slab, cannot show any of it)."""
+        s = np.asarray(self.safe, bool)
+        return float(np.max(np.linalg.norm(self.ends[s] - self.target, axis=1))) if s.any() else 0.0
+
     def summary(self) -> dict:
         """JSON-ready numbers (mm, deg) of the level, ``mri`` frame."""
         r = lambda v: [round(float(x), 3) for x in v]  # noqa: E731

@@ -32,7 +32,7 @@ from lpguide.calibration import world_T_image
 from lpguide.config import ErrorModel
 from lpguide.geometry.transforms import apply, invert
 
-__all__ = ["DEFAULT_CALIBRATION_SIGMA", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance", "predicted_bound",
+__all__ = ["DEFAULT_CALIBRATION_SIGMA", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance", "predicted_bound", "predicted_covariances",
            "quantile_norm", "tracking_covariance"]
 
 _Z = np.random.default_rng(20261215).standard_normal((4000, 3))
@@ -60,26 +60,28 @@ def filter_covariance(P6: np.ndarray, pivot_world: np.ndarray, point_world: np.n
 def tracking_covariance(markers_world: np.ndarray, calib, point_image_mm: np.ndarray,
                         marker_sigma_mm: float, eps_mm: float = 1e-3) -> np.ndarray:
     """(3, 3) image-frame covariance of where a fixed world point is drawn, from the markers'
-    noise (``marker_sigma_mm`` per marker and axis, independent)."""
+    noise (``marker_sigma_mm`` per marker and axis, independent); for (K, 3) points, (K, 3, 3)."""
     m = np.asarray(markers_world, float).reshape(3, 3)
     wTi = world_T_image(m, calib)
     q0 = np.asarray(point_image_mm, float)
-    x = apply(wTi, q0)
-    J = np.empty((3, 9))
-    for k in range(9):
+    x = apply(wTi, q0.reshape(-1, 3))
+    J = np.empty((len(x), 3, 9))
+    for k in range(9):  # one perturbed pose per marker coordinate, applied to every point
         dm = m.copy().ravel()
         dm[k] += eps_mm
-        J[:, k] = (apply(invert(world_T_image(dm.reshape(3, 3), calib)), x) - q0) / eps_mm
-    return marker_sigma_mm**2 * (J @ J.T)
+        J[:, :, k] = (apply(invert(world_T_image(dm.reshape(3, 3), calib)), x) - q0.reshape(-1, 3)) / eps_mm
+    C = marker_sigma_mm**2 * np.einsum("kij,klj->kil", J, J)
+    return C[0] if q0.ndim == 1 else C
 
 
 def calibration_covariance(point_image_mm: np.ndarray, face_image_mm: np.ndarray,
                            sigma_mm: float, sigma_deg: float) -> np.ndarray:
     """(3, 3) image-frame covariance from a calibration error: translation ``sigma_mm`` per axis,
-    rotation ``sigma_deg`` per axis about the probe face."""
+    rotation ``sigma_deg`` per axis about the probe face; for (K, 3) points, (K, 3, 3)."""
     r = np.asarray(point_image_mm, float) - np.asarray(face_image_mm, float)
-    S = _skew(r)
-    return sigma_mm**2 * np.eye(3) + np.radians(sigma_deg) ** 2 * (S @ S.T)
+    S = np.stack([_skew(v) for v in r.reshape(-1, 3)])
+    C = sigma_mm**2 * np.eye(3) + np.radians(sigma_deg) ** 2 * (S @ S.transpose(0, 2, 1))
+    return C[0] if r.ndim == 1 else C
 
 
 #: The calibration error assumed when neither the settings nor the calibration state one (mm, deg).
@@ -100,18 +102,32 @@ def predicted_bound(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.nda
                     world_T_image_tracked: np.ndarray, calib, target_mri: np.ndarray,
                     face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
                     in_plane_refined: bool) -> tuple[float, np.ndarray]:
-    """The 95 % bound (mm) on the drawn target's error and its (3, 3) image-frame covariance.
+    """The 95 % bound (mm) on the drawn target's error and its (3, 3) image-frame covariance."""
+    C = predicted_covariances(P6, pivot_world, world_T_mri, world_T_image_tracked, calib,
+                              np.asarray(target_mri, float).reshape(1, 3), face_image_mm, model,
+                              marker_sigma_mm, in_plane_refined)[0]
+    return quantile_norm(C), C
+
+
+def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.ndarray,
+                          world_T_image_tracked: np.ndarray, calib, targets_mri: np.ndarray,
+                          face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
+                          in_plane_refined: bool) -> np.ndarray:
+    """(K, 3, 3) image-frame covariances of the drawn targets' errors (module docstring; the
+    bound of each is :func:`quantile_norm` of it).
 
     The tracking part does not depend on where the probe is (the cuff moves rigidly with the
     image), so it is computed with the cuff's markers in the probetip frame."""
-    p_world = apply(world_T_mri, target_mri)
+    p_world = apply(world_T_mri, np.asarray(targets_mri, float).reshape(-1, 3))
     R = np.asarray(world_T_image_tracked, float)[:3, :3]
     q = apply(invert(world_T_image_tracked), p_world)
-    C = R.T @ filter_covariance(P6, pivot_world, p_world) @ R
+    C = np.stack([R.T @ filter_covariance(P6, pivot_world, p) @ R for p in p_world])
     if marker_sigma_mm > 0:
         C = C + tracking_covariance(calib.markers_probetip, calib, q, marker_sigma_mm)
     C = C + calibration_covariance(q, face_image_mm, *calibration_sigmas(model, calib))
     if in_plane_refined:  # the in-plane position came from this frame's own edges
-        z = C[2, 2]
-        C = np.diag([model.in_plane_sigma_mm**2, model.in_plane_sigma_mm**2, z])
-    return quantile_norm(C), C
+        z = C[:, 2, 2].copy()
+        C = np.zeros_like(C)
+        C[:, 0, 0] = C[:, 1, 1] = model.in_plane_sigma_mm**2
+        C[:, 2, 2] = z
+    return C

@@ -60,19 +60,26 @@ class Local6DofTracker:
     (``pose_sigma_* / sqrt(n)``, at least 0.1 mm and 0.05 deg). ``t_registration_s``, the time
     the registration holds for (its sweep's mean frame time), starts the motion model's clock, so
     that the patient's motion between the sweep and the first dynamic frame is allowed for.
+    ``prior_extra`` (6, 6) is added to that prior and ``process_rate`` (6,) raises the motion
+    model's per-second variances: both as measured from the sweep
+    (:func:`lpguide.registration.repeatability.split_sweep`).
     """
 
     def __init__(self, world_T_mri: np.ndarray, surface_points_mri: np.ndarray,
                  surface_normals_mri: np.ndarray, pivot_mri: np.ndarray,
                  config: Local6DofConfig | None = None, registration_frames: int | None = None,
-                 t_registration_s: float | None = None):
+                 t_registration_s: float | None = None, prior_extra: np.ndarray | None = None,
+                 process_rate: np.ndarray | None = None):
         self.cfg = config or Local6DofConfig()
+        self.process_rate = process_rate
         self.T = np.asarray(world_T_mri, float).copy()
         self.q_mri = np.asarray(surface_points_mri, float)
         self.n_mri = np.asarray(surface_normals_mri, float)
         self.tree = cKDTree(self.q_mri)
         self.pivot_world = (self.T @ np.append(np.asarray(pivot_mri, float), 1.0))[:3]
         self.P = self.prior_covariance(self.cfg, registration_frames)
+        if prior_extra is not None:
+            self.P = self.P + np.asarray(prior_extra, float)
         self.window: list[np.ndarray] = []
         self.t_last: float | None = t_registration_s
         self.rejections = 0
@@ -90,9 +97,12 @@ class Local6DofTracker:
         return np.diag([np.radians(sd_deg) ** 2] * 3 + [sd_mm**2] * 3)
 
     @staticmethod
-    def process_covariance(c: Local6DofConfig, dt_s: float) -> np.ndarray:
-        """(6, 6) covariance the random-walk motion model adds over ``dt_s`` seconds."""
+    def process_covariance(c: Local6DofConfig, dt_s: float, rate: np.ndarray | None = None) -> np.ndarray:
+        """(6, 6) covariance the random-walk motion model adds over ``dt_s`` seconds; ``rate`` (6,)
+        per-second variances (rad^2/s, mm^2/s) measured from the data raise it where larger."""
         q = np.array([np.radians(c.process_deg_per_sqrt_s) ** 2] * 3 + [c.process_mm_per_sqrt_s**2] * 3)
+        if rate is not None:
+            q = np.maximum(q, np.asarray(rate, float))
         return np.diag(q) * max(0.0, float(dt_s))
 
     def state(self) -> tuple:
@@ -113,7 +123,7 @@ class Local6DofTracker:
     def _predict(self, t_s: float) -> None:
         dt = 0.0 if self.t_last is None else max(0.0, t_s - self.t_last)
         self.t_last = t_s
-        self.P = self.P + self.process_covariance(self.cfg, dt)
+        self.P = self.P + self.process_covariance(self.cfg, dt, self.process_rate)
 
     def update(self, t_s: float, world_T_image: np.ndarray, us_uv_px: np.ndarray,
                spacing_mm: tuple[float, float]) -> LocalResult:
