@@ -358,9 +358,7 @@ class DynamicGuidance:
             # each level is drawn only when its own target's bound is within the margin, and
             # eroded by that bound (a level far from the nearest one may be known less well)
             shown_bound = checks["predicted_error_mm"]
-            drawn_levels = level_bounds <= limit
-            if not np.isfinite(level_bounds).any():  # no bound at all: every level, not eroded
-                drawn_levels[:] = True
+            drawn_levels = level_bounds <= limit  # NaN (no bound: out of reach) is not drawn
             levels = [lv for lv, d in zip(self.levels, drawn_levels) if d and lv in self.regions]
             spare = {lv: float(b) if cfg.error_model.erode and np.isfinite(b) else 0.0
                      for lv, b in zip(self.levels, level_bounds)}

@@ -184,7 +184,7 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
     extent = np.array([w, h]) * spacing  # the image, mm
     for j in np.flatnonzero(shown):
         i = dyn[j]
-        wTi = world_T_image(ds.positions_mm[i], calib)
+        wTi = world_T_image(ds.positions_mm[i], calib, allow_nan=True)  # no pose: NaN, caught below
         wTi_true = truth.world_T_image(i, calib.probetip_T_image)
         T_true = truth.frames["world_T_mri"][i]
         T_drawn = est["world_T_mri_after"][j]
