@@ -111,6 +111,7 @@ pipeline:
     marker_sigma_mm: null  # tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)
     jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound in every direction (0: not added)
     erode: true  # draw only the paths that stay clear of bone under the predicted error
+    split_sweep: true  # register the sweep's halves on their own: their difference joins the registration's prior and sets the least motion rate the filter allows for
   gate:
     min_fitness: 0.5  # registration fitness (inlier fraction) below this withholds
     max_rmse_mm: 2.0  # registration inlier RMSE above this withholds, mm
