@@ -81,7 +81,7 @@ from lpguide.pointcloud import accumulate, frame_edges, save_pcd
 from lpguide.progress import progress
 from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
 from lpguide.registration.alternatives import registration_alternatives
-from lpguide.registration.icp import icp
+from lpguide.registration.icp import fit_quality, icp
 from lpguide.registration.in_plane import virtual_probe_rows
 from lpguide.registration.per_vertebra import register_per_vertebra
 from lpguide.registration.repeatability import SplitSweep, split_sweep
@@ -688,6 +688,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         # target beyond per_vertebra_apply_mm the guidance draws with the MRI deformed into it
         per_vertebra, t1 = None, time.perf_counter()
         guide_mesh, guide_targets = mesh, landmarks.interspinous_targets
+        guide_fit = (reg.fitness, reg.inlier_rmse_mm)  # the gate checks the fit of the model drawn
         if config.icp.per_vertebra and config.registration != "thesis":
             pv = register_per_vertebra(
                 cloud, visible[0], visible[1], reg.world_T_mri, landmarks.alignment_centres,
@@ -697,8 +698,11 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             applied = bool(corr) and max(corr.values()) > config.icp.per_vertebra_apply_mm
             if applied:  # not a fault of the data: the patient's spine, recorded as such
                 guide_mesh, guide_targets = pv.deform(mesh, landmarks.interspinous_targets)
+                deformed = posterior_visible_cloud(guide_mesh, spacing_mm=config.icp.surface_spacing_mm)
+                guide_fit = fit_quality(cloud, deformed[0], reg.world_T_mri, config.icp.max_corr_mm)
             per_vertebra = {**pv.to_dict(), "correction_mm": {k: round(v, 3) for k, v in corr.items()},
-                            "applied": applied, "seconds": round(time.perf_counter() - t1, 3)}
+                            "applied": applied, "fitness": guide_fit[0], "inlier_rmse_mm": guide_fit[1],
+                            "seconds": round(time.perf_counter() - t1, 3)}
         resid = reg.history.get("landmark_residuals_mm") or {}
         for level in reg.history.get("landmark_outliers") or []:
             warnings.append(f"landmark capture {level} lies {resid[level]:.1f} mm from its MRI landmark "
@@ -717,7 +721,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             pivot = np.array(list(landmarks.interspinous_targets.values())).mean(0)
             split = split_sweep([e.points_world for e in edges], ds.image_time_s[reg_rows], visible[0],
                                 visible[1], reg.world_T_mri, pivot, max_corr_mm=config.icp.max_corr_mm)
-        guide = DynamicGuidance(reg.world_T_mri, reg.fitness, reg.inlier_rmse_mm, guide_mesh, skin,
+        guide = DynamicGuidance(reg.world_T_mri, *guide_fit, guide_mesh, skin,
                                 guide_targets, calib, config,
                                 registration_frames=len(reg_usable), tracking=tracking.guard,
                                 registration_problem=integrity["problem"],

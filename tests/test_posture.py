@@ -79,3 +79,28 @@ def test_per_vertebra_registration_follows_the_flexed_spine(kyoto_coarse):
     d, _ = cKDTree(np.asarray(flexed.bone_mesh().vertices)).query(np.asarray(bone_d.vertices)[::50])
     assert np.median(d) < 1.0
     assert pv.correction_mm(lm.interspinous_targets)["L1/L2"] > 5.0
+
+
+def test_the_deformed_model_fits_the_flexed_sweep_better_than_the_rigid(kyoto_coarse):
+    """What the gate checks under flexion: the fit of the model the guidance draws with. The
+    rigid registration of a flexed sweep leaves much of it unexplained; the MRI deformed per
+    vertebra explains nearly all of it, with a smaller RMSE."""
+    from lpguide.geometry.transforms import from_axis_angle, make_transform
+    from lpguide.registration import posterior_visible_cloud
+    from lpguide.registration.icp import fit_quality
+    from lpguide.registration.per_vertebra import register_per_vertebra
+
+    flexed, _ = flexed_phantom(kyoto_coarse, 8.0)
+    W = make_transform(from_axis_angle([0.2, 1.0, 0.1], 20.0)[:3, :3], [50.0, -30.0, 800.0])
+    seen, _ = posterior_visible_cloud(flexed.bone_mesh(), spacing_mm=1.0)
+    mid = np.mean([p[0] for p in kyoto_coarse.landmarks.spinous_tips.values()])
+    us = apply(W, seen[np.abs(seen[:, 0] - mid) < 25]) + np.random.default_rng(0).normal(0, 0.2, (1, 3))
+    pts, nrm = posterior_visible_cloud(kyoto_coarse.bone_mesh(), spacing_mm=1.0)
+    lm = kyoto_coarse.landmarks
+    pv = register_per_vertebra(us, pts, nrm, W, lm.alignment_centres, lm.interspinous_targets)
+    rigid = fit_quality(us, pts, W, 3.0)
+    deformed, _ = posterior_visible_cloud(pv.deform(kyoto_coarse.bone_mesh(), lm.interspinous_targets)[0],
+                                          spacing_mm=1.0)
+    articulated = fit_quality(us, deformed, W, 3.0)
+    assert articulated[0] > 0.9 and articulated[0] > rigid[0] + 0.2, (rigid, articulated)
+    assert articulated[1] < rigid[1]

@@ -31,6 +31,16 @@ def o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geom
     return pcd
 
 
+def fit_quality(us_world: ArrayLike, mri_points: ArrayLike, world_T_mri: ArrayLike,
+                max_corr_mm: float) -> tuple[float, float]:
+    """``(fitness, inlier RMSE mm)`` of ``world_T_mri`` as :func:`icp` reports them (Open3D's: the
+    fraction of ultrasound points with an MRI point within ``max_corr_mm``, and their RMS)."""
+    ev = _reg.evaluate_registration(o3d_cloud(as_points(us_world, "us_world")),
+                                    o3d_cloud(as_points(mri_points, "mri_points")),
+                                    float(max_corr_mm), invert(np.asarray(world_T_mri, float)))
+    return float(ev.fitness), float(ev.inlier_rmse)
+
+
 def _kernel(name: str | None, k: float) -> Any:
     if name is None:
         return None
