@@ -334,9 +334,11 @@ def load_pipeline_config(path, overrides: Mapping[str, Any] | None = None) -> Pi
     ``{"tracking.max_pose_offset_ms": 40}``; None values are skipped).
 
     The file is either a scenario (its ``pipeline`` section is read, the rest ignored) or a bare
-    mapping of pipeline settings (``registration: thesis``, ``gate: {recover_frames: 3}``). A
-    missing or unreadable file is an :class:`~lpguide.errors.InputError`, a bad setting a
-    :class:`UsageError` naming the file and the key.
+    mapping of pipeline settings (``registration: thesis``, ``gate: {recover_frames: 3}``). Keys
+    may be dotted as ``lpguide scenario defaults`` prints them, in either form
+    (``pipeline.gate.recover_frames: 3`` in a scenario, ``gate.recover_frames: 3`` in a bare
+    mapping). A missing or unreadable file is an :class:`~lpguide.errors.InputError`, a bad
+    setting a :class:`UsageError` naming the file and the key.
     """
     from pathlib import Path
 
@@ -360,11 +362,15 @@ def load_pipeline_config(path, overrides: Mapping[str, Any] | None = None) -> Pi
         raw = raw or {}
         if not isinstance(raw, dict):
             raise InputError(path, f"expected a mapping of pipeline settings, got {type(raw).__name__}")
-        d = raw["pipeline"] if "pipeline" in raw else raw
-        if not isinstance(d, dict):
-            raise InputError(path, "pipeline: expected a mapping of settings")
-        d = _deep_copy(d)
+        dotted = {k[len("pipeline."):]: v for k, v in raw.items() if str(k).startswith("pipeline.")}
+        if "pipeline" in raw or dotted:  # a scenario: its pipeline section, nested or dotted
+            d = raw.get("pipeline", {})
+            if not isinstance(d, dict):
+                raise InputError(path, "pipeline: expected a mapping of settings")
+        else:
+            d = raw
         where = f"{path}: pipeline"
+        d = _undot({**_deep_copy(d), **dotted}, where)
     for key, value in (overrides or {}).items():
         if value is None:
             continue
@@ -376,6 +382,26 @@ def load_pipeline_config(path, overrides: Mapping[str, Any] | None = None) -> Pi
                 raise UsageError(f"{where}.{h}: expected a mapping of settings")
         node[last] = value
     return PipelineConfig.from_dict(d, where)
+
+
+def _undot(d: Mapping, where: str) -> dict:
+    """``{"gate.recover_frames": 3}`` as ``{"gate": {"recover_frames": 3}}`` (merged with the nested
+    keys); a dotted key below a setting that is not a section is a :class:`UsageError`."""
+    out: dict = {}
+    for key, value in d.items():
+        *head, last = str(key).split(".")
+        node = out
+        for h in head:
+            node = node.setdefault(h, {})
+            if not isinstance(node, dict):
+                raise UsageError(f"{where}.{h}: expected a mapping of settings")
+        if isinstance(value, Mapping):
+            value = _undot(value, f"{where}.{key}")
+            if isinstance(node.get(last), dict):
+                node[last].update(value)
+                continue
+        node[last] = value
+    return out
 
 
 def _deep_copy(d: Mapping) -> dict:

@@ -75,6 +75,20 @@ def test_settings_file_and_overrides(tmp_path):
     scen.write_text("seed: 4\npipeline:\n  local_optimisation: in-plane\n")
     assert load_pipeline_config(scen).local_optimisation == "in-plane"
     assert load_pipeline_config(None, {"tracking.max_pose_offset_ms": 40.0}).tracking.max_pose_offset_ms == 40.0
+    # keys dotted as `lpguide scenario defaults` prints them, in a scenario or a bare mapping
+    (tmp_path / "dotted.yaml").write_text("seed: 1\npipeline.tracker.window_frames: 2\n"
+                                          "pipeline:\n  tracker:\n    huber_mm: 2.0\n")
+    cfg = load_pipeline_config(tmp_path / "dotted.yaml")
+    assert (cfg.tracker.window_frames, cfg.tracker.huber_mm) == (2, 2.0)
+    (tmp_path / "bare-dotted.yaml").write_text("gate.recover_frames: 4\ngate:\n  max_jump_mm: 2.5\n")
+    cfg = load_pipeline_config(tmp_path / "bare-dotted.yaml")
+    assert (cfg.gate.recover_frames, cfg.gate.max_jump_mm) == (4, 2.5)
+    (tmp_path / "dotted-bad.yaml").write_text("pipeline.tracker.window: 2\n")
+    with pytest.raises(UsageError, match=r"dotted-bad\.yaml: pipeline\.tracker\.window: unknown"):
+        load_pipeline_config(tmp_path / "dotted-bad.yaml")
+    (tmp_path / "dotted-leaf.yaml").write_text("registration: thesis\nregistration.x: 2\n")
+    with pytest.raises(UsageError, match=r"dotted-leaf\.yaml: pipeline\.registration: expected a mapping"):
+        load_pipeline_config(tmp_path / "dotted-leaf.yaml")
     with pytest.raises(InputError, match="no such settings file"):
         load_pipeline_config(tmp_path / "missing.yaml")
     (tmp_path / "bad.yaml").write_text("gate: [1, 2\n")
