@@ -236,14 +236,29 @@ def test_a_frame_problem_withholds_one_frame_of_a_verified_gate():
     assert feed(gate, 1, t0=0.4) == ("valid", "")
 
 
-def test_frame_problems_neither_count_nor_reset_the_verification():
-    """During verification, frames withheld for a frame-only problem do not count toward the k
-    good frames, and do not throw away the ones already counted."""
+def test_frame_problems_count_toward_the_verification_but_are_not_shown():
+    """During verification, a frame withheld for a frame-only problem (too imprecise to draw, its
+    checks passed) counts toward the k good frames and is itself withheld; one without bone edges
+    does not count; the first frame without a problem once k are counted is shown."""
     gate = GuidanceGate(GateThresholds(recover_frames=3))
-    feed(gate, 2)
-    for i in range(3):
-        assert gate.update(0.2 + 0.1 * i, np.eye(4), **GOOD, frame_problem="bound")[0] == "withheld"
-    assert feed(gate, 1, t0=0.5) == ("valid", "")
+    assert feed(gate, 1) == ("withheld", "verifying registration: 1/3 good frames")
+    assert gate.update(0.1, np.eye(4), 0.9, 0.5, False, frame_problem="bound") == ("withheld", "bound")
+    assert gate._good_run == 1  # no bone edges: not counted
+    for i in range(2):
+        assert gate.update(0.2 + 0.1 * i, np.eye(4), **GOOD, frame_problem="bound") == ("withheld", "bound")
+    assert gate._verified
+    assert feed(gate, 1, t0=0.4) == ("valid", "")
+
+
+def test_a_frame_problem_does_not_shorten_the_verification():
+    """k - 1 counted frames and a frame-only problem leave the gate one frame short of shown."""
+    gate = GuidanceGate(GateThresholds(recover_frames=3))
+    feed(gate, 1)
+    gate.update(0.1, np.eye(4), **GOOD, frame_problem="bound")
+    assert feed(gate, 1, t0=0.2) == ("valid", "")
+    gate = GuidanceGate(GateThresholds(recover_frames=3))
+    gate.update(0.0, np.eye(4), **GOOD, frame_problem="bound")
+    assert feed(gate, 1, t0=0.1) == ("withheld", "verifying registration: 2/3 good frames")
 
 
 def test_a_distrust_outranks_a_frame_problem_and_restarts():

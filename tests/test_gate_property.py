@@ -5,7 +5,9 @@ problem (an integrity check, a lost filter, a tracking fault), a poor fit, a lar
 a registration jump, no bone edges, and changes of the frame rate. After every frame the gate's
 status must be what the model says: withheld on any frame with a problem, and valid exactly
 when at least ``recover_frames`` good frames have come since the last problem; a frame without
-bone edges neither counts nor resets, until there have been too many of them or too long.
+bone edges neither counts nor resets, until there have been too many of them or too long; a
+frame with a frame-only problem (too imprecise to draw) is withheld, counts like a good frame
+toward the verification and does not reset it.
 """
 
 from __future__ import annotations
@@ -35,11 +37,12 @@ class GateMachine(RuleBasedStateMachine):
         self.last_bone_t: float | None = None
         self.no_bone = 0  # consecutive frames without bone edges
         self.problem = False  # the last frame had a problem
+        self.frame_only = False  # the last frame had a frame-only problem and no other
         self.status, self.reason = "withheld", "awaiting registration"
 
     # ---- feeding one frame
 
-    def _feed(self, *, T="same", fitness=0.9, rmse=0.5, bone=True, local="", dt=0.5):
+    def _feed(self, *, T="same", fitness=0.9, rmse=0.5, bone=True, local="", dt=0.5, frame=""):
         self.t += dt
         if isinstance(T, str):
             T = self.T
@@ -62,7 +65,8 @@ class GateMachine(RuleBasedStateMachine):
         elif bone:
             self.good_run += 1
         self.problem = problem
-        self.status, self.reason = self.gate.update(self.t, T, fitness, rmse, bone, local)
+        self.frame_only = bool(frame) and not problem
+        self.status, self.reason = self.gate.update(self.t, T, fitness, rmse, bone, local, frame)
 
     @rule()
     def good(self):
@@ -73,6 +77,10 @@ class GateMachine(RuleBasedStateMachine):
                                "marker distances wrong"]))
     def local_problem(self, why):
         self._feed(local=why)
+
+    @rule(bone=st.booleans())
+    def too_imprecise(self, bone):
+        self._feed(frame="predicted error 3.1 mm > 2 mm", bone=bone)
 
     @rule(fitness=st.floats(0.0, 0.49))
     def poor_fit(self, fitness):
@@ -107,8 +115,14 @@ class GateMachine(RuleBasedStateMachine):
             assert self.status == "withheld" and self.reason and not self.reason.startswith("verifying")
 
     @invariant()
+    def withheld_with_its_reason_when_too_imprecise(self):
+        if self.frame_only:
+            assert (self.status, self.reason) == ("withheld", "predicted error 3.1 mm > 2 mm")
+
+    @invariant()
     def valid_exactly_after_enough_good_frames(self):
-        assert (self.status == "valid") == (self.good_run >= TH.recover_frames), (self.good_run, self.reason)
+        expected = self.good_run >= TH.recover_frames and not self.frame_only
+        assert (self.status == "valid") == expected, (self.good_run, self.reason)
 
     @invariant()
     def valid_has_no_reason(self):

@@ -31,7 +31,9 @@ class GuidanceGate:
     checks: evidence that the registration may be wrong) withholds and restarts the verification.
     A *frame-only* problem (``frame_problem``: e.g. this frame's predicted error bound is above
     the margin) withholds this frame alone: the registration stays verified and the next frame
-    without a problem is shown at once; frames withheld for it do not count toward verification.
+    without a problem is shown at once. Such a frame still counts toward the verification when it
+    has bone edges: its checks passed, so it is evidence for the registration, only too imprecise
+    to draw.
 
     Parameters
     ----------
@@ -116,12 +118,12 @@ class GuidanceGate:
             self._good_run, self._verified = 0, False
             self.status, self.reason = "withheld", problem
             return self.status, self.reason
-        if frame_problem:
-            self.status, self.reason = "withheld", frame_problem
-            return self.status, self.reason
         if has_bone_edges and not self._verified:
             self._good_run += 1
             self._verified = self._good_run >= k
+        if frame_problem:
+            self.status, self.reason = "withheld", frame_problem
+            return self.status, self.reason
         if self._verified:
             self.status, self.reason = "valid", ""
         else:
