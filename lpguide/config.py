@@ -96,6 +96,10 @@ class ErrorModel:
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
     split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "
                                       "registration's prior and sets the least motion rate the filter allows for")
+    deformation_sigma: bool = setting(True, "when the guidance draws with the MRI deformed per vertebra, each "
+                                            "target's move from the rigid registration counts as one standard "
+                                            "deviation of its error (from a one-way sweep, patient motion during "
+                                            "it deforms a rigid spine just as a posture change does)")
 
     def __post_init__(self) -> None:
         check_settings(self, "pipeline.error_model")

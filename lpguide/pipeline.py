@@ -209,6 +209,8 @@ class DynamicGuidance:
         (:func:`~lpguide.registration.repeatability.split_sweep`): their difference is added to
         the registration's prior covariance, and over their time apart sets the least motion
         rate of the filter's model.
+    target_sigma_mm : level -> an error of that target the models above do not know (mm, one
+        standard deviation per axis): e.g. how far the per-vertebra deformation moved it.
 
     Every frame with a pose is checked against evidence the registration's fit does not give
     (:meth:`frame_checks`): the probe over the back and on the MRI skin under the frame's
@@ -221,7 +223,7 @@ class DynamicGuidance:
                  config: PipelineConfig, *, registration_frames: int | None = None,
                  tracking: TrackingGuard | None = None, registration_problem: str = "",
                  t_registration_s: float | None = None, marker_sigma_mm: float | None = None,
-                 sweep_split: SplitSweep | None = None):
+                 sweep_split: SplitSweep | None = None, target_sigma_mm: dict | None = None):
         self.config, self.calib = config, calib
         self.registration_problem = registration_problem
         # the predicted error: the registration's covariance, the clock of the motion model, the
@@ -241,6 +243,7 @@ class DynamicGuidance:
         self.T_registration = np.asarray(world_T_mri, float).copy()
         self.levels = list(targets) if targets else []
         self.targets = np.array(list(targets.values())) if targets else np.zeros((0, 3))
+        self.target_var = np.array([float((target_sigma_mm or {}).get(lv, 0.0)) ** 2 for lv in self.levels])
         self.plausibility = FramePlausibility(skin, self.face, config.integrity)
         self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
@@ -403,6 +406,7 @@ class DynamicGuidance:
         C = np.full((K, 3, 3), np.nan)
         C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,
                                         self.config.error_model, self.marker_sigma_mm, in_plane)
+        C[near] += self.target_var[near, None, None] * np.eye(3)  # e.g. the deformation's own move
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
         # see lateral motion, so the drift the filter has observed (its displacement at the pivot
         # since the registration, per second) is assumed to go on unseen along this frame's normal
@@ -721,13 +725,18 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             pivot = np.array(list(landmarks.interspinous_targets.values())).mean(0)
             split = split_sweep([e.points_world for e in edges], ds.image_time_s[reg_rows], visible[0],
                                 visible[1], reg.world_T_mri, pivot, max_corr_mm=config.icp.max_corr_mm)
+        # a deformation found from a one-way sweep may be the patient's motion during it, not a
+        # posture change: each target's move is then part of its error
+        target_sigma = (per_vertebra["correction_mm"] if per_vertebra and per_vertebra["applied"]
+                        and config.error_model.deformation_sigma else None)
         guide = DynamicGuidance(reg.world_T_mri, *guide_fit, guide_mesh, skin,
                                 guide_targets, calib, config,
                                 registration_frames=len(reg_usable), tracking=tracking.guard,
                                 registration_problem=integrity["problem"],
                                 t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
                                 marker_sigma_mm=None if tracking.distance_noise_mm is None
-                                else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split)
+                                else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split,
+                                target_sigma_mm=target_sigma)
         n = len(dyn_rows)
         log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1])
         it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)

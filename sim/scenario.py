@@ -95,6 +95,9 @@ SPEC: dict[str, Key] = {
     # protocol
     "protocol.frame_rate_hz": Key(0.5, NUM, "screen capture rate, frames/s (thesis: 0.5)", lo=0.01, hi=120),
     "protocol.registration_sweep": Key(True, bool, "run the horizontal registration sweep L1 -> L5"),
+    "protocol.registration_return": Key(False, bool, "the registration sweep goes back up to L1 after L5 (each "
+                                        "level seen twice: patient drift during it moves the registration "
+                                        "instead of turning it, and shows as the passes' difference)"),
     "protocol.landmark_captures": Key(["L1", "L2", "L3", "L4"], list, "levels with a landmark capture (thesis: L1-L4); [] = none"),
     "protocol.dynamic_frames": Key(44, int, "frames of the vertical dynamic sweep (thesis: 44)", lo=0, hi=10000),
     "protocol.dynamic_transverse_every": Key(0, int, "every N-th dynamic frame transverse (probe across the "

@@ -84,7 +84,8 @@ def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Tra
     if p["registration_sweep"]:
         levels = [lv for lv in p["landmark_captures"] if lv in phantom.landmarks.alignment_centres]
         parts.append(registration_sweep(phantom, frame_rate_hz=p["frame_rate_hz"], landmark_levels=levels,
-                                        dwell_frames=2, seed=seeds["registration_sweep"]))
+                                        dwell_frames=2, seed=seeds["registration_sweep"],
+                                        return_pass=p["registration_return"]))
     if p["dynamic_frames"] > 0:
         parts.append(dynamic_sweep(phantom, n_frames=p["dynamic_frames"], frame_rate_hz=p["frame_rate_hz"],
                                    seed=seeds["dynamic_sweep"], transverse_every=p["dynamic_transverse_every"]))

@@ -424,6 +424,7 @@ def registration_sweep(
     footprint_mm: tuple[float, float] = DEFAULT_FOOTPRINT_MM,
     t_start_s: float = 0.0,
     seed: int | None = 0,
+    return_pass: bool = False,
 ) -> Trajectory:
     """The horizontal registration sweep from L1 to L5 with landmark captures over L1-L4.
 
@@ -466,6 +467,12 @@ def registration_sweep(
         Time of the first frame, s.
     seed : int, optional
         Root seed of the hand's random draws (``None`` = fresh entropy, recorded).
+    return_pass : bool
+        After the caudal end, sweep back cranially at the same speed to the start (no landmark
+        stops; tagged ``"sweep"``). Every level is then seen twice, at times whose mean is the
+        same for all of them, so that a patient drifting during the sweep moves the
+        registration instead of turning it, and the sweep's halves (the two passes) differ by the
+        drift itself (:func:`lpguide.registration.repeatability.split_sweep`).
 
     Returns
     -------
@@ -521,6 +528,12 @@ def registration_sweep(
             xs.append(None if target_x is None else float(target_x))
             tags.append(tag)
         z_here = float(target_z)
+    if return_pass:  # back up to the start at the same speed, without stops
+        n_back = max(int(math.ceil((z_top - z_here) / ds - 1e-9)), 1)
+        for k in range(1, n_back + 1):
+            zs.append(min(z_here + k * ds, z_top))
+            xs.append(None)
+            tags.append("sweep")
     z_arr = np.asarray(zs)
     x_arr = np.array([mid_x(z) if x is None else x for x, z in zip(xs, zs)], dtype=float)
     n = len(z_arr)
@@ -533,6 +546,7 @@ def registration_sweep(
                            footprint_mm)
     params = {
         "kind": "registration_sweep",
+        "return_pass": bool(return_pass),
         "phantom": phantom.name,
         "speed_mm_s": speed_mm_s,
         "frame_rate_hz": frame_rate_hz,

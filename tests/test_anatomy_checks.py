@@ -363,13 +363,21 @@ def test_the_sweep_travel_is_that_of_the_probe_face(plaus):
     assert r.ok and r.details["cranial_angle_deg"] == 0.0
 
 
-def test_the_first_and_last_frames_set_the_travel(plaus):
-    """The travel is from the first to the last frame, whatever the frames in between do."""
+def test_the_travel_is_from_the_first_frame_to_the_farthest(plaus):
+    """The travel is from the first frame to the one farthest from it, whatever the frames in
+    between do; a sweep that comes back (L1 -> L5 -> L1) counts by its way out."""
     decl = {"from": "L1", "to": "L5"}
     poses = np.stack([probe(20.0), probe(60.0), probe(-60.0), probe(-20.0)])
     assert check_registration(np.eye(4), poses, plaus, landmarks_mri=MRI_LM, sweep=decl).ok
-    poses = np.stack([probe(20.0), probe(-60.0), probe(60.0), probe(40.0)])
-    assert not check_registration(np.eye(4), poses, plaus, landmarks_mri=MRI_LM, sweep=decl).ok
+    poses = np.stack([probe(-20.0), probe(-60.0), probe(60.0), probe(40.0)])  # farthest: 60, cranial
+    r = check_registration(np.eye(4), poses, plaus, landmarks_mri=MRI_LM, sweep=decl)
+    assert not r.ok and r.details["cranial_angle_deg"] == 180.0
+    there_and_back = np.stack([probe(z) for z in (60.0, 0.0, -60.0, 0.0, 58.0)])
+    r = check_registration(np.eye(4), there_and_back, plaus, landmarks_mri=MRI_LM, sweep=decl)
+    assert r.ok and r.details["cranial_angle_deg"] == 0.0
+    back_and_there = np.stack([probe(z) for z in (-60.0, 0.0, 60.0, 0.0, -58.0)])  # L5 -> L1 -> L5
+    r = check_registration(np.eye(4), back_and_there, plaus, landmarks_mri=MRI_LM, sweep=decl)
+    assert not r.ok and r.details["cranial_angle_deg"] == 180.0
 
 
 @pytest.mark.parametrize("decl, lm, n", [

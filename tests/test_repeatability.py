@@ -69,3 +69,34 @@ def test_the_filter_takes_the_measured_prior_and_rate(sweep):
     c = Local6DofConfig()
     q = Local6DofTracker.process_covariance(c, 10.0, rate)
     assert q[3, 3] == pytest.approx(0.4) and q[0, 0] == pytest.approx(np.radians(c.process_deg_per_sqrt_s) ** 2 * 10)
+
+
+def _drift(v_mm_s, dt_s=2.0):
+    """The patient moving at a constant world velocity: frame k taken k * dt_s into it."""
+    return lambda k: make_transform(t=np.asarray(v_mm_s, float) * dt_s * k)
+
+
+def test_a_one_way_sweep_does_not_see_a_steady_drift_across_it(sweep):
+    """A steady lateral drift during a one-way cranio-caudal sweep shears the spine: each half
+    takes it for a turn, their translations hardly differ, and the split gives no velocity."""
+    lateral = WORLD_T_MRI[:3, :3] @ np.array([1.0, 0.0, 0.0])
+    s = split_sweep(_world(sweep["frames"], _drift(0.05 * lateral)), sweep["times"], *sweep["surface"],
+                    WORLD_T_MRI, sweep["pivot"])
+    assert not s.revisits and s.velocity is None
+    assert s.span_mm > 0.4 * s.length_mm
+    assert abs(s.delta[3:] @ lateral) < 0.5 * 0.05 * s.seconds_apart  # most of the 1.2 mm unseen
+
+
+def test_a_sweep_that_comes_back_measures_the_drift_velocity(sweep):
+    """Down the spine and back up: the halves are the two passes over the same levels, and their
+    difference over their time apart is the patient's velocity (here 3 mm/min laterally)."""
+    frames = list(sweep["frames"]) + list(sweep["frames"])[::-1]
+    times = 2.0 * np.arange(len(frames))
+    lateral = WORLD_T_MRI[:3, :3] @ np.array([1.0, 0.0, 0.0])
+    v = 0.05 * lateral
+    s = split_sweep(_world(frames, _drift(v)), times, *sweep["surface"], WORLD_T_MRI, sweep["pivot"])
+    assert s.revisits and s.span_mm < 0.1 * s.length_mm
+    assert s.velocity == pytest.approx(v, abs=0.01)
+    still = split_sweep(_world(frames), times, *sweep["surface"], WORLD_T_MRI, sweep["pivot"])
+    assert still.revisits and np.linalg.norm(still.velocity) < 0.01
+    assert s.to_dict()["revisits"] is True

@@ -70,6 +70,26 @@ def test_registration_sweep_horizontal_cranio_caudal(phantom, reg):
     assert step.max() < 4.0 + 1.5  # 2 mm/s at 0.5 Hz, plus tremor
 
 
+def test_registration_sweep_can_come_back(phantom, reg):
+    """With ``return_pass`` the sweep is the same way down, then back up to the start at the same
+    speed without stops: every level seen twice, the times of its two visits averaging alike."""
+    back = registration_sweep(phantom, seed=1, return_pass=True)
+    n = len(reg.times_s)
+    np.testing.assert_allclose(back.poses[:n, :3, 3], reg.poses[:n, :3, 3], atol=3.0)  # tremor redrawn
+    assert back.tags[:n] == reg.tags and set(back.tags[n:]) == {"sweep"}
+    z_nominal = back.params["nominal_centres_xz_mm"][:, 1]
+    up = np.diff(z_nominal[n - 1:])
+    assert np.all(up > 0) and up.max() <= 4.0 + 1e-9  # 2 mm/s at 0.5 Hz, the last step shortened
+    assert z_nominal[-1] == pytest.approx(z_nominal[0])
+    assert np.allclose(np.diff(back.times_s), 2.0) and back.params["return_pass"] is True
+    # a level (L3's spinous tip) passed on the way down and on the way up, symmetric about the turn
+    z3 = phantom.landmarks.spinous_tips["L3"][2]
+    down = int(np.argmin(np.abs(z_nominal[:n] - z3)))
+    upi = n + int(np.argmin(np.abs(z_nominal[n:] - z3)))
+    turn = back.times_s[n - 1]
+    assert abs((back.times_s[down] + back.times_s[upi]) / 2 - turn) < 12.0  # the dwell frames skew it
+
+
 def test_dynamic_sweep_vertical_over_targets(phantom, dyn):
     """The dynamic sweep has 44 'dynamic' frames, array along the spine, over L2/L3-L4/L5."""
     assert len(dyn) == 44 and set(dyn.tags) == {"dynamic"}

@@ -15,7 +15,8 @@ tracked probe, never at the registration's fitness or RMSE:
 - **cranial direction**: the labelled landmark captures (L1 cranial of L4, ...) must run along the
   registered MRI's spine the same way, within ``max_cranial_angle_deg``; without two captures, the
   registration sweep's declared direction (``protocol.registration_sweep`` in ``session.json``,
-  e.g. from L1 to L5) against the probe's travel.
+  e.g. from L1 to L5) against the probe's travel (from its start to where it went farthest, so a
+  sweep that comes back counts by its way out).
 
 :func:`check_registration` applies them to the registration sweep (the median over its frames,
 so that one odd frame does not decide); :class:`FramePlausibility` applies the first two to every
@@ -138,7 +139,10 @@ def _cranial(world_T_mri: np.ndarray, landmarks_us: Mapping | None, landmarks_mr
     if sweep and landmarks_mri and sweep.get("from") in landmarks_mri and sweep.get("to") in landmarks_mri \
             and len(faces_world) >= 2:
         a, b = sweep["from"], sweep["to"]
-        travel = faces_world[-1] - faces_world[0]
+        # from the start to where the probe went farthest: the end of a one-way sweep, the turn of
+        # one that comes back
+        far = int(np.argmax(np.linalg.norm(faces_world - faces_world[0], axis=1)))
+        travel = faces_world[far] - faces_world[0]
         model = R @ (np.asarray(landmarks_mri[b], float) - np.asarray(landmarks_mri[a], float))
         return _angle_deg(travel, model), f"the registration sweep from {a} to {b}"
     return None, ""

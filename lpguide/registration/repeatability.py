@@ -15,12 +15,14 @@ registration's error, so ``diag(delta**2)`` joins the registration's prior covar
 standard deviation per component), and ``delta**2 / seconds_apart`` is the least random-walk
 rate the filter's motion model allows for.
 
-What it cannot see: a steady drift *across* the sweep's direction (lateral or antero-posterior)
-shears the cloud of a cranio-caudal sweep into a spine that is turned, which both halves and the
-whole fit take for a real yaw or pitch. Only the motion model covers that (by default a patient
-lying still); under a patient who keeps drifting the yaw error it leaves is larger than the
-bound says (the closing note of issue 11 gives the figures). A half with too few points gives no
-measure (``None``).
+What a one-way sweep cannot see: a steady drift *across* the sweep's direction (lateral or
+antero-posterior) shears the cloud of a cranio-caudal sweep into a spine that is turned, which
+both halves and the whole fit take for a real yaw or pitch (time and place along the spine go
+together). A sweep that comes back over the same levels (``protocol.registration_return`` in the
+twin) separates them: its halves are its two passes, each over the whole spine, so they differ
+by the drift itself, and ``delta / seconds_apart`` is the patient's velocity during the sweep in
+every direction (:attr:`SplitSweep.revisits`, :attr:`SplitSweep.velocity`). A half with too few
+points gives no measure (``None``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ class SplitSweep:
         pivot, then the pivot's translation (mm, ``world``).
     seconds_apart : the halves' mean frame times apart, s.
     points : (first, second) points in each half.
+    span_mm : how far apart the halves' point clouds are centred, mm (``world``).
+    length_mm : the whole sweep's extent along the line through the halves' centres (or its
+        longest axis), mm.
     """
 
     world_T_mri_first: np.ndarray
@@ -55,6 +60,22 @@ class SplitSweep:
     delta: np.ndarray
     seconds_apart: float
     points: tuple[int, int]
+    span_mm: float = float("nan")
+    length_mm: float = float("nan")
+
+    @property
+    def revisits(self) -> bool:
+        """The halves cover the same stretch of spine (centred within a quarter of the sweep's
+        length of each other): a sweep that came back, whose halves differ by the motion."""
+        return bool(self.span_mm <= 0.25 * self.length_mm)
+
+    @property
+    def velocity(self) -> np.ndarray | None:
+        """(3,) the pivot's velocity during the sweep, mm/s (``world``), when the halves revisit;
+        None for a one-way sweep (its halves' difference is not a velocity)."""
+        if not self.revisits or not self.seconds_apart > 0:
+            return None
+        return np.asarray(self.delta[3:], float) / self.seconds_apart
 
     @property
     def covariance(self) -> np.ndarray:
@@ -64,7 +85,9 @@ class SplitSweep:
     def to_dict(self) -> dict:
         return {"rotation_deg": np.round(np.degrees(self.delta[:3]), 3).tolist(),
                 "translation_mm": np.round(self.delta[3:], 3).tolist(),
-                "seconds_apart": round(self.seconds_apart, 2), "points": list(self.points)}
+                "seconds_apart": round(self.seconds_apart, 2), "points": list(self.points),
+                "span_mm": round(self.span_mm, 2), "length_mm": round(self.length_mm, 2),
+                "revisits": self.revisits}
 
 
 def split_sweep(points_by_frame: Sequence[np.ndarray], times_s: Sequence[float], mri_points: np.ndarray,
@@ -98,4 +121,11 @@ def split_sweep(points_by_frame: Sequence[np.ndarray], times_s: Sequence[float],
     omega = Rotation.from_matrix(rel[:3, :3]).as_rotvec()
     dt = float(np.mean(t[halves[1]]) - np.mean(t[halves[0]]))
     delta = np.concatenate([omega, (apply(fits[1], pivot) - apply(fits[0], pivot))[0]])
-    return SplitSweep(fits[0], fits[1], delta, dt, (len(clouds[0]), len(clouds[1])))
+    centres = [c.mean(0) for c in clouds]
+    span = centres[1] - centres[0]
+    allp = np.vstack(clouds)
+    axis = span / np.linalg.norm(span) if np.linalg.norm(span) > 1e-6 else \
+        np.linalg.svd(allp - allp.mean(0), full_matrices=False)[2][0]
+    along = allp @ axis
+    return SplitSweep(fits[0], fits[1], delta, dt, (len(clouds[0]), len(clouds[1])),
+                      float(np.linalg.norm(span)), float(np.ptp(along)))
