@@ -37,6 +37,7 @@ tracking:
 protocol:
   frame_rate_hz: 0.5  # screen capture rate, frames/s (thesis: 0.5)
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
+  registration_return: false  # the registration sweep goes back up to L1 after L5 (each level seen twice: patient drift during it moves the registration instead of turning it, and shows as the passes' difference)
   landmark_captures: [L1, L2, L3, L4]  # levels with a landmark capture (thesis: L1-L4); [] = none
   dynamic_frames: 44  # frames of the vertical dynamic sweep (thesis: 44)
   dynamic_transverse_every: 0  # every N-th dynamic frame transverse (probe across the spine, re-observing lateral motion; experimental, see the README's safety matrix); 0 = all sagittal
@@ -112,6 +113,7 @@ pipeline:
     jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound in every direction (0: not added)
     erode: true  # draw only the paths that stay clear of bone under the predicted error
     split_sweep: true  # register the sweep's halves on their own: their difference joins the registration's prior and sets the least motion rate the filter allows for
+    deformation_sigma: true  # when the guidance draws with the MRI deformed per vertebra, each target's move from the rigid registration counts as one standard deviation of its error (from a one-way sweep, patient motion during it deforms a rigid spine just as a posture change does)
   gate:
     min_fitness: 0.5  # registration fitness (inlier fraction) below this withholds
     max_rmse_mm: 2.0  # registration inlier RMSE above this withholds, mm

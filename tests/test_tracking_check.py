@@ -172,3 +172,27 @@ def test_per_frame_api_withholds_a_faulty_pose_and_leaves_the_estimate():
     np.testing.assert_array_equal(f.world_T_mri_frame, np.eye(4))
     late = guide.frame_markers(img, m, None, 14.0, 13.5)
     assert late.reason.startswith("tracking fault: pose 500 ms older")
+
+
+def test_a_targets_own_sigma_joins_its_predicted_error():
+    """A level given an extra error (e.g. the per-vertebra deformation's move) gets exactly that
+    variance added on every axis of its predicted covariance; the other levels do not."""
+    import trimesh
+
+    from lpguide.pipeline import DynamicGuidance, PipelineConfig
+
+    bone = trimesh.creation.box((40, 20, 40))
+    skin = trimesh.creation.box((200, 1, 200))
+    wTi = poses(1)[0]
+    # two targets 30 mm down the beam, in the image plane
+    targets = {lv: (wTi @ np.array([x, 30.0, 0.0, 1.0]))[:3] for lv, x in (("L3/L4", 15.0), ("L4/L5", 25.0))}
+    cfg = PipelineConfig(local_optimisation="off")
+    out = []
+    for sigma in (None, {"L3/L4": 1.5}):
+        guide = DynamicGuidance(np.eye(4), 0.9, 1.0, bone, skin, targets, CAL, cfg, t_registration_s=0.0,
+                                target_sigma_mm=sigma)
+        out.append(guide.predicted_errors(np.eye(4), wTi, 1.0, False))
+    (b0, C0, _), (b1, C1, _) = out
+    np.testing.assert_allclose(C1[0] - C0[0], 1.5**2 * np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(C1[1], C0[1])
+    assert b1[0] > b0[0] + 2.0 and b1[1] == b0[1]
