@@ -411,3 +411,18 @@ def test_targets_moved_is_the_largest_displacement():
     P = np.array([[0.0, 0, 0], [100.0, 0, 0], [10.0, 0, 0]])
     assert targets_moved_mm(np.eye(4), b, P) == pytest.approx(200.0 * np.sin(np.radians(1.0)))
     assert targets_moved_mm(np.eye(4), b, np.zeros((0, 3))) == 0.0
+
+
+def test_the_cranial_direction_from_integer_lists_and_none_without_levels():
+    """Landmarks as JSON gives them (plain lists, here integers) measure the same angle; without
+    two captures or a declared sweep there is no angle and no source."""
+    from lpguide.integrity.anatomy import _cranial
+
+    faces = np.zeros((0, 3))
+    caps = {"L1": [0, 0, 60], "L4": [0, 0, -30]}
+    mri = {"L1": [0, 0, 60], "L4": [0, 0, -30]}
+    assert _cranial(np.eye(4), caps, mri, None, faces) == (0.0, "landmark captures L1 and L4")
+    turned = from_axis_angle([1, 0, 0], 90.0)
+    angle, _ = _cranial(turned, caps, mri, None, faces)
+    assert angle == pytest.approx(90.0)
+    assert _cranial(np.eye(4), {"L1": [0, 0, 60]}, mri, None, faces) == (None, "")

@@ -61,7 +61,7 @@ def _tilt_deg(beams: np.ndarray) -> np.ndarray:
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    a, b = np.asarray(a, float), np.asarray(b, float)
+    """Angle (deg) between two (3,) arrays; NaN when either is (nearly) zero."""
     na, nb = np.linalg.norm(a), np.linalg.norm(b)
     if na < 1e-9 or nb < 1e-9:
         return float("nan")
@@ -130,11 +130,11 @@ def _cranial(world_T_mri: np.ndarray, landmarks_us: Mapping | None, landmarks_mr
              sweep: Mapping | None, faces_world: np.ndarray) -> tuple[float | None, str]:
     """Angle (deg) between the captured (or swept) cranial direction and the registered one."""
     common = sorted(set(landmarks_us or {}) & set(landmarks_mri or {}), key=level_sort_key)
-    R = np.asarray(world_T_mri, float)[:3, :3]
+    R = np.asarray(world_T_mri)[:3, :3]
     if len(common) >= 2:
         top, bottom = common[0], common[-1]  # cranial-most, caudal-most
-        captured = np.asarray(landmarks_us[top], float) - np.asarray(landmarks_us[bottom], float)
-        model = R @ (np.asarray(landmarks_mri[top], float) - np.asarray(landmarks_mri[bottom], float))
+        captured = np.subtract(landmarks_us[top], landmarks_us[bottom])
+        model = R @ np.subtract(landmarks_mri[top], landmarks_mri[bottom])
         return _angle_deg(captured, model), f"landmark captures {top} and {bottom}"
     if sweep and landmarks_mri and sweep.get("from") in landmarks_mri and sweep.get("to") in landmarks_mri \
             and len(faces_world) >= 2:
@@ -143,7 +143,7 @@ def _cranial(world_T_mri: np.ndarray, landmarks_us: Mapping | None, landmarks_mr
         # one that comes back
         far = int(np.argmax(np.linalg.norm(faces_world - faces_world[0], axis=1)))
         travel = faces_world[far] - faces_world[0]
-        model = R @ (np.asarray(landmarks_mri[b], float) - np.asarray(landmarks_mri[a], float))
+        model = R @ np.subtract(landmarks_mri[b], landmarks_mri[a])
         return _angle_deg(travel, model), f"the registration sweep from {a} to {b}"
     return None, ""
 
