@@ -45,20 +45,28 @@ def test_flexion_opens_the_interspinous_gaps(kyoto_coarse):
     assert flexed.skin is kyoto_coarse.skin
 
 
+def _flexed_sweep(phantom):
+    """The spine flexed 8 deg per level, its midline's visible bone as a sweep's cloud in a
+    world placed by ``W``, and the neutral MRI's visible surface: ``(flexed, W, us, pts, nrm)``."""
+    from lpguide.geometry.transforms import from_axis_angle, make_transform
+    from lpguide.registration import posterior_visible_cloud
+
+    flexed, _ = flexed_phantom(phantom, 8.0)
+    W = make_transform(from_axis_angle([0.2, 1.0, 0.1], 20.0)[:3, :3], [50.0, -30.0, 800.0])
+    seen, _ = posterior_visible_cloud(flexed.bone_mesh(), spacing_mm=1.0)
+    mid = np.mean([p[0] for p in phantom.landmarks.spinous_tips.values()])
+    us = apply(W, seen[np.abs(seen[:, 0] - mid) < 25]) + np.random.default_rng(0).normal(0, 0.2, (1, 3))
+    pts, nrm = posterior_visible_cloud(phantom.bone_mesh(), spacing_mm=1.0)
+    return flexed, W, us, pts, nrm
+
+
 def test_per_vertebra_registration_follows_the_flexed_spine(kyoto_coarse):
     """The sweep sees the spine flexed 8 deg per level; the rigid registration (right at L3)
     misses the outer levels by millimetres, the per-vertebra refinement brings every target
     back under 1 mm, and the targets farthest from L3 gain the most."""
-    from lpguide.geometry.transforms import from_axis_angle, make_transform
-    from lpguide.registration import posterior_visible_cloud
     from lpguide.registration.per_vertebra import register_per_vertebra
 
-    flexed, _ = flexed_phantom(kyoto_coarse, 8.0)
-    W = make_transform(from_axis_angle([0.2, 1.0, 0.1], 20.0)[:3, :3], [50.0, -30.0, 800.0])
-    seen, _ = posterior_visible_cloud(flexed.bone_mesh(), spacing_mm=1.0)
-    mid = np.mean([p[0] for p in kyoto_coarse.landmarks.spinous_tips.values()])
-    us = apply(W, seen[np.abs(seen[:, 0] - mid) < 25]) + np.random.default_rng(0).normal(0, 0.2, (1, 3))
-    pts, nrm = posterior_visible_cloud(kyoto_coarse.bone_mesh(), spacing_mm=1.0)
+    flexed, W, us, pts, nrm = _flexed_sweep(kyoto_coarse)
     lm, true = kyoto_coarse.landmarks, flexed.landmarks
     pv = register_per_vertebra(us, pts, nrm, W, lm.alignment_centres, lm.interspinous_targets)
     rigid, per_v = {}, {}
@@ -85,17 +93,11 @@ def test_the_deformed_model_fits_the_flexed_sweep_better_than_the_rigid(kyoto_co
     """What the gate checks under flexion: the fit of the model the guidance draws with. The
     rigid registration of a flexed sweep leaves much of it unexplained; the MRI deformed per
     vertebra explains nearly all of it, with a smaller RMSE."""
-    from lpguide.geometry.transforms import from_axis_angle, make_transform
     from lpguide.registration import posterior_visible_cloud
     from lpguide.registration.icp import fit_quality
     from lpguide.registration.per_vertebra import register_per_vertebra
 
-    flexed, _ = flexed_phantom(kyoto_coarse, 8.0)
-    W = make_transform(from_axis_angle([0.2, 1.0, 0.1], 20.0)[:3, :3], [50.0, -30.0, 800.0])
-    seen, _ = posterior_visible_cloud(flexed.bone_mesh(), spacing_mm=1.0)
-    mid = np.mean([p[0] for p in kyoto_coarse.landmarks.spinous_tips.values()])
-    us = apply(W, seen[np.abs(seen[:, 0] - mid) < 25]) + np.random.default_rng(0).normal(0, 0.2, (1, 3))
-    pts, nrm = posterior_visible_cloud(kyoto_coarse.bone_mesh(), spacing_mm=1.0)
+    flexed, W, us, pts, nrm = _flexed_sweep(kyoto_coarse)
     lm = kyoto_coarse.landmarks
     pv = register_per_vertebra(us, pts, nrm, W, lm.alignment_centres, lm.interspinous_targets)
     rigid = fit_quality(us, pts, W, 3.0)
