@@ -255,7 +255,8 @@ def test_gate_fitness_rmse_and_missing_registration():
 
 def test_gate_frame_only_problem_withholds_one_frame_without_reverifying():
     """A frame too uncertain to show is withheld alone: the next good frame is shown at once, and
-    during the verification such a frame neither counts nor restarts the count; a distrust does."""
+    during the verification such a frame counts (its checks passed) without being shown and does
+    not restart the count; a distrust does."""
     gate = GuidanceGate(GateThresholds(recover_frames=3))
     (status, _), t = _feed(gate, 3, 0.0)
     assert status == "valid"
@@ -266,9 +267,10 @@ def test_gate_frame_only_problem_withholds_one_frame_without_reverifying():
     status, _ = gate.update(t, np.eye(4), 0.9, 1.0, True, local_problem="lost")  # a distrust
     (status, reason), t = _feed(gate, 1, t + 0.1)
     assert status == "withheld" and "1/3" in reason
-    gate.update(t, np.eye(4), 0.9, 1.0, True, frame_problem="too uncertain")
+    assert gate.update(t, np.eye(4), 0.9, 1.0, True, frame_problem="too uncertain") == (
+        "withheld", "too uncertain")  # counted (2/3), not shown
     (status, reason), t = _feed(gate, 1, t + 0.1)
-    assert status == "withheld" and "2/3" in reason  # neither counted nor restarted
+    assert (status, reason) == ("valid", "")  # the third, not restarted
     gate.update(t, np.eye(4), 0.9, 1.0, True, local_problem="lost", frame_problem="too uncertain")
     assert gate.reason == "lost"  # the distrust is the reason given
     (status, reason), t = _feed(gate, 1, t + 0.1)
