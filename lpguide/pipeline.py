@@ -240,6 +240,8 @@ class DynamicGuidance:
         self.process_rate = process_rate
         self.marker_sigma_mm = float(config.error_model.marker_sigma_mm or marker_sigma_mm or 0.2)
         self.face = face_image_mm(calib)
+        # the image's field of view in the plane, mm
+        self.extent_mm = np.asarray(calib.image_size_px, float) * np.asarray(calib.pixel_spacing_mm, float)
         self.T_registration = np.asarray(world_T_mri, float).copy()
         self.levels = list(targets) if targets else []
         self.targets = np.array(list(targets.values())) if targets else np.zeros((0, 3))
@@ -389,8 +391,8 @@ class DynamicGuidance:
         K = len(self.targets)
         if not K:
             return np.zeros(0), np.zeros((0, 3, 3)), -1
-        extent = np.asarray(self.calib.image_size_px, float) * np.asarray(self.calib.pixel_spacing_mm, float)
-        k = nearest_target(apply(invert(wTi) @ T_frame, self.targets), extent)
+        q = apply(invert(wTi) @ T_frame, self.targets)  # the targets in this image's frame
+        k = nearest_target(q, self.extent_mm)
         if self.tracker is not None:
             P, pivot = self.tracker.P, self.tracker.pivot_world
         else:
@@ -400,8 +402,7 @@ class DynamicGuidance:
                 self.config.tracker, t_s - self.t_registration, self.process_rate)
             pivot = self.pivot_world
         # the levels whose region can reach this image: the others are not drawn, and get no bound
-        q = apply(invert(wTi) @ T_frame, self.targets)
-        near = np.flatnonzero(distance_to_view(q, extent) <= self._reach_mm)
+        near = np.flatnonzero(distance_to_view(q, self.extent_mm) <= self._reach_mm)
         near = np.union1d(near, [k]).astype(int)
         C = np.full((K, 3, 3), np.nan)
         C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,

@@ -100,3 +100,4 @@ def test_a_sweep_that_comes_back_measures_the_drift_velocity(sweep):
     still = split_sweep(_world(frames), times, *sweep["surface"], WORLD_T_MRI, sweep["pivot"])
     assert still.revisits and np.linalg.norm(still.velocity) < 0.01
     assert s.to_dict()["revisits"] is True
+    assert s.to_dict()["velocity_mm_s"] == pytest.approx(v, abs=0.01)  # in registration.json

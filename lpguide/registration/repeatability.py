@@ -87,7 +87,8 @@ class SplitSweep:
                 "translation_mm": np.round(self.delta[3:], 3).tolist(),
                 "seconds_apart": round(self.seconds_apart, 2), "points": list(self.points),
                 "span_mm": round(self.span_mm, 2), "length_mm": round(self.length_mm, 2),
-                "revisits": self.revisits}
+                "revisits": self.revisits,
+                "velocity_mm_s": None if self.velocity is None else np.round(self.velocity, 4).tolist()}
 
 
 def split_sweep(points_by_frame: Sequence[np.ndarray], times_s: Sequence[float], mri_points: np.ndarray,
