@@ -374,17 +374,9 @@ def load_pipeline_config(path, overrides: Mapping[str, Any] | None = None) -> Pi
         else:
             d = raw
         where = f"{path}: pipeline"
-        d = _undot({**_deep_copy(d), **dotted}, where)
-    for key, value in (overrides or {}).items():
-        if value is None:
-            continue
-        *head, last = key.split(".")
-        node = d
-        for h in head:
-            node = node.setdefault(h, {})
-            if not isinstance(node, dict):
-                raise UsageError(f"{where}.{h}: expected a mapping of settings")
-        node[last] = value
+        d = {**d, **dotted}  # _undot below builds new mappings: the file's are not changed
+    # the overrides last, so that they win
+    d = _undot({**d, **{k: v for k, v in (overrides or {}).items() if v is not None}}, where)
     return PipelineConfig.from_dict(d, where)
 
 
@@ -408,5 +400,3 @@ def _undot(d: Mapping, where: str) -> dict:
     return out
 
 
-def _deep_copy(d: Mapping) -> dict:
-    return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in d.items()}
