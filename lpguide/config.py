@@ -91,7 +91,9 @@ class ErrorModel:
         None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
         lo=0.001, hi=50)
     jitter_frames: int = setting(8, "frames over which the drawn estimate's frame-to-frame jitter is "
-                                    "measured and added to the bound in every direction (0: not added)",
+                                    "measured and added to the bound: along the frame's normal as the "
+                                    "frames that saw that direction measured it (else the largest jitter), "
+                                    "in its plane only when its in-plane refinement did not run (0: not added)",
                                  lo=0, hi=1000)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
     split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "
@@ -211,6 +213,11 @@ class TrackingLimits:
     clock_slack_ms: float = setting(2.0, "clock jitter allowed on both sides, ms", lo=0, hi=1e4)
     max_scale_error: float = setting(0.2, "a cuff this fraction larger or smaller than the calibration's "
                                           "is a units error", lo=0.001, hi=10)
+    max_reference_step_mm: float = setting(
+        3.0, "the patient reference moving farther between two frames (at the targets) withholds and "
+             "counts the move as error: it was bumped, or the patient moved, mm", lo=0.01, hi=1000)
+    max_reference_step_deg: float = setting(2.0, "the same for its rotation between two frames, deg",
+                                            lo=0.01, hi=180)
 
     def __post_init__(self) -> None:
         check_settings(self, "pipeline.tracking")

@@ -10,6 +10,7 @@ import lpguide
 from lpguide.calibration import world_T_probetip
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
+from lpguide.integrity.reference import patient_reference, probe_only
 from lpguide.io_utils import check_output_file
 from lpguide.plus.sequence import write_plus_sequence, written_by_lpguide
 from lpguide.session import bmode_image, session_calibration, session_layout
@@ -23,7 +24,9 @@ def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
     Per frame: the B-mode image (cropped from the screen with the session's layout when the frames
     are screen captures), ``ProbeToTrackerTransform`` (``world_T_probetip`` from the markers and
     the session's calibration; INVALID when a marker is occluded), ``ImageToProbeTransform`` (the
-    calibration with its mm/px scaling, as PLUS stores it) and ``ImageToTrackerTransform``.
+    calibration with its mm/px scaling, as PLUS stores it) and ``ImageToTrackerTransform``; with a
+    patient reference also ``ReferenceToTrackerTransform``, ``ProbeToReferenceTransform`` and
+    ``ImageToReferenceTransform`` (INVALID where the reference is unusable).
 
     ``out`` is checked before anything is read: an existing file is replaced only when lpguide
     wrote it (its header's ``lpguideWriter`` field); the file appears complete or not at all.
@@ -32,7 +35,9 @@ def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
     if not out.name.lower().endswith(SUFFIXES):
         raise InputError(out, f"a PLUS sequence file must end in {', '.join(SUFFIXES)}")
     check_output_file(out, inputs=[dataset], owned=written_by_lpguide)
-    ds = open_dataset(dataset)
+    full = open_dataset(dataset)
+    reference = patient_reference(full)
+    ds = probe_only(full)  # the cuff's markers, in world
     if len(ds) == 0:
         raise InputError(ds.path, "dataset holds no frames")
     calib = session_calibration(ds)
@@ -48,6 +53,14 @@ def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
         "ImageToProbe": np.broadcast_to(probe_T_image, (len(ds), 4, 4)).copy(),
         "ImageToTracker": tracker_T_probe @ probe_T_image,
     }
+    if reference is not None:  # PLUS's way: everything also relative to the patient's reference
+        tracker_T_ref = reference.world_T_reference  # NaN where the reference is unusable
+        transforms["ReferenceToTracker"] = tracker_T_ref
+        ok = np.isfinite(tracker_T_ref).all(axis=(1, 2))
+        ref_T_tracker = np.full_like(tracker_T_ref, np.nan)
+        ref_T_tracker[ok] = np.linalg.inv(tracker_T_ref[ok])
+        transforms["ProbeToReference"] = ref_T_tracker @ tracker_T_probe
+        transforms["ImageToReference"] = transforms["ProbeToReference"] @ probe_T_image
     write_plus_sequence(out, images, ds.image_time_s, transforms, orientation="MF",
                         writer_tag=f"lpguide {lpguide.__version__} export-plus")
     invalid = int(np.isnan(tracker_T_probe).any(axis=(1, 2)).sum())

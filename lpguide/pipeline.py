@@ -68,8 +68,9 @@ from lpguide.integrity.anatomy import (
     face_image_mm,
     targets_moved_mm,
 )
-from lpguide.integrity.bound import predicted_covariances, quantile_norm
+from lpguide.integrity.bound import predicted_covariances, quantile_norm, reference_covariance
 from lpguide.integrity.consistency import edge_consistency
+from lpguide.integrity.reference import REFERENCE, ReferenceGuard, patient_reference, reference_step
 from lpguide.integrity.tracking import (
     TrackingGuard,
     check_dataset_tracking,
@@ -181,6 +182,9 @@ class FrameGuidance:
     checks: dict | None = None  # the integrity measures of the frame (FRAME_CHECKS), NaN: not made
     level_bounds: np.ndarray | None = None  # (K,) each level's predicted 95 % bound (DynamicGuidance.levels), mm
     drawn_levels: np.ndarray | None = None  # (K,) bool: the level's region was drawn
+    # the patient reference's pose in world (None: no reference, the estimates are in world;
+    # else every transform above is in the reference's frame)
+    world_T_reference: np.ndarray | None = None
 
 
 class DynamicGuidance:
@@ -211,6 +215,10 @@ class DynamicGuidance:
         rate of the filter's model.
     target_sigma_mm : level -> an error of that target the models above do not know (mm, one
         standard deviation per axis): e.g. how far the per-vertebra deformation moved it.
+    reference : the patient reference's check (:class:`~lpguide.integrity.reference.ReferenceGuard`),
+        when the session has one: the probe is then tracked relative to it, ``world_T_mri`` is
+        ``reference_T_mri`` and every frame needs the reference's markers
+        (:meth:`frame_markers`).
 
     Every frame with a pose is checked against evidence the registration's fit does not give
     (:meth:`frame_checks`): the probe over the back and on the MRI skin under the frame's
@@ -223,8 +231,12 @@ class DynamicGuidance:
                  config: PipelineConfig, *, registration_frames: int | None = None,
                  tracking: TrackingGuard | None = None, registration_problem: str = "",
                  t_registration_s: float | None = None, marker_sigma_mm: float | None = None,
-                 sweep_split: SplitSweep | None = None, target_sigma_mm: dict | None = None):
+                 sweep_split: SplitSweep | None = None, target_sigma_mm: dict | None = None,
+                 reference: ReferenceGuard | None = None):
         self.config, self.calib = config, calib
+        self.reference = reference
+        self._reference_mm: np.ndarray | None = None  # this frame's reference markers, world
+        self._reference_last: np.ndarray | None = None  # the last frame's world_T_reference
         self.registration_problem = registration_problem
         # the predicted error: the registration's covariance, the clock of the motion model, the
         # tracker's noise (the setting, else as measured from the data, else 0.2 mm)
@@ -283,34 +295,79 @@ class DynamicGuidance:
     def state(self) -> tuple:
         """A copy of everything :meth:`frame` changes (estimate, filter, gate), for :meth:`restore`."""
         return (self._T.copy(), None if self.tracker is None else self.tracker.state(),
-                copy.deepcopy(self.gate), list(self._drawn_pivots), list(self._normals))
+                copy.deepcopy(self.gate), list(self._drawn_pivots), list(self._normals),
+                self._reference_last, self.P_registration.copy())
 
     def restore(self, state: tuple) -> None:
         """Go back to a :meth:`state` (e.g. to replay a frame with other settings)."""
-        T, tracker_state, gate, pivots, normals = state
+        T, tracker_state, gate, pivots, normals, ref_last, P_reg = state
         self._T, self.gate, self._drawn_pivots = T.copy(), copy.deepcopy(gate), list(pivots)
+        self._reference_last, self.P_registration = ref_last, P_reg.copy()
         self._normals = list(normals)
         if tracker_state is not None:
             self.tracker.restore(tracker_state)
 
     def frame_markers(self, img: np.ndarray, markers_mm: np.ndarray, occluded: np.ndarray | None,
-                      image_time_s: float, pose_time_s: float | None) -> FrameGuidance:
-        """One dynamic frame as the tracker gave it: ``markers_mm`` (3, 3) in ``world`` (NaN where
-        occluded), ``occluded`` (3,), the image's and the pose's times (s; pose None: no pose).
+                      image_time_s: float, pose_time_s: float | None, *,
+                      reference_mm: np.ndarray | None = None,
+                      reference_occluded: np.ndarray | None = None) -> FrameGuidance:
+        """One dynamic frame as the tracker gave it: ``markers_mm`` (3, 3) the cuff's markers in
+        ``world`` (NaN where occluded), ``occluded`` (3,), the image's and the pose's times (s;
+        pose None: no pose); with a patient reference, ``reference_mm`` (3, 3) its markers in
+        ``world`` and ``reference_occluded`` (3,).
 
-        The pose is checked first (cuff geometry, time offset, visibility); a frame that fails
-        is withheld with the reason and does not touch the estimate."""
+        The pose is checked first (cuff geometry, time offset, visibility; the reference's
+        markers); a frame that fails is withheld with the reason and does not touch the estimate."""
         if self.tracking is None:
             self.tracking = TrackingGuard.for_calibration(self.calib)
-        fault = self.tracking.check(markers_mm, occluded, image_time_s, pose_time_s)
-        wTi = None if fault else world_T_image(np.asarray(markers_mm, float), self.calib)
-        return self.frame(img, wTi, image_time_s, tracking_fault=fault)
+        markers = np.asarray(markers_mm, float)
+        fault, W = "", None
+        self._reference_mm = None
+        if self.reference is not None:
+            if reference_mm is None:
+                fault = f"no pose: {REFERENCE} not tracked in this frame"
+            else:
+                fault = self.reference.check(reference_mm, reference_occluded)
+            if not fault:
+                self._reference_mm = np.asarray(reference_mm, float).reshape(3, 3)
+                W = self.reference.world_T_reference(self._reference_mm)
+                markers = apply(invert(W), markers.reshape(3, 3))
+        fault = fault or self.tracking.check(markers, occluded, image_time_s, pose_time_s)
+        moved = "" if fault or W is None else self._reference_step(W)
+        wTi = None if fault else world_T_image(markers, self.calib)
+        f = self.frame(img, wTi, image_time_s, tracking_fault=fault, distrust=moved)
+        f.world_T_reference = W
+        return f
+
+    def _reference_step(self, W: np.ndarray) -> str:
+        """Whether the patient reference moved too far since the last frame (in world, at the
+        targets): then it was bumped, or the patient moved with it; either way the estimate
+        (in the reference's frame) may now be off by that move, which is added to its covariance
+        (the directions the next frames see settle again, the others stay uncertain), and the
+        guidance is verified again. Returns the problem, or ''."""
+        last, self._reference_last = self._reference_last, W
+        if last is None:
+            return ""
+        p = apply(last, apply(self.T, self.pivot_mri[None]))[0]  # the targets' centre in world
+        mm, deg = reference_step(last, W, p)
+        lim = self.config.tracking
+        if mm <= lim.max_reference_step_mm and deg <= lim.max_reference_step_deg:
+            return ""
+        extra = np.diag([np.radians(deg) ** 2] * 3 + [mm**2] * 3)
+        if self.tracker is not None:
+            self.tracker.P = self.tracker.P + extra
+        else:
+            self.P_registration = self.P_registration + extra
+        return (f"{REFERENCE} moved {mm:.1f} mm / {deg:.1f} deg since the last frame (limits "
+                f"{lim.max_reference_step_mm:g} mm / {lim.max_reference_step_deg:g} deg): bumped, or the "
+                "patient moved; verifying again")
 
     def frame(self, img: np.ndarray, world_T_image: np.ndarray | None, t_s: float, *,
-              tracking_fault: str = "") -> FrameGuidance:
+              tracking_fault: str = "", distrust: str = "") -> FrameGuidance:
         """One dynamic frame: ``img`` (H, W) gray B-mode, ``world_T_image`` its tracked pose,
         already checked (None: no usable pose, nothing is refined or drawn; ``tracking_fault``
-        says why), ``t_s`` its time (s)."""
+        says why), ``t_s`` its time (s); ``distrust``: a reason to verify the guidance again
+        (the frame is still used)."""
         cfg = self.config
         spacing = self.calib.pixel_spacing_mm
         t0 = time.perf_counter()
@@ -335,7 +392,7 @@ class DynamicGuidance:
                 updated = in_plane = lr.updated
         t2 = time.perf_counter()
         # guidance (Algorithm 2): the safe regions in this image plane, only when trusted
-        problem = tracking_fault or ("no pose" if wTi is None else "") or self.registration_problem
+        problem = tracking_fault or ("no pose" if wTi is None else "") or self.registration_problem or distrust
         if not problem and self.tracker is not None and self.tracker.lost:
             problem = "local refinement lost the registration (updates rejected)"
         checks, verified = dict.fromkeys(FRAME_CHECKS, np.nan), True
@@ -384,10 +441,11 @@ class DynamicGuidance:
 
         Each is :func:`lpguide.integrity.bound.predicted_bound`: the filter's covariance (or,
         without the filter, the registration's grown by the motion model since the registration),
-        this frame's tracking noise and the calibration's error; then, out of the plane, the drift
-        the filter has seen carried on for as long as no frame has seen this direction, and in
-        every direction the drawn estimate's recent frame-to-frame jitter. Call once per frame
-        (it keeps the frames' normals and drawn estimates)."""
+        this frame's tracking noise, the patient reference's noise (when there is one) and the
+        calibration's error; then, out of the plane, the drift the filter has seen carried on for
+        as long as no frame has seen this direction, and the drawn estimate's recent
+        frame-to-frame jitter (:meth:`_jitter_variances`). Call once per frame (it keeps the
+        frames' normals and drawn estimates)."""
         K = len(self.targets)
         if not K:
             return np.zeros(0), np.zeros((0, 3, 3)), -1
@@ -405,8 +463,14 @@ class DynamicGuidance:
         near = np.flatnonzero(distance_to_view(q, self.extent_mm) <= self._reach_mm)
         near = np.union1d(near, [k]).astype(int)
         C = np.full((K, 3, 3), np.nan)
+        extra = None
+        if self._reference_mm is not None:  # the reference's own marker noise, this frame
+            sigma = self.reference.marker_sigma_mm
+            extra = reference_covariance(self._reference_mm, wTi, apply(T_frame, self.targets[near]),
+                                         self.marker_sigma_mm if sigma is None else sigma)
         C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,
-                                        self.config.error_model, self.marker_sigma_mm, in_plane)
+                                        self.config.error_model, self.marker_sigma_mm, in_plane,
+                                        extra=extra)
         C[near] += self.target_var[near, None, None] * np.eye(3)  # e.g. the deformation's own move
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
         # see lateral motion, so the drift the filter has observed (its displacement at the pivot
@@ -422,18 +486,37 @@ class DynamicGuidance:
         self._normals = (self._normals + [(t_s, n_now)])[-200:]
         # what the models above do not know (breathing, a patient moving faster than the motion
         # model, a refinement that does not settle) shows as the drawn estimate jittering from
-        # frame to frame: its variance over the last frames is added in every direction (the
-        # unobserved ones are assumed to move as much as the observed)
+        # frame to frame over the last frames (:meth:`_jitter_variances`)
         m = self.config.error_model.jitter_frames
-        self._drawn_pivots = (self._drawn_pivots + [T_frame[:3, :3] @ self.pivot_mri + T_frame[:3, 3]])[-m:]
+        self._drawn_pivots = (self._drawn_pivots + [(T_frame[:3, :3] @ self.pivot_mri + T_frame[:3, 3], n_now)])[-m:]
         if m >= 2 and len(self._drawn_pivots) >= 3:
-            d = np.diff(np.array(self._drawn_pivots), axis=0)
-            # E|dp|^2 = 2 sigma^2 for a motion along one axis: counted in full on every axis,
-            # since the axis it moves along may be the one this frame cannot see
-            C = C + float(np.mean(np.sum(d**2, axis=1))) / 2.0 * np.eye(3)
+            var_xy, var_z = self._jitter_variances(n_now, in_plane)
+            C = C + np.diag([var_xy, var_xy, var_z])
         bounds = np.full(K, np.nan)
         bounds[near] = [quantile_norm(c) for c in C[near]]
         return bounds, C, k
+
+    def _jitter_variances(self, n_now: np.ndarray, in_plane: bool) -> tuple[float, float]:
+        """The drawn estimate's jitter over the last frames as error variances (mm^2): in this
+        frame's plane and along its normal ``n_now``.
+
+        Along the normal: the frames that had that direction in their plane (a transverse frame
+        for a sagittal one) placed the estimate along it from their own edges, so each step
+        between such a frame and one that did not is the other's error along it (counted in full;
+        half of it between two that both did, ``E d^2 = 2 sigma^2``). When no frame in the window
+        saw that direction, it may move as much as the estimate moved in any direction: the
+        largest jitter variance (sagittal frames alone never see lateral motion). In the plane:
+        0 when this frame's own edges placed the target there (the in-plane refinement ran; its
+        error is ``in_plane_sigma_mm``), else that largest variance too."""
+        P = np.array([p for p, _ in self._drawn_pivots])
+        sees = np.array([abs(float(n @ n_now)) < 0.5 for _, n in self._drawn_pivots])
+        d = np.diff(P, axis=0)
+        worst = float(np.linalg.eigvalsh(d.T @ d / (2.0 * len(d)))[-1])
+        along = d @ n_now
+        w = sees[1:].astype(float) + sees[:-1]  # how many frames of each pair saw the normal
+        use = w > 0
+        var_z = float(np.mean(along[use] ** 2 / w[use])) if use.any() else worst
+        return (0.0 if in_plane else worst), var_z
 
     def frame_checks(self, T_frame: np.ndarray, wTi: np.ndarray, edge_rows: np.ndarray
                      ) -> tuple[str, bool, dict]:
@@ -462,6 +545,11 @@ class DynamicGuidance:
         return problem, verified, checks
 
 
+def probe_idx_world(ds_world, ds) -> list[int]:
+    """The columns of the cuff's markers (``ds.marker_names``) among all of ``ds_world``'s."""
+    return [ds_world.marker_names.index(nm) for nm in ds.marker_names]
+
+
 def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray,
                        reasons: tuple[str, ...]) -> tuple[dict, list[str]]:
     """Each level's captured landmark (centroid of its frames' bone points) and what was lost."""
@@ -480,12 +568,16 @@ def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray,
 class _FrameLog:
     """Per-dynamic-frame outputs, written to disk as they are made (memory does not grow)."""
 
-    def __init__(self, folder: Path, n: int, width: int, height: int):
+    def __init__(self, folder: Path, n: int, width: int, height: int, reference: bool = False):
         self.overlay_dir = folder / "overlay"
         self.overlay_dir.mkdir()
         self.before = np.full((n, 4, 4), np.nan)
         self.after = np.full((n, 4, 4), np.nan)
         self.tracked = np.full((n, 4, 4), np.nan)
+        # the patient reference's pose per frame (identity: none); the estimates are kept in world
+        self.reference = reference
+        self.world_T_reference = np.tile(np.eye(4), (n, 1, 1))
+        self._W = None
         self.rows = np.full((n, width), np.nan)
         self.ms = np.full(n, np.nan)
         self.stage_ms = {k: np.full(n, np.nan) for k in ("edges", "local", "guidance")}
@@ -504,8 +596,14 @@ class _FrameLog:
 
     def add(self, j: int, row: int, f: FrameGuidance) -> None:
         self.rows[j] = f.edge_rows
-        self.before[j], self.tracked[j], self.after[j] = (f.world_T_mri_before, f.world_T_mri_tracked,
-                                                          f.world_T_mri_frame)
+        if self.reference:
+            # a frame without a reference pose (withheld) keeps the last one seen, so that its
+            # estimate still reads in world; before the first, the estimate has no world pose
+            self._W = f.world_T_reference if f.world_T_reference is not None else self._W
+            self.world_T_reference[j] = self._W if self._W is not None else np.nan
+        W = self.world_T_reference[j]
+        self.before[j], self.tracked[j], self.after[j] = (W @ f.world_T_mri_before, W @ f.world_T_mri_tracked,
+                                                          W @ f.world_T_mri_frame)
         self.updated[j], self.status[j] = f.updated, f.status
         self.reasons.append(f.reason)
         if f.masks:
@@ -534,6 +632,7 @@ class _FrameLog:
                             world_T_mri_tracked=self.tracked, edge_rows=self.rows, frame_ms=self.ms,
                             **{f"frame_ms_{k}": v for k, v in self.stage_ms.items()},
                             updated=self.updated, status=self.status, reasons=reasons,
+                            world_T_reference=self.world_T_reference,
                             **{f"check_{k}": v for k, v in self.checks.items()},
                             **({} if self.level_bounds is None else
                                {"level_bound_mm": self.level_bounds, "level_drawn": self.drawn_levels}),
@@ -635,6 +734,12 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     config = config or PipelineConfig()
     out = check_output_dir(out, "results", inputs=[dataset, mri_dir])
     ds = open_dataset(dataset)
+    # with a patient reference the probe is tracked relative to it: every pose below is in the
+    # reference's frame, and the registration is reference_T_mri
+    reference = patient_reference(ds, config.tracking)
+    ds_world = ds
+    if reference is not None:
+        ds = reference.probe_dataset(ds)
     layout = session_layout(ds)
     calib = session_calibration(ds)
     protocol = session_protocol(ds)
@@ -647,6 +752,16 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         raise InputError(ds.path / "session.json", "no registration frames: nothing to register the MRI to")
     tracking = check_dataset_tracking(ds, calib, config.tracking)
     warnings += tracking.warnings
+    if reference is not None:
+        tracking = dataclasses.replace(tracking, reasons=reference.merge_reasons(tracking.reasons))
+        bad = [r for r in reference.reasons if r]
+        if bad:
+            warnings.append(f"{len(bad)} of {len(ds)} frames have no usable {REFERENCE} (first: {bad[0]}); "
+                            "they are not used")
+        # a reference that jumped during the sweep mixes two registrations into one cloud
+        near = np.nanmean(ds_world.positions_mm[reg_rows][:, probe_idx_world(ds_world, ds)], axis=(0, 1))
+        sweep_jump = reference.largest_step([i for i in reg_rows if not tracking.reasons[i]], near,
+                                            config.tracking)
     usable = tracking.usable
     reg_usable = [i for i in reg_rows if usable[i]]
     checks = config.sweep
@@ -688,6 +803,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
                                              reg_poses, protocol.registration_sweep, calib, config)
         warnings += integrity["warnings"]
+        if reference is not None and sweep_jump and not integrity["problem"]:
+            integrity = {**integrity, "problem": sweep_jump}
         t_verify = time.perf_counter() - t0 - t_reg
         # the spine's shape at the puncture: each vertebra refined on its own; when that moves a
         # target beyond per_vertebra_apply_mm the guidance draws with the MRI deformed into it
@@ -737,19 +854,31 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
                                 t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
                                 marker_sigma_mm=None if tracking.distance_noise_mm is None
                                 else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split,
-                                target_sigma_mm=target_sigma)
+                                target_sigma_mm=target_sigma,
+                                reference=None if reference is None else reference.guard)
         n = len(dyn_rows)
-        log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1])
+        log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1], reference is not None)
+        probe_idx = probe_idx_world(ds_world, ds)
+        ref_idx = [] if reference is None else [ds_world.marker_names.index(nm) for nm in reference.names]
         it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
         for j in it:
             i = dyn_rows[j]
             img = bmode_image(ds, i, layout, calib.image_size_px)
-            f = guide.frame_markers(img, ds.positions_mm[i], ds.occluded[i], float(ds.image_time_s[i]),
-                                    float(ds.pose_time_s[i]) if ds.has_pose[i] else None)
+            f = guide.frame_markers(img, ds_world.positions_mm[i, probe_idx], ds.occluded[i],
+                                    float(ds.image_time_s[i]),
+                                    float(ds.pose_time_s[i]) if ds.has_pose[i] else None,
+                                    reference_mm=ds_world.positions_mm[i, ref_idx] if ref_idx else None,
+                                    reference_occluded=ds_world.occluded[i, ref_idx] if ref_idx else None)
             log.add(j, i, f)
         withheld = _withheld_summary(log.status, log.reasons)
 
-        save_pcd(cloud, tmp / "us_cloud.pcd")
+        # the registration in world: as the patient reference was at the sweep's last frame
+        T_world, ref_summary = reg.world_T_mri, None
+        if reference is not None:
+            row = max(reg_usable)
+            T_world = reference.world_T_reference[row] @ reg.world_T_mri
+            ref_summary = {**reference.to_dict(), "row": int(row), "reference_T_mri": reg.world_T_mri}
+        save_pcd(cloud, tmp / "us_cloud.pcd")  # in the frame of reference_T_mri when there is one
         guide_mesh.export(tmp / "mri_bone.stl")  # the bone the guidance drew with
         skin.export(tmp / "mri_skin.stl")
         (tmp / "safe_regions.json").write_text(
@@ -759,7 +888,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             # relative to this folder, so that a run stays readable when moved as a whole
             "dataset": os.path.relpath(Path(dataset).resolve(), out),
             "mri": os.path.relpath(Path(mri_dir).resolve(), out), "config": config.to_dict(),
-            "world_T_mri": reg.world_T_mri, "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
+            "world_T_mri": T_world, "patient_reference": ref_summary,
+            "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
             "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
             "verify_s": round(t_verify, 3), "integrity": integrity, "per_vertebra": per_vertebra,
             "sweep_split": None if split is None else split.to_dict(),
@@ -771,6 +901,6 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         }
         (tmp / "registration.json").write_text(dumps_json(summary))
         log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
-                 registration_rows=np.array(reg_rows, int), world_T_mri_registration=reg.world_T_mri,
+                 registration_rows=np.array(reg_rows, int), world_T_mri_registration=T_world,
                  eroded=np.array(config.error_model.erode), levels=np.array(guide.levels, dtype=str))
     return summary

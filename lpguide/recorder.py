@@ -18,6 +18,7 @@ import datetime as _dt
 import platform
 import sys
 import time
+from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -115,12 +116,14 @@ def interpolate_sample(a: TrackerSample, b: TrackerSample, t_s: float) -> Tracke
 class _PoseMerger:
     """Pulls pose samples until one is later than the frame; keeps the bracketing pair."""
 
-    def __init__(self, poses: PoseSource, first: TrackerSample | None):
+    def __init__(self, poses: PoseSource, first: TrackerSample | None, keep_s: float = 0.0):
         self._poses = poses
         self.prev: TrackerSample | None = None  # newest sample with t <= frame time
         self.next: TrackerSample | None = first  # first sample with t > frame time (if pulled)
         self.done = first is None
         self.n_read = 0 if first is None else 1
+        self.keep_s = float(keep_s)  # the samples of the last keep_s seconds are kept in recent
+        self.recent: deque[TrackerSample] = deque()
 
     def advance_to(self, t_s: float) -> None:
         while True:
@@ -132,8 +135,29 @@ class _PoseMerger:
                     self.n_read += 1
             if self.next is not None and self.next.timestamp_s <= t_s:
                 self.prev, self.next = self.next, None
+                if self.keep_s > 0:
+                    self.recent.append(self.prev)
+                    while self.recent and self.recent[0].timestamp_s < self.prev.timestamp_s - self.keep_s:
+                        self.recent.popleft()
                 continue
             return
+
+    def averaged(self, sample: TrackerSample, idx: list[int], t_s: float) -> TrackerSample:
+        """``sample`` with the markers ``idx`` replaced by their mean over the samples of the last
+        ``keep_s`` seconds up to ``t_s`` (each marker over the samples that saw it; occluded when
+        none did)."""
+        win = [r for r in self.recent if t_s - self.keep_s <= r.timestamp_s <= t_s] or [sample]
+        pos = np.array(sample.positions_mm, float)
+        occ = np.array(sample.occluded, bool)
+        stack = np.stack([np.asarray(r.positions_mm, float)[idx] for r in win])
+        seen = ~np.stack([np.asarray(r.occluded, bool)[idx] for r in win]) & np.isfinite(stack).all(axis=2)
+        n = seen.sum(axis=0)
+        mean = np.where(seen[..., None], stack, 0.0).sum(axis=0) / np.maximum(n, 1)[:, None]
+        pos[idx] = np.where((n > 0)[:, None], mean, np.nan)
+        occ[idx] = n == 0
+        return TrackerSample(frame_number=sample.frame_number, timestamp_s=sample.timestamp_s,
+                             marker_names=sample.marker_names, positions_mm=pos, occluded=occ,
+                             transforms=sample.transforms)
 
 
 def _session_dict(
@@ -155,6 +179,9 @@ def _session_dict(
         "settings": {},
         "calibration": None,
     }
+    ref = d["sources"]["poses"].get("reference_markers")
+    if ref:  # a patient reference among the markers (lpguide.integrity.reference)
+        d["reference_markers"] = list(ref)
     for k, v in (session or {}).items():
         if k == "calibration" and hasattr(v, "to_dict"):
             v = v.to_dict()
@@ -173,6 +200,7 @@ def record(
     png_compression: int = 1,
     fsync: bool = True,
     encode_workers: int = 0,
+    reference_window_s: float = 0.5,
 ) -> dict:
     """Record frames and their poses into a new dataset folder.
 
@@ -196,6 +224,12 @@ def record(
         Passed to :class:`~lpguide.dataset.DatasetWriter`; ``encode_workers > 0`` encodes PNGs
         in background threads, needed to keep up with 1080p screens at 30 Hz (one core encodes
         a 1080p PNG in ~50-100 ms).
+    reference_window_s : float
+        When the pose source has a patient reference (``describe()["reference_markers"]``), each
+        row's reference markers are their mean over the tracker samples of this many seconds up
+        to the frame's pose (the patient moves slowly against the tracker's rate, so averaging
+        cuts the noise that the reference's small size levers onto the targets); the probe's
+        markers stay one sample (the probe moves). ``session.json["reference_averaging_s"]``.
 
     Returns
     -------
@@ -230,11 +264,17 @@ def record(
         raise LpguideError(
             f"pose source {kind}: gave no sample and does not describe its marker_names"
         )
-    merger = _PoseMerger(poses, first)
+    ref_names = poses.describe().get("reference_markers") or []
+    ref_idx = [marker_names.index(r) for r in ref_names if r in marker_names]
+    window = float(reference_window_s) if ref_idx else 0.0
+    merger = _PoseMerger(poses, first, keep_s=window)
+    session_d = _session_dict(frames, poses, marker_names, pairing, session)
+    if ref_idx:
+        session_d["reference_averaging_s"] = window
     writer = DatasetWriter(
         out,
         marker_names,
-        _session_dict(frames, poses, marker_names, pairing, session),
+        session_d,
         png_compression=png_compression,
         fsync=fsync,
         encode_workers=encode_workers,
@@ -261,6 +301,8 @@ def record(
             else:
                 sample = interpolate_sample(prev, nxt, f.timestamp_s)
                 pose_time = f.timestamp_s
+            if sample is not None and ref_idx and window > 0:
+                sample = merger.averaged(sample, ref_idx, float(pose_time))
             writer.append(f, sample, pose_time)
             n += 1
             t_first = f.timestamp_s if t_first is None else t_first
@@ -313,8 +355,11 @@ def _tracking_check(ds) -> tuple[dict | None, list[str]]:
 
     if not ds.session.get("calibration"):
         return None, ["no calibration in session.json: the cuff geometry was not checked"]
+    from lpguide.integrity.reference import patient_reference
+
     try:
-        report = check_dataset_tracking(ds, session_calibration(ds))
+        ref = patient_reference(ds)
+        report = check_dataset_tracking(ds if ref is None else ref.probe_dataset(ds), session_calibration(ds))
     except LpguideError as err:  # units or marker count: say it, as process would refuse it
         return None, [str(err)]
     return report.to_dict(), list(report.warnings)

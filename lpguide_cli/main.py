@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="latest: the newest pose at each frame (the thesis' rule); interpolate: between the bracketing samples")
     rc.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N frames (default: until the source ends or Ctrl-C)")
     rc.add_argument("--calibration", type=Path, default=None, help="probe calibration file (JSON/YAML) stored in session.json")
+    rc.add_argument("--reference", default=None, metavar="SUBJECT:M1,M2,M3",
+                    help="rig only: a patient reference tracked with the probe (its Vicon subject and three "
+                         "marker names); the pipeline then tracks the probe relative to the patient")
 
     ins = sub.add_parser("inspect", help="counts, rates, gaps, occlusions and time offsets of a dataset or PLUS file",
                          description="Summarise a recorded dataset (counts, frame and tracker rates, gaps, "
@@ -246,7 +249,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         session["calibration"] = ProbeCalibration.load(args.calibration)
     frames = frame_source(args.frames)
     try:
-        poses = pose_source(args.poses)
+        poses = pose_source(args.poses, reference=args.reference)
         if args.calibration is None and getattr(frames, "calibration", None) is not None:
             session["calibration"] = frames.calibration
         try:

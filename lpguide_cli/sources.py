@@ -72,14 +72,31 @@ def frame_source(spec: str):
     return DatasetFrameSource(path)
 
 
-def pose_source(spec: str):
-    """A PoseSource from a ``--poses`` specification."""
+def parse_reference(spec: str | None) -> tuple[str | None, tuple[str, ...]]:
+    """``--reference SUBJECT:M1,M2,M3`` -> (subject, markers); None -> (None, ())."""
+    if spec is None:
+        return None, ()
+    subject, _, names = spec.partition(":")
+    markers = tuple(n.strip() for n in names.split(",") if n.strip())
+    if not subject or len(markers) != 3:
+        raise UsageError(f"--reference {spec!r}: expected SUBJECT:M1,M2,M3 (the patient reference's "
+                         "Vicon subject and its three marker names)")
+    return subject, markers
+
+
+def pose_source(spec: str, reference: str | None = None):
+    """A PoseSource from a ``--poses`` specification (``reference``: ``--reference``, rig only)."""
     kind, arg = _split(spec, "poses")
+    if reference is not None and kind != "rig":
+        raise UsageError("--reference is for the rig's Vicon; the twin's scenario "
+                         "(tracking.patient_reference) and a replay say whether they have one")
     if kind == "rig":
         from lpguide.hardware.vicon import ViconPoseSource
 
         host = arg or "localhost:801"
-        return ViconPoseSource(host if ":" in host else f"{host}:801")
+        subject, markers = parse_reference(reference)
+        return ViconPoseSource(host if ":" in host else f"{host}:801", reference_subject=subject,
+                               reference_markers=markers)
     if kind == "sim":
         return _sim_pair(arg)[1]
     path = Path(arg)

@@ -34,6 +34,9 @@ tracking:
   occlusion_rate: 0.0  # fraction of marker samples occluded
   calibration_error_mm: 0.0  # error of the rig's probe calibration (probetip_T_image), translation per axis (seeded draw), mm
   calibration_error_deg: 0.0  # error of the rig's probe calibration, rotation per axis about the probe face (seeded draw), deg
+  patient_reference: false  # a three-marker reference on the patient's skin (left flank, over the pelvis), tracked with the probe: the pipeline then tracks the probe relative to the patient (PLUS's ProbeToReference)
+  reference_breathing_fraction: 0.5  # how much of the spine's breathing motion the reference shares (the skin over the pelvis moves less than the lumbar spine)
+  reference_slip_mm_per_min: 0.5  # the skin under the reference sliding over the bone, mm/min (seeded direction along the skin)
 protocol:
   frame_rate_hz: 0.5  # screen capture rate, frames/s (thesis: 0.5)
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
@@ -50,7 +53,7 @@ motion:
 posture:
   flexion_deg_per_level: 0.0  # flexion added at each intervertebral joint between the MRI (neutral) and the procedure, deg; 0 = rigid
 faults:
-  tracking: []  # tracking faults injected into the recorded poses.csv, in order (sim/faults.py TRACKING_FAULTS: swap-m1-m2, metres, stale-pose, marker-jump, marker-jump-normal, pose-time-old, pose-time-new, occlusion-0.5, nan-cell, truncated-last-row); [] = none
+  tracking: []  # tracking faults injected into the recorded poses.csv, in order (sim/faults.py TRACKING_FAULTS: swap-m1-m2, metres, stale-pose, marker-jump, marker-jump-normal, pose-time-old, pose-time-new, occlusion-0.5, nan-cell, truncated-last-row, reference-jump, reference-bump); [] = none
 pipeline:
   edge_method: auto  # bone edge method (auto = dp)
   registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)
@@ -74,6 +77,8 @@ pipeline:
     max_pose_offset_ms: null  # largest image time minus pose time, ms (null: one tracker period + the stated latency + the slack)
     clock_slack_ms: 2.0  # clock jitter allowed on both sides, ms
     max_scale_error: 0.2  # a cuff this fraction larger or smaller than the calibration's is a units error
+    max_reference_step_mm: 3.0  # the patient reference moving farther between two frames (at the targets) withholds and counts the move as error: it was bumped, or the patient moved, mm
+    max_reference_step_deg: 2.0  # the same for its rotation between two frames, deg
   tracker:
     window_frames: 4  # frames whose edge points are fitted together
     sigma_point_mm: 1.0  # error of one edge point along the surface normal, mm
@@ -110,7 +115,7 @@ pipeline:
     calibration_sigma_deg: null  # probe calibration error, rotation per axis about the probe face, deg (null: as the session's calibration states it, else 0.5)
     in_plane_sigma_mm: 0.3  # in-plane error per axis after a frame's in-plane refinement, mm
     marker_sigma_mm: null  # tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)
-    jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound in every direction (0: not added)
+    jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound: along the frame's normal as the frames that saw that direction measured it (else the largest jitter), in its plane only when its in-plane refinement did not run (0: not added)
     erode: true  # draw only the paths that stay clear of bone under the predicted error
     split_sweep: true  # register the sweep's halves on their own: their difference joins the registration's prior and sets the least motion rate the filter allows for
     deformation_sigma: true  # when the guidance draws with the MRI deformed per vertebra, each target's move from the rigid registration counts as one standard deviation of its error (from a one-way sweep, patient motion during it deforms a rigid spine just as a posture change does)

@@ -199,6 +199,45 @@ def phase_typo(ds: Path) -> None:
         phase=["Dynamic" if p == "dynamic" else p for p in s["protocol"]["phase"]]))
 
 
+def _reference_columns(ds: Path, header: list[str]) -> list[list[int]]:
+    """The x, y, z columns of the patient reference's three markers."""
+    session = json.loads((ds / "session.json").read_text())
+    names, ref = session["marker_names"], session.get("reference_markers")
+    if not ref:
+        raise ValueError(f"{ds}: no patient reference (session.json reference_markers) to fault")
+    return [[_col(header, f"m{names.index(r) + 1}_{a}_mm") for a in "xyz"] for r in ref]
+
+
+def reference_jump(ds: Path, mm: float = 15.0, n: int = 2) -> None:
+    """The patient reference's first marker moved ``mm`` toward its second in ``n`` dynamic frames
+    from the middle of the phase (a ghost, a marker knocked on its post)."""
+    header, rows = _read(ds)
+    dyn = _dynamic_rows(ds)
+    cols = _reference_columns(ds, header)
+    for r in rows[dyn[len(dyn) // 2]:dyn[len(dyn) // 2] + n]:
+        m = np.array([[float(r[i]) if r[i] else np.nan for i in c] for c in cols])
+        if np.isfinite(m).all():
+            m[0] += mm * (m[1] - m[0]) / np.linalg.norm(m[1] - m[0])
+            for i, v in zip(cols[0], m[0]):
+                r[i] = repr(float(v))
+    _write(ds, header, rows)
+
+
+def reference_bump(ds: Path, mm: float = 6.0, direction=(1.0, 0.0, 0.0)) -> None:
+    """The whole patient reference displaced ``mm`` (world ``direction``, default x) from the middle
+    of the dynamic phase on, the patient staying where he was (the reference knocked and stuck
+    back elsewhere on the skin): its geometry is intact, so only its sudden move shows it."""
+    header, rows = _read(ds)
+    dyn = _dynamic_rows(ds)
+    d = mm * np.asarray(direction, float) / np.linalg.norm(direction)
+    for r in rows[dyn[len(dyn) // 2]:]:
+        for c in _reference_columns(ds, header):
+            for i, v in zip(c, d):
+                if r[i]:
+                    r[i] = repr(float(r[i]) + float(v))
+    _write(ds, header, rows)
+
+
 def landmark_past_end(ds: Path) -> None:
     """One level's landmark capture points past the last frame."""
     def edit(s):
@@ -253,6 +292,9 @@ TRACKING_FAULTS: dict[str, Callable[[Path], None]] = {
     "occlusion-0.5": occlusion,
     "nan-cell": nan_cell,
     "truncated-last-row": truncated_last_row,
+    # a dataset with a patient reference (tracking.patient_reference) only
+    "reference-jump": reference_jump,
+    "reference-bump": reference_bump,
 }
 SESSION_FAULTS: dict[str, Callable[[Path], None]] = {
     "phase-typo": phase_typo,

@@ -194,13 +194,16 @@ class PatientMotion:
         """True when ``world_T_mri(t)`` does not depend on ``t`` (no drift, no breathing)."""
         return not (np.any(self._v) or self._omega or self._A)
 
-    def world_T_mri(self, t: float | ArrayLike) -> np.ndarray:
+    def world_T_mri(self, t: float | ArrayLike, breathing_scale: float = 1.0) -> np.ndarray:
         """The patient's true pose at time(s) ``t``.
 
         Parameters
         ----------
         t : float or (N,) array_like
             Time, s (the run's video clock; ``t = 0`` is the placement).
+        breathing_scale : float
+            The breathing's amplitude as a fraction of the spine's (1: the spine; a point of the
+            skin that moves less with breathing, e.g. a patient reference, less).
 
         Returns
         -------
@@ -213,7 +216,7 @@ class PatientMotion:
         n = len(tt)
         # breathing: mri-frame translation
         B = np.tile(np.eye(4), (n, 1, 1))
-        s = self._A * np.sin(2.0 * np.pi * tt / self._P + self._phi)
+        s = float(breathing_scale) * self._A * np.sin(2.0 * np.pi * tt / self._P + self._phi)
         B[:, :3, 3] = s[:, None] * self._dir
         # drift: world-frame rotation about the pivot plus a translation
         R = Rotation.from_rotvec(np.outer(self._omega * tt, self._axis)).as_matrix()

@@ -92,6 +92,14 @@ SPEC: dict[str, Key] = {
                                          "translation per axis (seeded draw), mm", lo=0, hi=20),
     "tracking.calibration_error_deg": Key(0.0, NUM, "error of the rig's probe calibration, rotation per axis "
                                           "about the probe face (seeded draw), deg", lo=0, hi=20),
+    "tracking.patient_reference": Key(False, bool, "a three-marker reference on the patient's skin (left flank, "
+                                      "over the pelvis), tracked with the probe: the pipeline then tracks the "
+                                      "probe relative to the patient (PLUS's ProbeToReference)"),
+    "tracking.reference_breathing_fraction": Key(0.5, NUM, "how much of the spine's breathing motion the reference "
+                                                 "shares (the skin over the pelvis moves less than the lumbar "
+                                                 "spine)", lo=0, hi=2),
+    "tracking.reference_slip_mm_per_min": Key(0.5, NUM, "the skin under the reference sliding over the bone, "
+                                              "mm/min (seeded direction along the skin)", lo=0, hi=60),
     # protocol
     "protocol.frame_rate_hz": Key(0.5, NUM, "screen capture rate, frames/s (thesis: 0.5)", lo=0.01, hi=120),
     "protocol.registration_sweep": Key(True, bool, "run the horizontal registration sweep L1 -> L5"),
@@ -248,6 +256,8 @@ def validate(raw: dict, where: str = "scenario") -> dict:
     for name in out["faults"]["tracking"]:
         if name not in TRACKING_FAULTS:
             raise UsageError(f"{where}: faults.tracking contains {name!r} (allowed: {', '.join(TRACKING_FAULTS)})")
+        if name.startswith("reference-") and not out["tracking"]["patient_reference"]:
+            raise UsageError(f"{where}: faults.tracking {name!r} needs tracking.patient_reference: true")
     _check_phantom_name(out["phantom"]["name"], where)
     check_memory(out, where)
     return out

@@ -31,12 +31,14 @@ from sim.faults import inject
 from sim.motion import PatientMotion, motion_params_from_scenario
 from sim.phantom.library import build_phantom
 from sim.phantom.model import Phantom
+from sim.reference import PatientReferenceModel, ReferenceParams, reference_markers_mri
 from sim.tracking import SimPoseSource, tracking_params_from_scenario
 from sim.trajectory import Trajectory, dynamic_sweep, registration_sweep, world_pose_fn
 from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
 from sim.ultrasound.screen import compose_screen
 
-SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep", "calibration")
+SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep", "calibration",
+                 "reference")
 SWEEP_GAP_S = 10.0  # between the registration sweep and the dynamic sweep
 DATASET_KIND = "simulated-dataset"  # the output kind of ``lpguide simulate`` (io_utils markers)
 
@@ -199,6 +201,7 @@ class SimRun:
     posture: dict | None = None  # vertebra -> mri_T_flexed (sim/posture.py); None: rigid
     calibration_true: ProbeCalibration | None = None  # the rig's true calibration (the session's has its error)
     calibration_error: np.ndarray | None = None  # recorded probetip_T_image = true @ this
+    reference: PatientReferenceModel | None = None  # the patient reference, when the rig has one
 
 
 def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
@@ -224,9 +227,17 @@ def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
     frames = SimFrameSource(sim, traj, motion, show_progress=show_progress)
     frames.calibration = calib_crop
     margin = 1.0  # tracker runs a little before the first and after the last frame, s
+    reference = None
+    tr = scenario["tracking"]
+    if tr["patient_reference"]:  # on the patient's skin, placed on the MRI's (neutral) patient
+        rp = ReferenceParams(breathing_fraction=float(tr["reference_breathing_fraction"]),
+                             slip_mm_per_min=float(tr["reference_slip_mm_per_min"]), seed=seeds["reference"])
+        targets = np.array(list(phantom.landmarks.interspinous_targets.values()))
+        reference = PatientReferenceModel(reference_markers_mri(phantom.skin, targets, rp), motion, rp)
     poses = SimPoseSource(world_pose_fn(traj, motion), calib_true,
                           tracking_params_from_scenario(scenario, seed=seeds["tracking"]),
-                          t_start=traj.t_start_s - margin, t_end=traj.t_end_s + margin)
+                          t_start=traj.t_start_s - margin, t_end=traj.t_end_s + margin,
+                          reference_fn=reference)
     protocol = {
         "phase": [("dynamic" if t == "dynamic" else "registration") for t in traj.tags],
         "landmark_frames": {lv: [int(i) for i in idx] for lv, idx in traj.landmark_captures().items()},
@@ -242,7 +253,7 @@ def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
         "protocol": protocol,
     }
     return SimRun(scenario, seeds, phantom, motion, traj, sim, frames, poses, session, t_phantom,
-                  anatomy, posture, calib_true, calib_error)
+                  anatomy, posture, calib_true, calib_error, reference)
 
 
 def sim_sources(scenario: dict) -> tuple[SimFrameSource, SimPoseSource]:
@@ -327,6 +338,7 @@ def write_truth(folder: Path, run: SimRun) -> None:
         # the calibration as it truly is (the session's is the rig's file, with its error)
         "probetip_T_image": None if run.calibration_true is None else run.calibration_true.probetip_T_image,
         "calibration_error": run.calibration_error,
+        "patient_reference": None if run.reference is None else run.reference.describe(),
     }
     if run.posture is not None:  # the procedure's spine differs from the MRI's: keep it
         from sim.posture import reference_level

@@ -26,8 +26,14 @@ Model
 - Frame numbers: ``frame_number_offset + i`` (they do not start at 0, so no consumer mistakes
   them for sample indices).
 
-Randomness: ``SeedSequence(seed).spawn(2)`` gives independent streams for the noise and the
-occlusions (changing the occlusion rate does not change the noise, and vice versa), each read by
+- Patient reference (optional): three more markers fixed on the patient (``reference_fn`` gives
+  their true world positions at each sample time), with the same noise and occlusion model,
+  drawn from their own streams; reported after the cuff's markers, named ``reference_names``
+  (``describe()["reference_markers"]``, which the recorder puts in ``session.json``).
+
+Randomness: ``SeedSequence(seed).spawn(4)`` gives independent streams for the noise and the
+occlusions of the cuff and of the reference (changing the occlusion rate does not change the
+noise, and vice versa; adding a reference changes neither of the cuff's), each read by
 ``numpy.random.default_rng``; :meth:`SimPoseSource.describe` records the seed and the streams.
 """
 
@@ -54,7 +60,7 @@ __all__ = [
 ]
 
 #: Order of the child random streams spawned from the seed.
-STREAMS = ("noise", "occlusion")
+STREAMS = ("noise", "occlusion", "reference_noise", "reference_occlusion")
 
 PoseFn = Callable[[np.ndarray], np.ndarray]
 
@@ -254,6 +260,11 @@ class SimPoseSource:
         First and last true sample time, s (``t_end`` included if on the grid).
     marker_names : sequence of str
         Names of markers 1, 2, 3 (in the order of ``calib.markers_probetip``).
+    reference_fn : callable, optional
+        A patient reference: ``t`` ((N,) s) -> its three markers' true positions in world,
+        (N, 3, 3) mm. None: no reference.
+    reference_names : sequence of str
+        Names of the reference's markers.
 
     Notes
     -----
@@ -271,6 +282,8 @@ class SimPoseSource:
         t_start: float = 0.0,
         t_end: float = 60.0,
         marker_names: Sequence[str] = ("P1", "P2", "P3"),
+        reference_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+        reference_names: Sequence[str] = ("R1", "R2", "R3"),
     ):
         self.params = params if params is not None else TrackingParams()
         self.calib = calib
@@ -290,9 +303,18 @@ class SimPoseSource:
         # random draws, one independent stream per purpose
         root = np.random.SeedSequence(p.seed)
         self._seed = int(root.entropy)
-        g_noise, g_occ = (np.random.default_rng(s) for s in root.spawn(len(STREAMS)))
+        g_noise, g_occ, g_rnoise, g_rocc = (np.random.default_rng(s) for s in root.spawn(len(STREAMS)))
         noise = p.marker_noise_mm * g_noise.standard_normal((n, m, 3))
         occ = occlusion_runs(g_occ, n, m, p.occlusion_rate, p.occlusion_mean_run)
+        self.reference_names: tuple[str, ...] = ()
+        if reference_fn is not None:
+            self.reference_names = tuple(str(r) for r in reference_names)
+            ref = np.asarray(reference_fn(self._t), float).reshape(n, len(self.reference_names), 3)
+            self._true_markers = np.concatenate([self._true_markers, ref], axis=1)
+            noise = np.concatenate([noise, p.marker_noise_mm * g_rnoise.standard_normal(ref.shape)], axis=1)
+            occ = np.concatenate([occ, occlusion_runs(g_rocc, n, ref.shape[1], p.occlusion_rate,
+                                                      p.occlusion_mean_run)], axis=1)
+            self.marker_names = self.marker_names + self.reference_names
 
         # what the tracker reports
         pos = self._true_markers + noise
@@ -303,7 +325,7 @@ class SimPoseSource:
         self._frame_numbers = int(p.frame_number_offset) + np.arange(n)
         self._rigid = None
         if p.rigid_body is not None:
-            self._rigid = world_T_probetip(pos, calib, allow_nan=True)
+            self._rigid = world_T_probetip(pos[:, :m], calib, allow_nan=True)
         self._next = 0
         self._closed = False
 
@@ -344,6 +366,7 @@ class SimPoseSource:
         return {
             "kind": "sim",
             "marker_names": list(self.marker_names),
+            **({"reference_markers": list(self.reference_names)} if self.reference_names else {}),
             "rate_hz": float(p.rate_hz),
             "actual_rate_hz": actual,
             "latency_ms": float(p.latency_ms),

@@ -4,7 +4,7 @@
 # shown_target_error_mm_p95, drawn_bone_path_fraction and predicted_error_calibration.
 description: >-
   The default scenario and the conditions a real rig meets: the thesis' own pipeline (landmarks +
-  point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion (with and without interleaved transverse frames, and with a registration sweep that comes back),
+  point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion (with and without interleaved transverse frames, and with a registration sweep that comes back; on a rig with a patient reference, with its faults),
   high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, the spine flexed by 8 deg per level against the MRI, and each tracking fault of poses.csv; three seeds each.
 base: ../scenarios/default.yaml
 mode: cases
@@ -34,6 +34,31 @@ cases:
     motion.breathing_amplitude_mm: 2.0
     protocol.dynamic_transverse_every: 3
     protocol.registration_return: true
+  patient-motion-reference:  # the same on a rig that tracks a reference on the patient's skin
+    motion.drift_mm_per_min: 3.0
+    motion.drift_deg_per_min: 0.5
+    motion.breathing_amplitude_mm: 2.0
+    tracking.patient_reference: true
+  patient-motion-reference-transverse:  # scenarios/patient-motion-reference.yaml: and every 3rd frame transverse
+    motion.drift_mm_per_min: 3.0
+    motion.drift_deg_per_min: 0.5
+    motion.breathing_amplitude_mm: 2.0
+    tracking.patient_reference: true
+    protocol.dynamic_transverse_every: 3
+  fault-reference-jump:  # a reference marker jumps 15 mm in 2 frames (its geometry shows it)
+    motion.drift_mm_per_min: 3.0
+    motion.drift_deg_per_min: 0.5
+    motion.breathing_amplitude_mm: 2.0
+    tracking.patient_reference: true
+    protocol.dynamic_transverse_every: 3
+    faults.tracking: [reference-jump]
+  fault-reference-bump:  # the whole reference knocked 6 mm mid-phase, the patient still (only its move shows it)
+    motion.drift_mm_per_min: 3.0
+    motion.drift_deg_per_min: 0.5
+    motion.breathing_amplitude_mm: 2.0
+    tracking.patient_reference: true
+    protocol.dynamic_transverse_every: 3
+    faults.tracking: [reference-bump]
   high-tracking-noise:  # scenarios/high-tracking-noise.yaml
     tracking.marker_noise_mm: 1.0
     tracking.occlusion_rate: 0.05

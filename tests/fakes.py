@@ -299,7 +299,7 @@ class FakeViconClient:
             raise DataStreamException("NoFrame: marker data not enabled")
         if self._current is None:
             raise DataStreamException("NoFrame")
-        if subject != self._sdk.subject:
+        if subject != self._sdk.subject and subject not in self._sdk.other_subjects:
             raise DataStreamException("InvalidSubjectName")
         if marker not in self._current["markers"]:
             raise DataStreamException("InvalidMarkerName")
@@ -321,7 +321,9 @@ class FakeViconSDK:
         forever: bool = False,
         rate_hz: float = 100.0,
         latency_s: float = 0.004,
+        other_subjects: Iterable[str] = (),
     ):
+        self.other_subjects = set(other_subjects)  # e.g. a patient reference's subject
         self.script = list(script or [])
         self.reachable_hosts = set(reachable_hosts)
         self.subject = subject

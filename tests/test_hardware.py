@@ -63,6 +63,29 @@ def test_vicon_unknown_subject_is_named():
         src.read()
 
 
+def test_vicon_patient_reference_reports_its_markers_after_the_cuffs():
+    """A reference subject: its three markers come after the cuff's, read from its own subject,
+    and describe() names them (the recorder writes them into session.json)."""
+    names = ("P1", "P2", "P3", "R1", "R2", "R3")
+    sdk = FakeViconSDK(scripted_frames(2, markers=names, occluded=[(0, "R2")]), other_subjects=["Patient"])
+    src = ViconPoseSource(sdk_module=sdk, poll_timeout_s=0.2, reference_subject="Patient",
+                          reference_markers=("R1", "R2", "R3"))
+    s = src.read()
+    assert s.marker_names == names and s.occluded.tolist() == [False, False, False, False, True, False]
+    d = src.describe()
+    assert d["reference_markers"] == ["R1", "R2", "R3"] and d["reference_subject"] == "Patient"
+    # the reference's subject unknown to the server: named
+    bad = ViconPoseSource(sdk_module=FakeViconSDK(scripted_frames(2, markers=names)), poll_timeout_s=0.2,
+                          reference_subject="Patient", reference_markers=("R1", "R2", "R3"))
+    with pytest.raises(LpguideError, match="subject 'Patient' marker 'R1'"):
+        bad.read()
+    for kw in ({"reference_subject": "Patient"}, {"reference_markers": ("R1", "R2", "R3")},
+               {"reference_subject": "Patient", "reference_markers": ("R1", "R2")},
+               {"reference_subject": "Patient", "reference_markers": ("P1", "R2", "R3")}):
+        with pytest.raises(LpguideError, match="Vicon source: "):
+            ViconPoseSource(sdk_module=sdk, **kw)
+
+
 # ---- capture card
 
 

@@ -127,7 +127,8 @@ def test_noise_stream_independent_of_occlusion_settings():
     b = SimPoseSource(static_pose, CALIB, TrackingParams(seed=4, occlusion_rate=0.3), 0, 5)
     vis = ~b.arrays()["occluded"]
     assert np.array_equal(a.arrays()["positions_mm"][vis], b.arrays()["positions_mm"][vis])
-    assert b.describe()["streams"] == {"noise": [0], "occlusion": [1]}
+    assert b.describe()["streams"] == {"noise": [0], "occlusion": [1], "reference_noise": [2],
+                                       "reference_occlusion": [3]}
 
 
 def test_pose_source_contract():

@@ -17,13 +17,14 @@ from lpguide.calibration import world_T_image
 from lpguide.config import GateThresholds
 from lpguide.dataset import open_dataset
 from lpguide.evaluation.guidance import regions_of_run, score_guidance
-from lpguide.evaluation.iou import iou_arrays
+from lpguide.evaluation.iou import iou_arrays, registration_per_frame
 from lpguide.evaluation.safety import score_safety
 from lpguide.evaluation.truth import read_truth
 from lpguide.geometry.mesh_io import load_mesh
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, invert, transform_error
 from lpguide.imaging.scoring import edge_scores
+from lpguide.integrity.reference import probe_only
 from lpguide.landmarks import Landmarks
 from lpguide.session import session_calibration
 
@@ -49,7 +50,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     from lpguide.pipeline import planning_paths
 
     dataset, results = Path(dataset), Path(results)
-    ds = open_dataset(dataset)
+    ds = probe_only(open_dataset(dataset))  # the cuff's markers, in world
     truth = read_truth(dataset)
     reg = json.loads((results / "registration.json").read_text())
     with np.load(results / "estimates.npz") as z:
@@ -62,7 +63,10 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     bone = MeshScene(load_mesh(results / "mri_bone.stl"))  # loaded once
 
     T_reg = np.asarray(reg["world_T_mri"], float)
-    i_reg = int(est["registration_rows"][-1])
+    # the registration in world: at the sweep's last frame (with a patient reference: its last
+    # usable one, where the reference's pose took it into world)
+    i_reg = int((reg.get("patient_reference") or {}).get("row", est["registration_rows"][-1]))
+    T_regs = registration_per_frame(reg, est)
     T_true_reg = truth.frames["world_T_mri"][i_reg]
     rot_deg, trans_mm = transform_error(T_reg, T_true_reg)
     names = sorted(targets)
@@ -72,6 +76,9 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     tre_reg = np.linalg.norm(apply(T_reg, P) - apply(T_true_reg, Pt), axis=1)
     # each target through its own level's transform, when the run registered per vertebra
     per_v = (reg.get("per_vertebra") or {}).get("world_T_target") or {}
+    if reg.get("patient_reference") and per_v:  # found in the reference's frame: into world as T_reg
+        W_reg = T_reg @ invert(np.asarray(reg["patient_reference"]["reference_T_mri"], float))
+        per_v = {k: W_reg @ np.asarray(v, float) for k, v in per_v.items()}
     tre_pv = (np.array([np.linalg.norm(apply(np.asarray(per_v[k], float), P[j:j + 1])[0]
                                        - apply(T_true_reg, Pt[j:j + 1])[0]) for j, k in enumerate(names)])
               if per_v and all(k in per_v for k in names) else None)
@@ -88,10 +95,10 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         Ttrue = truth.frames["world_T_mri"][i]
         # "before" = the global registration alone (the thesis' baseline); "after" = the carried
         # estimate once this frame's local optimisation has run
-        stages = (("before", T_reg), ("after", est["world_T_mri_after"][j]))
+        stages = (("before", T_regs[j]), ("after", est["world_T_mri_after"][j]))
         # in world: the maintained estimate (6dof mode: without the frame's in-plane view)
         kept = est.get("world_T_mri_tracked", est["world_T_mri_after"])[j]
-        for T, Q, acc in zip((T_reg, kept), (P, Pd), (tre_dyn_before, tre_dyn_after)):
+        for T, Q, acc in zip((T_regs[j], kept), (P, Pd), (tre_dyn_before, tre_dyn_after)):
             acc.append(np.linalg.norm(apply(T, Q) - apply(Ttrue, Pt), axis=1))
         # where the targets land in this frame's image (what the overlay shows): through the
         # tracked pose with the estimate, against the true pose with the true world_T_mri
@@ -102,7 +109,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
                 acc.append(np.linalg.norm(apply(invert(wTi_est) @ T, Q) - p_true, axis=1))
         edge_est.append(est["edge_rows"][j])
         edge_true.append(truth.rows_on_image(i, spacing, w))
-    ious = iou_arrays(ds, est, T_reg, bone, calib, truth)
+    ious = iou_arrays(ds, est, T_regs, bone, calib, truth)
     true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
     guidance = score_guidance(ds, est, truth, regions, calib, true_bone)
     gate = (reg.get("config") or {}).get("gate") or {}

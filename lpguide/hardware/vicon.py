@@ -1,4 +1,5 @@
-"""Vicon tracker: the three probe-cuff markers through the Vicon DataStream SDK.
+"""Vicon tracker: the three probe-cuff markers (and a patient reference's) through the Vicon
+DataStream SDK.
 
 The SDK's Python bindings (``vicon_dssdk``, shipped with the Vicon DataStream SDK, not on PyPI)
 are imported only when a :class:`ViconPoseSource` is made, so the package imports and its tests
@@ -50,6 +51,10 @@ class ViconPoseSource:
         Name of the subject (the cuff's object in Vicon Tracker).
     markers : sequence of str
         Marker names, in the order of markers 1, 2, 3 of the centroid frame.
+    reference_subject, reference_markers : str, sequence of str, optional
+        A patient reference (:mod:`lpguide.integrity.reference`): its subject in Vicon Tracker
+        and its three marker names, reported after the cuff's (``describe()["reference_markers"]``
+        names them, the recorder writes them into ``session.json``). Default: none.
     sdk_module : module, optional
         Object providing ``Client`` (and optionally ``DataStreamException``) like
         ``vicon_dssdk.ViconDataStream``; default imports the real SDK (tests inject a fake).
@@ -80,12 +85,25 @@ class ViconPoseSource:
         *,
         sdk_module: Any = None,
         poll_timeout_s: float = 2.0,
+        reference_subject: str | None = None,
+        reference_markers: Sequence[str] = (),
     ):
         self.host = str(host)
         self.subject = str(subject)
         self.marker_names = tuple(str(m) for m in markers)
         if not self.marker_names:
             raise LpguideError("Vicon source: no marker names given")
+        self.reference_subject = None if reference_subject is None else str(reference_subject)
+        self.reference_markers = tuple(str(m) for m in reference_markers)
+        if (self.reference_subject is None) != (not self.reference_markers) or (
+                self.reference_markers and len(self.reference_markers) != 3):
+            raise LpguideError("Vicon source: a patient reference needs its subject and its 3 marker names")
+        # (subject, marker) read for each reported marker: the cuff's, then the reference's
+        self._read_list = [(self.subject, m) for m in self.marker_names] + [
+            (self.reference_subject, m) for m in self.reference_markers]
+        if set(self.marker_names) & set(self.reference_markers):
+            raise LpguideError("Vicon source: the reference's marker names must differ from the cuff's")
+        self.marker_names = self.marker_names + self.reference_markers
         self._poll_timeout_s = float(poll_timeout_s)
         sdk = load_vicon_sdk() if sdk_module is None else sdk_module
         self._client = None
@@ -162,12 +180,12 @@ class ViconPoseSource:
         m = len(self.marker_names)
         positions = np.full((m, 3), np.nan)
         occluded = np.ones(m, dtype=bool)
-        for i, name in enumerate(self.marker_names):
+        for i, (subject, name) in enumerate(self._read_list):
             try:
-                xyz, occ = client.GetMarkerGlobalTranslation(self.subject, name)
+                xyz, occ = client.GetMarkerGlobalTranslation(subject, name)
             except Exception as err:
                 raise LpguideError(
-                    f"Vicon subject {self.subject!r} marker {name!r}: cannot read "
+                    f"Vicon subject {subject!r} marker {name!r}: cannot read "
                     f"({_one_line(err)}; is the subject enabled in Vicon Tracker?)"
                 ) from None
             p = np.asarray(xyz, dtype=float).reshape(3)
@@ -201,6 +219,8 @@ class ViconPoseSource:
             "host": self.host,
             "subject": self.subject,
             "marker_names": list(self.marker_names),
+            **({"reference_subject": self.reference_subject, "reference_markers": list(self.reference_markers)}
+               if self.reference_markers else {}),
             "rate_hz": rate,
             "samples_delivered": self._n_delivered,
             "repeated_frames_skipped": self._n_repeated,

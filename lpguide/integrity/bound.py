@@ -13,13 +13,16 @@ each propagated linearly to a covariance:
 2. **this frame's tracking**: the markers' noise (per marker and axis, measured from the data's
    marker distances when it can be) through the cuff's geometry and the calibration to the point
    (the exact Jacobian of the image point with respect to the nine marker coordinates);
-3. **the probe calibration**: a fixed error of ``probetip_T_image`` (``calibration_sigma_mm`` /
+3. **the patient reference** (when the session has one, :mod:`lpguide.integrity.reference`): its
+   markers' noise through its own geometry, which moves every point drawn in its frame
+   (:func:`reference_covariance`);
+4. **the probe calibration**: a fixed error of ``probetip_T_image`` (``calibration_sigma_mm`` /
    ``_deg``: the setting, else the accuracy the session's calibration states, else 0.5 mm and
    0.5 deg, about what a PLUS calibration achieves), rotating about the probe face.
 
 When the frame's in-plane refinement ran, the target's in-plane position was re-estimated from
 the frame's own edges: its in-plane block becomes ``in_plane_sigma_mm`` (the edge and
-segmentation error), and only the out-of-plane part of 1-3 remains. The bound is the 95 %
+segmentation error), and only the out-of-plane part of 1-4 remains. The bound is the 95 %
 quantile of the error's length under that Gaussian (:func:`quantile_norm`, from fixed normal
 samples). Settings: :class:`lpguide.config.ErrorModel`.
 """
@@ -28,12 +31,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from lpguide.calibration import world_T_image
+from lpguide.calibration import centroid_frame, world_T_image
 from lpguide.config import ErrorModel
 from lpguide.geometry.transforms import apply, invert
 
 __all__ = ["DEFAULT_CALIBRATION_SIGMA", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance", "predicted_bound", "predicted_covariances",
-           "quantile_norm", "tracking_covariance"]
+           "quantile_norm", "reference_covariance", "tracking_covariance"]
 
 _Z = np.random.default_rng(20261215).standard_normal((4000, 3))
 
@@ -74,6 +77,27 @@ def tracking_covariance(markers_world: np.ndarray, calib, point_image_mm: np.nda
     return C[0] if q0.ndim == 1 else C
 
 
+def reference_covariance(reference_world: np.ndarray, reference_T_image: np.ndarray,
+                         points_reference: np.ndarray, marker_sigma_mm: float,
+                         eps_mm: float = 1e-3) -> np.ndarray:
+    """(K, 3, 3) image-frame covariances of where points fixed in the patient reference's frame
+    (``points_reference`` (K, 3), mm) are drawn, from the noise of the reference's three markers
+    (``reference_world`` (3, 3), ``marker_sigma_mm`` per marker and axis): a noisy reference pose
+    takes the probe into the wrong place in the reference frame, so every drawn point moves.
+    ``reference_T_image``: the frame's probe pose in the reference frame."""
+    m = np.asarray(reference_world, float).reshape(3, 3)
+    x = np.asarray(points_reference, float).reshape(-1, 3)
+    world_T_img = centroid_frame(m) @ np.asarray(reference_T_image, float)
+    image_T_world = invert(world_T_img)
+    q0 = apply(invert(np.asarray(reference_T_image, float)), x)
+    J = np.empty((len(x), 3, 9))
+    for k in range(9):
+        dm = m.copy().ravel()
+        dm[k] += eps_mm
+        J[:, :, k] = (apply(image_T_world @ centroid_frame(dm.reshape(3, 3)), x) - q0) / eps_mm
+    return marker_sigma_mm**2 * np.einsum("kij,klj->kil", J, J)
+
+
 def calibration_covariance(point_image_mm: np.ndarray, face_image_mm: np.ndarray,
                            sigma_mm: float, sigma_deg: float) -> np.ndarray:
     """(3, 3) image-frame covariance from a calibration error: translation ``sigma_mm`` per axis,
@@ -112,9 +136,11 @@ def predicted_bound(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.nda
 def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.ndarray,
                           world_T_image_tracked: np.ndarray, calib, targets_mri: np.ndarray,
                           face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
-                          in_plane_refined: bool) -> np.ndarray:
+                          in_plane_refined: bool, extra: np.ndarray | None = None) -> np.ndarray:
     """(K, 3, 3) image-frame covariances of the drawn targets' errors (module docstring; the
-    bound of each is :func:`quantile_norm` of it).
+    bound of each is :func:`quantile_norm` of it). ``extra`` (K, 3, 3): further image-frame
+    covariances of the same kind (e.g. :func:`reference_covariance`), added before the in-plane
+    refinement takes over the in-plane part.
 
     The tracking part does not depend on where the probe is (the cuff moves rigidly with the
     image), so it is computed with the cuff's markers in the probetip frame."""
@@ -125,6 +151,8 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
     if marker_sigma_mm > 0:
         C = C + tracking_covariance(calib.markers_probetip, calib, q, marker_sigma_mm)
     C = C + calibration_covariance(q, face_image_mm, *calibration_sigmas(model, calib))
+    if extra is not None:
+        C = C + np.asarray(extra, float).reshape(C.shape)
     if in_plane_refined:  # the in-plane position came from this frame's own edges
         z = C[:, 2, 2].copy()
         C = np.zeros_like(C)

@@ -37,7 +37,9 @@ def section_clouds(run: RunData) -> str:
         raise Skip("the ultrasound point cloud is empty")
     mesh = run.bone_mesh()
     rng = np.random.default_rng(0)
-    mri_T_world = invert(np.asarray(reg["world_T_mri"], float))
+    # the cloud is in the frame the registration was found in: the patient reference's, if any
+    ref = reg.get("patient_reference")
+    mri_T_world = invert(np.asarray(ref["reference_T_mri"] if ref else reg["world_T_mri"], float))
     us = apply(mri_T_world, cloud_world[rng.choice(len(cloud_world), min(MAX_CLOUD_POINTS, len(cloud_world)),
                                                    replace=False)])
     # bone points near the cloud (the sweep covers a part of the spine), from the mesh vertices

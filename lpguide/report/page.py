@@ -14,6 +14,7 @@ import numpy as np
 
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
+from lpguide.integrity.reference import probe_only
 from lpguide.report.clouds import section_clouds
 from lpguide.report.edges import section_edges
 from lpguide.report.iou import section_iou
@@ -111,7 +112,7 @@ def build_html(dataset_dir: str | Path, results_dir: str | Path, mri_dir: str | 
     run = RunData(Path(dataset_dir), Path(results_dir), Path(mri_dir), dict(metrics or {}),
                   base=None if relative_to is None else Path(relative_to), per_frame=per_frame)
     try:
-        run.ds = open_dataset(run.dataset)
+        run.ds = probe_only(open_dataset(run.dataset))  # the cuff's markers, in world
     except InputError:
         run.ds = None
     if (run.results / "estimates.npz").is_file():
