@@ -692,6 +692,15 @@ def verify_registration(reg: RegistrationResult, cloud: np.ndarray, visible: tup
         first = alt.problem
         res = icp(cloud, visible[0], visible[1], alt.better.world_T_mri, method="point-to-plane",
                   robust_kernel="tukey", max_corr_mm=config.icp.max_corr_mm)
+        score_mm = config.integrity.alternative_score_mm
+        if fit_quality(cloud, visible[0], res.world_T_mri, score_mm)[0] < \
+                fit_quality(cloud, visible[0], alt.better.world_T_mri, score_mm)[0]:
+            # the whole cloud's refinement slid back toward where the registration was (seen
+            # under posture change, where no rigid answer fits well): keep the hypothesis as
+            # its own refinement left it
+            fit = fit_quality(cloud, visible[0], alt.better.world_T_mri, config.icp.max_corr_mm)
+            res = dataclasses.replace(res, world_T_mri=alt.better.world_T_mri, fitness=fit[0],
+                                      inlier_rmse_mm=fit[1])
         p2, w2, an2, alt2 = _verify_once(res.world_T_mri, *args)
         corrected = {"hypothesis": alt.better.name, "because": first, "ok": not p2}
         warnings.append(f"registration corrected: {first}; the hypothesis '{alt.better.name}' was taken"

@@ -362,7 +362,11 @@ def _tracking_check(ds) -> tuple[dict | None, list[str]]:
         report = check_dataset_tracking(ds if ref is None else ref.probe_dataset(ds), session_calibration(ds))
     except LpguideError as err:  # units or marker count: say it, as process would refuse it
         return None, [str(err)]
-    return report.to_dict(), list(report.warnings)
+    out = report.to_dict()
+    if ref is not None:
+        out["n_frames_usable"] = sum(1 for r in ref.merge_reasons(report.reasons) if not r)
+        out["patient_reference"] = ref.to_dict()
+    return out, list(report.warnings)
 
 
 def inspect_plus(path: str | Path) -> dict:
@@ -523,6 +527,11 @@ def format_inspection(d: Mapping[str, Any]) -> str:
             ("  pose offset window", f"{num(lo, '.1f')} to {num(hi, '.1f')} ms (tracker period "
                                      f"{num(tc['tracker_period_ms'], '.2f', ' ms')})"),
         ]
+        ref = tc.get("patient_reference")
+        if ref:
+            rows += [("  patient reference", f"{', '.join(ref['markers'])}: sides "
+                                             f"{'/'.join(f'{x:.1f}' for x in ref['distances_mm'])} mm, "
+                                             f"{ref['n_frames_unusable']} frames unusable")]
     rows += [("warning", w) for w in d.get("warnings", [])]
     return _format_rows(rows)
 

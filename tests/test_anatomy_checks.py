@@ -426,3 +426,43 @@ def test_the_cranial_direction_from_integer_lists_and_none_without_levels():
     angle, _ = _cranial(turned, caps, mri, None, faces)
     assert angle == pytest.approx(90.0)
     assert _cranial(np.eye(4), {"L1": [0, 0, 60]}, mri, None, faces) == (None, "")
+
+
+def test_a_correction_whose_refinement_slides_back_keeps_the_hypothesis(monkeypatch):
+    """The better hypothesis is refined again on the whole cloud before it is taken; when that
+    refinement slides back toward the wrong registration (seen under posture change, where no
+    rigid answer fits well) and fits worse than the hypothesis did, the hypothesis is kept as its
+    own refinement left it, not the slid-back answer."""
+    import lpguide.pipeline as P
+    from lpguide.calibration import ProbeCalibration
+    from lpguide.config import PipelineConfig
+    from lpguide.registration.alternatives import Alternative, AlternativesReport
+    from lpguide.registration.result import RegistrationResult
+
+    g = np.linspace(-40, 40, 60)
+    x, y = np.meshgrid(g, g)
+    surf = np.c_[x.ravel(), y.ravel(), (3 * np.sin(x / 4) + 2 * np.cos(y / 5)).ravel()]
+    normals = np.tile([0.0, 0.0, 1.0], (len(surf), 1))
+    cloud = surf[::3]  # the truth: world_T_mri = identity
+    wrong = make_transform(t=[6.0, 0.0, 0.0])
+    good = AlternativesReport(0.9, None)
+    bad = AlternativesReport(0.3, None, problem="registration is not the best fit: ...",
+                             better=Alternative("shift +1 level", np.eye(4), 0.9, 6.0, None, False))
+    anatomy = SimpleNamespace(problems=[], warnings=[], to_dict=lambda: {})
+
+    def verify_once(T, *args):
+        return ([] if np.allclose(T, np.eye(4)) else [bad.problem]), [], anatomy, \
+            (good if np.allclose(T, np.eye(4)) else bad)
+
+    def slides_back(*a, **k):
+        return RegistrationResult(wrong.copy(), 0.3, 1.5, 10, "icp", 0.0)
+
+    monkeypatch.setattr(P, "_verify_once", verify_once)
+    monkeypatch.setattr(P, "icp", slides_back)
+    reg = RegistrationResult(wrong.copy(), 0.3, 1.5, 10, "robust", 0.0)
+    out, integrity = P.verify_registration(reg, cloud, (surf, normals), trimesh.creation.box((10, 10, 10)),
+                                           None, {}, np.tile(np.eye(4), (3, 1, 1)), None,
+                                           ProbeCalibration(), PipelineConfig())
+    np.testing.assert_allclose(out.world_T_mri, np.eye(4))
+    assert integrity["ok"] and integrity["corrected"]["hypothesis"] == "shift +1 level"
+    assert out.fitness > 0.9  # the kept hypothesis' own fit, not the slid-back one's
