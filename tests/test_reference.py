@@ -342,6 +342,8 @@ def test_record_reference_option_is_checked():
         pose_source("replay:somewhere", reference="Patient:R1,R2,R3")
 
 
+@pytest.mark.shared_data  # the small run's phantom is the real SSM mean shape
+@pytest.mark.slow
 def test_pipeline_with_a_reference_cancels_the_patients_drift(tmp_path):
     """End to end on the twin (ssm-mean, 8 dynamic frames): a patient drifting 20 mm/min. Tracked
     in world, the targets land millimetres off in the dynamic frames; tracked relative to the
