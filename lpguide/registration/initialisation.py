@@ -208,15 +208,20 @@ def landmark_free_init(
     # cheap pre-score (no ICP): fraction of sweep points within 6 mm; refine the top_k only
     pre = np.array([_reg.evaluate_registration(src, tgt, 6.0, invert(T)).fitness for _, T in cands])
     keep = np.argsort(-pre, kind="stable")[: max(1, int(top_k))]
-    if use_fpfh and len(cands) - 1 not in keep:
-        keep = np.append(keep, len(cands) - 1)
+    if use_fpfh:
+        # the RANSAC candidate last, whatever its pre-score: Open3D's RANSAC is not repeatable
+        # under multithreading even seeded (isl-org/Open3D#7475), so it must not decide the
+        # order in which the repeatable PCA candidates are tried
+        keep = np.append(keep[keep != len(cands) - 1], len(cands) - 1)
     best = None
     scored = []
     for i in keep:
         label, T = cands[int(i)]
         Tr, fit, rmse = _quick_score(src, tgt, T, nrm is not None)
         scored.append({"candidate": label, "fitness": round(fit, 4), "rmse_mm": round(rmse, 3)})
-        if best is None or (fit, -rmse) > (best[2], -best[3]):
+        # a later candidate must fit better by more than rounding: two that converged to the
+        # same answer keep the first (so the repeatable one wins a tie with RANSAC's)
+        if best is None or fit > best[2] + 1e-4 or (fit >= best[2] - 1e-4 and rmse < best[3] - 1e-3):
             best = (label, Tr, fit, rmse)
     assert best is not None
     return RegistrationResult(
