@@ -405,3 +405,46 @@ def test_reference_faults_edit_only_the_reference_columns(tmp_path):
         s = (other / "session.json").read_text().replace('"reference_markers"', '"not_reference"')
         (other / "session.json").write_text(s)
         inject(other, "reference-bump")
+
+
+def test_the_worst_reference_side_is_the_one_checked_and_the_tolerance_follows_the_noise():
+    """A marker moved so that only the sides away from R1-R2 change is caught too (the largest
+    deviation is the one judged); the tolerance is 5 x the measured distance noise within
+    [1, 5] mm unless fixed; the marker noise is the distance noise / sqrt(2)."""
+    ds, _, _ = dataset_with_reference(n=300, sigma=0.15)
+    ref = patient_reference(ds)
+    assert 0.13 < ref.guard.marker_sigma_mm < 0.17
+    m = ds.positions_mm[5, 3:].copy()
+    m[2] += 4.0 * (m[1] - m[2]) / np.linalg.norm(m[1] - m[2])  # R3 toward R2: R1-R2 unchanged
+    why = ref.guard.check(m)
+    assert why.startswith("tracking fault: patient reference marker distance R2-R3"), why
+    noisy, _, _ = dataset_with_reference(n=300, sigma=0.5)
+    r = patient_reference(noisy)
+    assert r.guard.tolerance_mm == pytest.approx(5.0 * r.noise_mm) and 2.5 < r.guard.tolerance_mm < 5.0
+    fixed = patient_reference(noisy, TrackingLimits(marker_tolerance_mm=2.5))
+    assert fixed.guard.tolerance_mm == 2.5
+    d = r.to_dict()
+    assert d["markers"] == ["R1", "R2", "R3"] and d["probe_markers"] == ["P1", "P2", "P3"]
+    assert d["marker_distance_noise_mm"] == pytest.approx(r.noise_mm, abs=1e-4) and d["n_frames_unusable"] >= 0
+
+
+def test_a_reference_that_jumps_during_the_sweep_refuses_the_registration():
+    """largest_step names the first pair of consecutive rows between which the reference moved
+    beyond the limits (at the given point), and says nothing for a reference that only drifts."""
+    ds, _, _ = dataset_with_reference(n=20)
+    ref = patient_reference(ds)
+    near = np.array([60.0, 0.0, 950.0])
+    lim = TrackingLimits()
+    assert ref.largest_step(range(20), near, lim) == ""  # the patient turns 8 deg over 20 frames
+    assert ref.largest_step(range(20), near, TrackingLimits(max_reference_step_mm=0.5)) != ""
+    ds.positions_mm[12:, 3:] += [0.0, 5.0, 0.0]  # knocked 5 mm at row 12
+    ref = patient_reference(ds)
+    why = ref.largest_step(range(20), near, lim)
+    # (the patient's own turn between those frames adds to the knock at that point)
+    assert why.startswith("patient reference moved ") and "between frames 11 and 12" in why
+    assert "register again" in why
+    assert ref.largest_step(range(12), near, lim) == ""  # before the knock
+    assert ref.largest_step(range(20), near, TrackingLimits(max_reference_step_mm=6.0)) == ""
+    last, _, _ = dataset_with_reference(n=20)
+    last.positions_mm[19, 3:] += [0.0, 5.0, 0.0]  # knocked at the sweep's very last frame
+    assert "between frames 18 and 19" in patient_reference(last).largest_step(range(20), near, lim)
