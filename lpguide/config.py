@@ -92,8 +92,8 @@ class ErrorModel:
         lo=0.001, hi=50)
     jitter_frames: int = setting(8, "frames over which the drawn estimate's frame-to-frame jitter is "
                                     "measured and added to the bound: along the frame's normal as the "
-                                    "frames that saw that direction measured it (else the largest jitter), "
-                                    "in its plane only when its in-plane refinement did not run (0: not added)",
+                                    "frames that saw that direction measured it (else all of it), in its "
+                                    "plane all of it (0: not added)",
                                  lo=0, hi=1000)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
     split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "

@@ -10,6 +10,7 @@ import lpguide
 from lpguide.calibration import world_T_probetip
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
+from lpguide.geometry.transforms import invert
 from lpguide.integrity.reference import patient_reference, probe_only
 from lpguide.io_utils import check_output_file
 from lpguide.plus.sequence import write_plus_sequence, written_by_lpguide
@@ -56,10 +57,7 @@ def export_plus_sequence(dataset: str | Path, out: str | Path) -> dict:
     if reference is not None:  # PLUS's way: everything also relative to the patient's reference
         tracker_T_ref = reference.world_T_reference  # NaN where the reference is unusable
         transforms["ReferenceToTracker"] = tracker_T_ref
-        ok = np.isfinite(tracker_T_ref).all(axis=(1, 2))
-        ref_T_tracker = np.full_like(tracker_T_ref, np.nan)
-        ref_T_tracker[ok] = np.linalg.inv(tracker_T_ref[ok])
-        transforms["ProbeToReference"] = ref_T_tracker @ tracker_T_probe
+        transforms["ProbeToReference"] = invert(tracker_T_ref) @ tracker_T_probe  # NaN rows stay NaN
         transforms["ImageToReference"] = transforms["ProbeToReference"] @ probe_T_image
     write_plus_sequence(out, images, ds.image_time_s, transforms, orientation="MF",
                         writer_tag=f"lpguide {lpguide.__version__} export-plus")

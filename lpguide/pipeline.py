@@ -218,7 +218,8 @@ class DynamicGuidance:
     reference : the patient reference's check (:class:`~lpguide.integrity.reference.ReferenceGuard`),
         when the session has one: the probe is then tracked relative to it, ``world_T_mri`` is
         ``reference_T_mri`` and every frame needs the reference's markers
-        (:meth:`frame_markers`).
+        (:meth:`frame_markers`). ``reference_pose``: its ``world_T_reference`` when the
+        registration was made (the first frame's move is checked against it; None: not checked).
 
     Every frame with a pose is checked against evidence the registration's fit does not give
     (:meth:`frame_checks`): the probe over the back and on the MRI skin under the frame's
@@ -232,11 +233,11 @@ class DynamicGuidance:
                  tracking: TrackingGuard | None = None, registration_problem: str = "",
                  t_registration_s: float | None = None, marker_sigma_mm: float | None = None,
                  sweep_split: SplitSweep | None = None, target_sigma_mm: dict | None = None,
-                 reference: ReferenceGuard | None = None):
+                 reference: ReferenceGuard | None = None, reference_pose: np.ndarray | None = None):
         self.config, self.calib = config, calib
         self.reference = reference
         self._reference_mm: np.ndarray | None = None  # this frame's reference markers, world
-        self._reference_last: np.ndarray | None = None  # the last frame's world_T_reference
+        self._reference_last = reference_pose  # the last frame's world_T_reference
         self.registration_problem = registration_problem
         # the predicted error: the registration's covariance, the clock of the motion model, the
         # tracker's noise (the setting, else as measured from the data, else 0.2 mm)
@@ -490,13 +491,13 @@ class DynamicGuidance:
         m = self.config.error_model.jitter_frames
         self._drawn_pivots = (self._drawn_pivots + [(T_frame[:3, :3] @ self.pivot_mri + T_frame[:3, 3], n_now)])[-m:]
         if m >= 2 and len(self._drawn_pivots) >= 3:
-            var_xy, var_z = self._jitter_variances(n_now, in_plane)
+            var_xy, var_z = self._jitter_variances(n_now)
             C = C + np.diag([var_xy, var_xy, var_z])
         bounds = np.full(K, np.nan)
         bounds[near] = [quantile_norm(c) for c in C[near]]
         return bounds, C, k
 
-    def _jitter_variances(self, n_now: np.ndarray, in_plane: bool) -> tuple[float, float]:
+    def _jitter_variances(self, n_now: np.ndarray) -> tuple[float, float]:
         """The drawn estimate's jitter over the last frames as error variances (mm^2): in this
         frame's plane and along its normal ``n_now``.
 
@@ -504,19 +505,19 @@ class DynamicGuidance:
         for a sagittal one) placed the estimate along it from their own edges, so each step
         between such a frame and one that did not is the other's error along it (counted in full;
         half of it between two that both did, ``E d^2 = 2 sigma^2``). When no frame in the window
-        saw that direction, it may move as much as the estimate moved in any direction: the
-        largest jitter variance (sagittal frames alone never see lateral motion). In the plane:
-        0 when this frame's own edges placed the target there (the in-plane refinement ran; its
-        error is ``in_plane_sigma_mm``), else that largest variance too."""
+        saw that direction, it may move as much as the estimate moved in all directions together
+        (``E|d|^2 / 2``; sagittal frames alone never see lateral motion). In the plane: that too,
+        even where the frame's own edges placed the target, since a refinement that does not
+        settle (poor edges deep under fat) shows only as this jitter."""
         P = np.array([p for p, _ in self._drawn_pivots])
         sees = np.array([abs(float(n @ n_now)) < 0.5 for _, n in self._drawn_pivots])
         d = np.diff(P, axis=0)
-        worst = float(np.linalg.eigvalsh(d.T @ d / (2.0 * len(d)))[-1])
+        worst = float(np.mean(np.sum(d**2, axis=1))) / 2.0
         along = d @ n_now
         w = sees[1:].astype(float) + sees[:-1]  # how many frames of each pair saw the normal
         use = w > 0
         var_z = float(np.mean(along[use] ** 2 / w[use])) if use.any() else worst
-        return (0.0 if in_plane else worst), var_z
+        return worst, var_z
 
     def frame_checks(self, T_frame: np.ndarray, wTi: np.ndarray, edge_rows: np.ndarray
                      ) -> tuple[str, bool, dict]:
@@ -543,11 +544,6 @@ class DynamicGuidance:
                            f"of the edges, the edges {100 * c.explained_bone:.0f} % of the MRI's bone (limits "
                            f"{100 * lim.min_explained_edges:.0f} %, {100 * lim.min_explained_bone:.0f} %)")
         return problem, verified, checks
-
-
-def probe_idx_world(ds_world, ds) -> list[int]:
-    """The columns of the cuff's markers (``ds.marker_names``) among all of ``ds_world``'s."""
-    return [ds_world.marker_names.index(nm) for nm in ds.marker_names]
 
 
 def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray,
@@ -749,6 +745,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     ds_world = ds
     if reference is not None:
         ds = reference.probe_dataset(ds)
+    probe_idx = [ds_world.marker_names.index(nm) for nm in ds.marker_names]
+    ref_idx = [] if reference is None else [ds_world.marker_names.index(nm) for nm in reference.names]
     layout = session_layout(ds)
     calib = session_calibration(ds)
     protocol = session_protocol(ds)
@@ -761,6 +759,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         raise InputError(ds.path / "session.json", "no registration frames: nothing to register the MRI to")
     tracking = check_dataset_tracking(ds, calib, config.tracking)
     warnings += tracking.warnings
+    sweep_jump = ""
     if reference is not None:
         tracking = dataclasses.replace(tracking, reasons=reference.merge_reasons(tracking.reasons))
         bad = [r for r in reference.reasons if r]
@@ -768,7 +767,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             warnings.append(f"{len(bad)} of {len(ds)} frames have no usable {REFERENCE} (first: {bad[0]}); "
                             "they are not used")
         # a reference that jumped during the sweep mixes two registrations into one cloud
-        near = np.nanmean(ds_world.positions_mm[reg_rows][:, probe_idx_world(ds_world, ds)], axis=(0, 1))
+        near = np.nanmean(ds_world.positions_mm[reg_rows][:, probe_idx], axis=(0, 1))
         sweep_jump = reference.largest_step([i for i in reg_rows if not tracking.reasons[i]], near,
                                             config.tracking)
     usable = tracking.usable
@@ -812,7 +811,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
                                              reg_poses, protocol.registration_sweep, calib, config)
         warnings += integrity["warnings"]
-        if reference is not None and sweep_jump and not integrity["problem"]:
+        if sweep_jump and not integrity["problem"]:
             integrity = {**integrity, "problem": sweep_jump}
         t_verify = time.perf_counter() - t0 - t_reg
         # the spine's shape at the puncture: each vertebra refined on its own; when that moves a
@@ -864,11 +863,11 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
                                 marker_sigma_mm=None if tracking.distance_noise_mm is None
                                 else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split,
                                 target_sigma_mm=target_sigma,
-                                reference=None if reference is None else reference.guard)
+                                reference=None if reference is None else reference.guard,
+                                reference_pose=None if reference is None
+                                else reference.world_T_reference[max(reg_usable)])
         n = len(dyn_rows)
         log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1], reference is not None)
-        probe_idx = probe_idx_world(ds_world, ds)
-        ref_idx = [] if reference is None else [ds_world.marker_names.index(nm) for nm in reference.names]
         it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
         for j in it:
             i = dyn_rows[j]
@@ -884,7 +883,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         # the registration in world: as the patient reference was at the sweep's last frame
         T_world, ref_summary = reg.world_T_mri, None
         if reference is not None:
-            row = max(reg_usable)
+            row = max(reg_usable)  # the sweep's last usable frame: its reference pose is usable
             T_world = reference.world_T_reference[row] @ reg.world_T_mri
             ref_summary = {**reference.to_dict(), "row": int(row), "reference_T_mri": reg.world_T_mri}
         save_pcd(cloud, tmp / "us_cloud.pcd")  # in the frame of reference_T_mri when there is one

@@ -230,8 +230,9 @@ def reference_bump(ds: Path, mm: float = 6.0, direction=(1.0, 0.0, 0.0)) -> None
     header, rows = _read(ds)
     dyn = _dynamic_rows(ds)
     d = mm * np.asarray(direction, float) / np.linalg.norm(direction)
+    cols = _reference_columns(ds, header)
     for r in rows[dyn[len(dyn) // 2]:]:
-        for c in _reference_columns(ds, header):
+        for c in cols:
             for i, v in zip(c, d):
                 if r[i]:
                     r[i] = repr(float(r[i]) + float(v))

@@ -11,7 +11,8 @@ exactly (the patient moves as a whole), but not exactly with the spine:
   velocity in the skin's plane (``mri`` x, z) in a seeded direction.
 
 Both are what the reference cannot see and the pipeline must still follow from the images; the
-true reference pose is in the truth sidecar (``tracker.npz`` ``world_T_reference``).
+truth sidecar keeps the reference's true markers (``tracker.npz`` ``markers_mm``, after the cuff's)
+and its drawn parameters (``truth.json`` ``patient_reference``).
 """
 
 from __future__ import annotations

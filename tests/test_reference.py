@@ -296,21 +296,21 @@ def test_a_bumped_reference_withholds_and_counts_its_move_as_error():
     assert f2.reason.startswith("no pose: patient reference not tracked")
 
 
-def test_jitter_along_an_unseen_normal_is_the_largest_seen():
-    """Sagittal frames only: the jitter along their (lateral) normal is the largest jitter in any
-    direction; with a transverse frame in the window it is what that frame measured; in the plane
-    it counts only when the frame was not refined there."""
+def test_jitter_along_an_unseen_normal_is_all_of_it():
+    """Sagittal frames only: the jitter along their (lateral) normal is all the jitter seen
+    (E|d|^2 / 2), and so is the in-plane part; with a transverse frame in the window the part
+    along the normal is what that frame measured."""
     g = _guidance_with_reference()
     lateral, axial = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
     # the drawn pivot moves 1 mm back and forth along y (in the sagittal planes), still along x
     g._drawn_pivots = [(np.array([0.0, (-1.0) ** k, 0.0]), lateral) for k in range(6)]
-    var_xy, var_z = g._jitter_variances(lateral, in_plane=True)
-    assert var_xy == 0.0 and var_z == pytest.approx(2.0)  # E d^2 / 2 = 4 / 2
-    assert g._jitter_variances(lateral, in_plane=False)[0] == pytest.approx(2.0)
+    var_xy, var_z = g._jitter_variances(lateral)
+    assert var_xy == pytest.approx(2.0) and var_z == pytest.approx(2.0)  # E d^2 / 2 = 4 / 2
     # a transverse frame (normal along the spine) that puts the pivot 0.5 mm off laterally
     g._drawn_pivots[-1] = (np.array([0.5, 1.0, 0.0]), axial)
-    _, var_z = g._jitter_variances(lateral, in_plane=True)
+    var_xy, var_z = g._jitter_variances(lateral)
     assert var_z == pytest.approx(0.25)  # the one pair with a frame that saw x: (0.5)^2
+    assert var_xy > 1.5  # in the plane it still counts in full
 
 
 def test_scenario_rejects_a_reference_fault_without_a_reference():

@@ -32,8 +32,8 @@ import numpy as np
 from lpguide.calibration import centroid_frame
 from lpguide.config import TrackingLimits
 from lpguide.errors import InputError
-from lpguide.geometry.transforms import apply, invert
-from lpguide.integrity.tracking import PAIRS, _robust_noise, triad_distances
+from lpguide.geometry.transforms import apply, invert, rotation_error_deg
+from lpguide.integrity.tracking import PAIRS, _robust_noise, marker_tolerance, triad_distances
 
 __all__ = ["REFERENCE", "PatientReference", "ReferenceGuard", "patient_reference", "probe_marker_names",
            "probe_only", "reference_step"]
@@ -101,15 +101,10 @@ class PatientReference:
         where the reference is unusable, which :func:`~lpguide.integrity.check_dataset_tracking`
         then reports as no pose; :meth:`merge_reasons` puts this module's reason first)."""
         idx = [ds.marker_names.index(n) for n in self.probe_names]
-        pos = ds.positions_mm[:, idx].copy()
-        occ = ds.occluded[:, idx].copy()
-        for i in range(len(ds)):
-            W = self.world_T_reference[i]
-            if np.isfinite(W).all():
-                pos[i] = apply(invert(W), pos[i])
-            else:
-                pos[i] = np.nan
-        return dataclasses.replace(ds, marker_names=self.probe_names, positions_mm=pos, occluded=occ)
+        ref_T_world = invert(self.world_T_reference)  # NaN rows stay NaN
+        pos = np.einsum("nij,nkj->nki", ref_T_world[:, :3, :3], ds.positions_mm[:, idx]) + ref_T_world[:, None, :3, 3]
+        return dataclasses.replace(ds, marker_names=self.probe_names, positions_mm=pos,
+                                   occluded=ds.occluded[:, idx].copy())
 
     def merge_reasons(self, reasons) -> tuple[str, ...]:
         """Each row's reason: the reference's when it failed, else the probe's."""
@@ -142,9 +137,7 @@ def reference_step(before: np.ndarray, after: np.ndarray, point_world: np.ndarra
     the move of ``point_world`` carried with it (mm) and its rotation (deg)."""
     step = np.asarray(after, float) @ invert(np.asarray(before, float))
     p = np.asarray(point_world, float).reshape(1, 3)
-    mm = float(np.linalg.norm(apply(step, p)[0] - p[0]))
-    c = np.clip((np.trace(step[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return mm, float(np.degrees(np.arccos(c)))
+    return float(np.linalg.norm(apply(step, p)[0] - p[0])), float(rotation_error_deg(before, after))
 
 
 def probe_marker_names(ds) -> tuple[str, ...]:
@@ -188,12 +181,8 @@ def patient_reference(ds, limits: TrackingLimits | None = None) -> PatientRefere
     d = triad_distances(m[vis])
     size = np.median(d, axis=0)
     noise = _robust_noise(d - size)
-    if limits.marker_tolerance_mm is not None:
-        tol = float(limits.marker_tolerance_mm)
-    else:
-        tol = float(np.clip(limits.noise_factor * (noise or 0.0), limits.min_marker_tolerance_mm,
-                            limits.max_marker_tolerance_mm))
     noise = None if noise is None or not math.isfinite(noise) else float(noise)
+    tol = marker_tolerance(noise, limits)
     guard = ReferenceGuard(size, tol, None if noise is None else noise / math.sqrt(2.0), tuple(names))
     reasons = tuple(guard.check(m[i], ds.occluded[i, idx]) for i in range(len(ds)))
     W = np.full((len(ds), 4, 4), np.nan)

@@ -250,6 +250,15 @@ def _units_error(scale: float, ref: np.ndarray, measured: np.ndarray, where) -> 
                              "calibration's markers_probetip is not this cuff's")
 
 
+def marker_tolerance(noise_mm: float | None, limits: TrackingLimits) -> float:
+    """The tolerance on a triad's marker distances, mm: ``limits.marker_tolerance_mm`` when set,
+    else ``noise_factor`` x the measured distance noise within [min, max]."""
+    if limits.marker_tolerance_mm is not None:
+        return float(limits.marker_tolerance_mm)
+    return float(np.clip(limits.noise_factor * (noise_mm or 0.0), limits.min_marker_tolerance_mm,
+                         limits.max_marker_tolerance_mm))
+
+
 def check_dataset_tracking(ds, calib: ProbeCalibration,
                            limits: TrackingLimits | None = None) -> TrackingReport:
     """Check every row's tracked pose of a :class:`~lpguide.dataset.Dataset`.
@@ -276,11 +285,7 @@ def check_dataset_tracking(ds, calib: ProbeCalibration,
         if abs(math.log(scale)) > math.log(1.0 + limits.max_scale_error):
             raise _units_error(scale, ref, np.median(d, axis=0), csv)
     noise = _robust_noise(d - ref) if len(d) else None
-    if limits.marker_tolerance_mm is not None:
-        tol = float(limits.marker_tolerance_mm)
-    else:
-        tol = limits.noise_factor * (noise or 0.0)
-        tol = float(np.clip(tol, limits.min_marker_tolerance_mm, limits.max_marker_tolerance_mm))
+    tol = marker_tolerance(noise, limits)
     warnings: list[str] = []
     period = _tracker_period_ms(ds)
     if period is None:
