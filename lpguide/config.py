@@ -87,13 +87,18 @@ class ErrorModel:
               "session's calibration states it, else 0.5)", lo=0, hi=30)
     in_plane_sigma_mm: float = setting(0.3, "in-plane error per axis after a frame's in-plane refinement, mm",
                                        lo=0.01, hi=50)
+    in_plane_step_share: float = setting(
+        0.5, "share of a frame's in-plane refinement step at a target counted as that target's in-plane "
+             "error, per axis (one standard deviation): the step is where the filter and the frame's edges "
+             "disagree, and either may be the wrong one", lo=0, hi=10)
     marker_sigma_mm: float | None = setting(
         None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
         lo=0.001, hi=50)
     jitter_frames: int = setting(8, "frames over which the drawn estimate's frame-to-frame jitter is "
                                     "measured and added to the bound: along the frame's normal as the "
                                     "frames that saw that direction measured it (else all of it), in its "
-                                    "plane all of it (0: not added)",
+                                    "plane all of it unless the frame's in-plane refinement placed the "
+                                    "targets (then its step counts instead; 0: not added)",
                                  lo=0, hi=1000)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
     split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "

@@ -377,6 +377,7 @@ class DynamicGuidance:
         T_before = self.T
         T_frame = self.T
         updated = in_plane = False
+        D_plane = None  # the in-plane refinement's motion of the image plane (image mm), when it ran
         wTi = None if tracking_fault else world_T_image
         if cfg.local_optimisation != "off" and wTi is not None:
             if self.tracker is not None:
@@ -391,6 +392,7 @@ class DynamicGuidance:
                 lr = local_update(self.T, wTi, res.points_uv, self.bone, spacing, img.shape)
                 self._T = T_frame = lr.world_T_mri
                 updated = in_plane = lr.updated
+            D_plane = lr.image_D if lr.updated else None
         t2 = time.perf_counter()
         # guidance (Algorithm 2): the safe regions in this image plane, only when trusted
         problem = tracking_fault or ("no pose" if wTi is None else "") or self.registration_problem or distrust
@@ -402,7 +404,7 @@ class DynamicGuidance:
         if wTi is not None:
             check_problem, verified, checks = self.frame_checks(T_frame, wTi, res.rows)
             problem = problem or check_problem
-            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane)
+            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane, D_plane)
             if k >= 0:
                 bound = float(level_bounds[k])
                 checks["predicted_error_mm"] = bound
@@ -435,7 +437,8 @@ class DynamicGuidance:
                               "guidance": (t3 - t2) * 1e3}, checks, level_bounds, drawn_levels)
 
     def predicted_errors(self, T_frame: np.ndarray, wTi: np.ndarray, t_s: float,
-                         in_plane: bool) -> tuple[np.ndarray, np.ndarray, int]:
+                         in_plane: bool, D_plane: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, int]:
         """The predicted 95 % bound (mm) on the error of each target as drawn, their (3, 3)
         image-frame covariances and the index of the frame's nearest target
         (:func:`lpguide.guidance.nearest_target`): ``(bounds (K,), covariances (K, 3, 3), k)``.
@@ -443,7 +446,8 @@ class DynamicGuidance:
         Each is :func:`lpguide.integrity.bound.predicted_bound`: the filter's covariance (or,
         without the filter, the registration's grown by the motion model since the registration),
         this frame's tracking noise, the patient reference's noise (when there is one) and the
-        calibration's error; then, out of the plane, the drift the filter has seen carried on for
+        calibration's error (with ``D_plane``, the in-plane refinement's (4, 4) motion of the image
+        plane, its step at each target); then, out of the plane, the drift the filter has seen carried on for
         as long as no frame has seen this direction, and the drawn estimate's recent
         frame-to-frame jitter (:meth:`_jitter_variances`). Call once per frame (it keeps the
         frames' normals and drawn estimates)."""
@@ -469,9 +473,12 @@ class DynamicGuidance:
             sigma = self.reference.marker_sigma_mm
             extra = reference_covariance(self._reference_mm, wTi, apply(T_frame, self.targets[near]),
                                          self.marker_sigma_mm if sigma is None else sigma)
+        step = None
+        if D_plane is not None:  # where each target was before the frame's in-plane step
+            step = np.linalg.norm((q[near] - apply(invert(D_plane), q[near]))[:, :2], axis=1)
         C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,
                                         self.config.error_model, self.marker_sigma_mm, in_plane,
-                                        extra=extra)
+                                        extra=extra, in_plane_step_mm=step)
         C[near] += self.target_var[near, None, None] * np.eye(3)  # e.g. the deformation's own move
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
         # see lateral motion, so the drift the filter has observed (its displacement at the pivot
@@ -486,12 +493,15 @@ class DynamicGuidance:
             C[:, 2, 2] += (speed * unseen_s) ** 2
         self._normals = (self._normals + [(t_s, n_now)])[-200:]
         # what the models above do not know (breathing, a patient moving faster than the motion
-        # model, a refinement that does not settle) shows as the drawn estimate jittering from
-        # frame to frame over the last frames (:meth:`_jitter_variances`)
+        # model) shows as the drawn estimate jittering from frame to frame over the last frames
+        # (:meth:`_jitter_variances`); in the plane of a frame refined in its plane, the
+        # refinement's step at each target stands for it instead
         m = self.config.error_model.jitter_frames
         self._drawn_pivots = (self._drawn_pivots + [(T_frame[:3, :3] @ self.pivot_mri + T_frame[:3, 3], n_now)])[-m:]
         if m >= 2 and len(self._drawn_pivots) >= 3:
             var_xy, var_z = self._jitter_variances(n_now)
+            if in_plane:  # this frame's own edges placed it in the plane: its step says how well
+                var_xy = 0.0
             C = C + np.diag([var_xy, var_xy, var_z])
         bounds = np.full(K, np.nan)
         bounds[near] = [quantile_norm(c) for c in C[near]]
@@ -506,9 +516,12 @@ class DynamicGuidance:
         between such a frame and one that did not is the other's error along it (counted in full;
         half of it between two that both did, ``E d^2 = 2 sigma^2``). When no frame in the window
         saw that direction, it may move as much as the estimate moved in all directions together
-        (``E|d|^2 / 2``; sagittal frames alone never see lateral motion). In the plane: that too,
-        even where the frame's own edges placed the target, since a refinement that does not
-        settle (poor edges deep under fat) shows only as this jitter."""
+        (``E|d|^2 / 2``; sagittal frames alone never see lateral motion). In the plane: that too;
+        the caller drops it when the frame's in-plane refinement placed the targets, whose own
+        step then stands for it (:func:`lpguide.integrity.bound.predicted_covariances`): an
+        estimate that follows the patient's breathing jitters by the breathing, which is not an
+        error, while a refinement that does not settle (poor edges deep under fat) shows in its
+        step."""
         P = np.array([p for p, _ in self._drawn_pivots])
         sees = np.array([abs(float(n @ n_now)) < 0.5 for _, n in self._drawn_pivots])
         d = np.diff(P, axis=0)

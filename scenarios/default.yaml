@@ -114,8 +114,9 @@ pipeline:
     calibration_sigma_mm: null  # probe calibration error, translation per axis, mm (null: as the session's calibration states it, else 0.5)
     calibration_sigma_deg: null  # probe calibration error, rotation per axis about the probe face, deg (null: as the session's calibration states it, else 0.5)
     in_plane_sigma_mm: 0.3  # in-plane error per axis after a frame's in-plane refinement, mm
+    in_plane_step_share: 0.5  # share of a frame's in-plane refinement step at a target counted as that target's in-plane error, per axis (one standard deviation): the step is where the filter and the frame's edges disagree, and either may be the wrong one
     marker_sigma_mm: null  # tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)
-    jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound: along the frame's normal as the frames that saw that direction measured it (else all of it), in its plane all of it (0: not added)
+    jitter_frames: 8  # frames over which the drawn estimate's frame-to-frame jitter is measured and added to the bound: along the frame's normal as the frames that saw that direction measured it (else all of it), in its plane all of it unless the frame's in-plane refinement placed the targets (then its step counts instead; 0: not added)
     erode: true  # draw only the paths that stay clear of bone under the predicted error
     split_sweep: true  # register the sweep's halves on their own: their difference joins the registration's prior and sets the least motion rate the filter allows for
     deformation_sigma: true  # when the guidance draws with the MRI deformed per vertebra, each target's move from the rigid registration counts as one standard deviation of its error (from a one-way sweep, patient motion during it deforms a rigid spine just as a posture change does)

@@ -25,6 +25,7 @@ from lpguide.integrity.bound import (
     calibration_covariance,
     filter_covariance,
     predicted_bound,
+    predicted_covariances,
     quantile_norm,
     tracking_covariance,
 )
@@ -225,6 +226,29 @@ def test_predicted_bound_in_plane_refinement_keeps_only_the_out_of_plane_part():
     assert C_ref[0, 0] == pytest.approx(model.in_plane_sigma_mm**2)
     assert b_ref < b_raw
     assert b_raw == pytest.approx(quantile_norm(C_raw))
+
+
+def test_the_in_plane_step_widens_the_in_plane_error_of_each_target_by_its_own_step():
+    """A refinement that moved a target 2 mm in the plane says the filter and the frame's edges
+    disagree by that much there: with the default share (0.5) its in-plane variance grows by
+    (0.5 * 2)^2 per axis; a target the step did not move keeps the floor; out of the plane
+    nothing changes."""
+    calib = ProbeCalibration()
+    wTi = world_T_image(calib.markers_probetip, calib)
+    targets = apply(wTi, np.array([[26.0, 50.0, 0.0], [10.0, 60.0, 0.0]]))
+    P6 = np.diag([1e-5] * 3 + [1.0, 1.0, 1.0])
+    model = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5)
+    args = (P6, targets[0], np.eye(4), wTi, calib, targets, face_image_mm(calib), model, 0.2, True)
+    C0 = predicted_covariances(*args)
+    C = predicted_covariances(*args, in_plane_step_mm=np.array([2.0, 0.0]))
+    floor = model.in_plane_sigma_mm**2
+    assert C[0, 0, 0] == pytest.approx(floor + 1.0) and C[0, 1, 1] == pytest.approx(floor + 1.0)
+    assert C[1, 0, 0] == pytest.approx(floor) and np.allclose(C[:, 2, 2], C0[:, 2, 2])
+    assert quantile_norm(C[0]) > quantile_norm(C0[0]) + 0.5
+    # without the in-plane refinement the step is not known and is not used
+    raw = args[:-1] + (False,)
+    assert np.allclose(predicted_covariances(*raw, in_plane_step_mm=np.array([2.0, 0.0])),
+                       predicted_covariances(*raw))
 
 
 def test_a_fit_that_disagrees_with_the_labelled_captures_is_withheld(scene):

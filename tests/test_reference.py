@@ -313,6 +313,37 @@ def test_jitter_along_an_unseen_normal_is_all_of_it():
     assert var_xy > 1.5  # in the plane it still counts in full
 
 
+def test_a_frame_refined_in_its_plane_counts_its_step_there_not_the_jitter():
+    """An estimate that follows breathing jitters by the breathing, which is not its error: when
+    the frame's in-plane refinement placed the targets, the in-plane jitter is not counted and
+    the refinement's step at the target is (a share of it per axis); without the refinement the
+    jitter counts in full. Out of the plane nothing changes."""
+    from lpguide.calibration import world_T_image
+
+    g = _guidance_with_reference()
+    cuff = markers_in_world(make_transform(np.eye(3), [0, 0, 60.0]), CAL)
+    wTi = world_T_image(cuff, CAL)
+    T = np.eye(4)
+    lateral = wTi[:3, 2]
+    start = g.state()
+
+    def covariance(in_plane: bool, D=None) -> np.ndarray:
+        g.restore(start)
+        g._drawn_pivots = [(g.pivot_mri + [0.0, 2.0 * (-1) ** k, 0.0], lateral) for k in range(6)]
+        _, C, k = g.predicted_errors(T, wTi, 10.0, in_plane, D)
+        assert k == 0
+        return C[0]
+
+    jittered, refined = covariance(False), covariance(True)
+    floor = g.config.error_model.in_plane_sigma_mm ** 2
+    assert refined[0, 0] == pytest.approx(floor) and refined[1, 1] == pytest.approx(floor)
+    assert jittered[0, 0] > 1.0  # the 2 mm back-and-forth, counted
+    assert refined[2, 2] == pytest.approx(jittered[2, 2])
+    D = make_transform(np.eye(3), [1.2, -1.6, 0.0])  # a 2 mm step in the plane
+    stepped = covariance(True, D)
+    assert stepped[0, 0] == pytest.approx(floor + (g.config.error_model.in_plane_step_share * 2.0) ** 2)
+
+
 def test_scenario_rejects_a_reference_fault_without_a_reference():
     from lpguide.errors import UsageError
     from sim.scenario import validate

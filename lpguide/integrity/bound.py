@@ -22,7 +22,12 @@ each propagated linearly to a covariance:
 
 When the frame's in-plane refinement ran, the target's in-plane position was re-estimated from
 the frame's own edges: its in-plane block becomes ``in_plane_sigma_mm`` (the edge and
-segmentation error), and only the out-of-plane part of 1-4 remains. The bound is the 95 %
+segmentation error), and only the out-of-plane part of 1-4 remains. How far the refinement moved
+the target (its step, where the filter's estimate and the frame's edges disagree) is evidence
+that one of them is wrong by about that much: ``in_plane_step_share`` of the step joins the
+in-plane error as one more standard deviation per axis. (Measured on the safety matrix's shown
+frames: after a step of 1-2 mm the in-plane error was 0.83 mm rms, against 0.25 mm after steps
+under 0.25 mm.) The bound is the 95 %
 quantile of the error's length under that Gaussian (:func:`quantile_norm`, from fixed normal
 samples). Settings: :class:`lpguide.config.ErrorModel`.
 """
@@ -136,11 +141,13 @@ def predicted_bound(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.nda
 def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: np.ndarray,
                           world_T_image_tracked: np.ndarray, calib, targets_mri: np.ndarray,
                           face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
-                          in_plane_refined: bool, extra: np.ndarray | None = None) -> np.ndarray:
+                          in_plane_refined: bool, extra: np.ndarray | None = None,
+                          in_plane_step_mm: np.ndarray | None = None) -> np.ndarray:
     """(K, 3, 3) image-frame covariances of the drawn targets' errors (module docstring; the
     bound of each is :func:`quantile_norm` of it). ``extra`` (K, 3, 3): further image-frame
     covariances of the same kind (e.g. :func:`reference_covariance`), added before the in-plane
-    refinement takes over the in-plane part.
+    refinement takes over the in-plane part. ``in_plane_step_mm`` (K,): how far the refinement
+    moved each target in the image plane (None: not known, nothing added).
 
     The tracking part does not depend on where the probe is (the cuff moves rigidly with the
     image), so it is computed with the cuff's markers in the probetip frame."""
@@ -158,4 +165,8 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
         C = np.zeros_like(C)
         C[:, 0, 0] = C[:, 1, 1] = model.in_plane_sigma_mm**2
         C[:, 2, 2] = z
+        if in_plane_step_mm is not None:
+            v = (model.in_plane_step_share * np.asarray(in_plane_step_mm, float).reshape(-1)) ** 2
+            C[:, 0, 0] += v
+            C[:, 1, 1] += v
     return C
