@@ -1,18 +1,25 @@
-"""Simulated vs real B-mode frames: speckle SNR, bone echo / shadow contrast, histograms.
+"""The twin's B-mode frames beside real ones, statistic by statistic, on a common mm grid.
 
-Real frames: ``<shared data>/plus-spine-us/SpinePhantomFreehand.igs.mha`` (a PLUS recording of a
-spine phantom; read with SimpleITK as (N, H, W)); its B-mode region is the bounding box of the
-non-black pixels; its pixel size is not in the file, 0.085 mm/px is assumed (the value of the
-sibling PLUS spine dataset's config) and its dynamic range is assumed to be 60 dB. Simulated
-frames: the kyoto-lp2a phantom, horizontal (transverse) and vertical probe over L1..L4 (depth 4 in,
-the real frames' depth range), default settings (seed 0).
+Real frames: the two PLUS recordings in ``<shared data>/plus-spine-us`` (read with
+:func:`lpguide.plus.read_plus_sequence`; each one's pixel spacing from the ``ImageToProbe``
+calibration of its device-set XML, :func:`lpguide.plus.device_set.image_to_probe`):
+``SpinePhantomFreehand`` (a spine phantom, 0.085 x 0.079 mm/px) and ``BoneUltrasound_L14`` (real
+tissue over a bone surface, Ultrasonix L9-4, 0.085 mm/px). Their B-mode region is the bounding
+box of the non-black pixels, less a 2-pixel rim; their dynamic range is not in the files and is
+assumed to be 60 dB (it scales the dB statistics only). Simulated frames: the kyoto-lp2a phantom,
+horizontal (transverse) and vertical (sagittal) probe over L1..L4, three offsets each, at the
+twin's default settings (seed 0; the thesis' 5 in depth and gain 60).
 
-Rows: each statistic of the simulated frames beside the real ones. With ``--pictures`` it also
-writes ``docs/us_realism.json``, the picture ``docs/us_real_vs_sim.jpg`` (real | simulated, and
-their histograms below), and the documentation pictures ``docs/us_frames_grid.jpg`` (transverse
-frame over L3: depth 4/5/6 in (rows) x gain 30/60/90 (columns)) and
-``docs/us_vertical_horizontal.jpg`` (vertical = sagittal over L3/L4 and horizontal = transverse
-over L3, 5 in, gain 60).
+Every frame is resampled to 0.15 mm square pixels over its top 45 mm
+(:func:`sim.ultrasound.realism.to_grid`) and measured by
+:func:`sim.ultrasound.realism.frame_statistics`; a recording's value is the median over its
+frames. Rows: each statistic of the twin, with the range the two real recordings span, widened
+by 15 % at each end (:func:`~sim.ultrasound.realism.target_range`), as its reference; the table
+says whether the twin lies inside it. With ``--pictures`` it also writes ``docs/us_realism.json``,
+the picture ``docs/us_real_vs_sim.jpg`` (both real recordings and the twin on the same grid, their
+histograms below) and the documentation pictures ``docs/us_frames_grid.jpg`` (transverse frame
+over L3: depth 4/5/6 in (rows) x gain 30/60/90 (columns)) and ``docs/us_vertical_horizontal.jpg``
+(vertical = sagittal over L3/L4 and horizontal = transverse over L3, 5 in, gain 60).
 
     lpguide bench --only realism [--quick] [--pictures]
 """
@@ -20,137 +27,169 @@ over L3, 5 in, gain 60).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-import SimpleITK as sitk
 
 from experiments.bench.core import Context, Row
 from lpguide.io_utils import atomic_write
 from lpguide.paths import REPO_ROOT
 
-REAL_MM_PER_PX = 0.085
-REAL_DR_DB = 60.0
+#: The real recordings: name -> (sequence file, device-set XML with its calibration).
+REAL_RECORDINGS = {
+    "SpinePhantomFreehand": ("SpinePhantomFreehand.igs.mha",
+                             "PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"),
+    "BoneUltrasound_L14": ("BoneUltrasound_L14.igs.mha", "BoneUltrasound_L14_config.xml"),
+}
+REAL_DR_DB = 60.0  # assumed: the files do not say
 ROOT = REPO_ROOT
 
 
-def measure(frames: list[np.ndarray], sv_mm: float, dr_db: float, truth_rows=None) -> dict:
-    from sim.ultrasound import realism as R
+@dataclass
+class Recording:
+    """Frames of one recording, cropped to the B-mode region, with their spacing."""
 
-    size = (max(16, int(4 / sv_mm)), max(16, int(4 / sv_mm)))
-    snr8, snrl, con_det, con_truth, hist = [], [], [], [], np.zeros(256)
-    for i, g in enumerate(frames):
-        pos = R.find_speckle_patch(g, size)
-        if pos is not None:
-            r, c = pos
-            s = R.speckle_snr(g[r : r + size[0], c : c + size[1]], dr_db)
-            snr8.append(s["snr_8bit"])
-            snrl.append(s["snr_linear"])
-        rows = R.detect_bone_rows(g, sv_mm)
-        con_det.append(R.bone_shadow_contrast_db(g, rows, sv_mm, dr_db))
-        if truth_rows is not None:
-            con_truth.append(R.bone_shadow_contrast_db(g, truth_rows[i], sv_mm, dr_db))
-        hist += R.histogram(g)
-    allpx = np.concatenate([g.ravel() for g in frames])
-    out = {
-        "frames": len(frames),
-        "speckle_snr_8bit": float(np.median(snr8)) if snr8 else None,
-        "speckle_snr_linear": float(np.median(snrl)) if snrl else None,
-        "bone_shadow_contrast_db_detected": float(np.nanmedian(con_det)) if np.any(np.isfinite(con_det)) else None,
-        **{f"gray_{k}": v for k, v in R.image_stats(allpx).items()},
-    }
-    if truth_rows is not None:
-        out["bone_shadow_contrast_db_truth"] = float(np.nanmedian(con_truth))
-    return out, hist / len(frames)
+    name: str
+    frames: list[np.ndarray]
+    spacing_mm: tuple[float, float]  # (lateral, axial) mm per pixel
+    dynamic_range_db: float
+
+    def grid(self) -> list[np.ndarray]:
+        from sim.ultrasound.realism import to_grid
+
+        return [to_grid(f, self.spacing_mm) for f in self.frames]
 
 
-def real_frames() -> list[np.ndarray]:
+def real_recording(name: str, directory: Path | None = None) -> Recording:
+    """One of :data:`REAL_RECORDINGS`, its B-mode region cropped (the non-black box, less a
+    2-pixel rim) and its pixel spacing from its calibration."""
     from lpguide.paths import shared_data_dir
+    from lpguide.plus import read_plus_sequence
+    from lpguide.plus.device_set import image_to_probe
 
-    path = shared_data_dir() / "plus-spine-us" / "SpinePhantomFreehand.igs.mha"
-    a = sitk.GetArrayFromImage(sitk.ReadImage(str(path)))
-    a = a.reshape(a.shape[0], a.shape[-2], a.shape[-1]) if a.ndim == 4 else a
+    directory = directory or shared_data_dir() / "plus-spine-us"
+    seq_file, xml_file = REAL_RECORDINGS[name]
+    seq = read_plus_sequence(directory / seq_file)
+    _, spacing = image_to_probe(directory / xml_file)
+    a = seq.images.reshape(seq.images.shape[0], seq.images.shape[1], seq.images.shape[2], -1)[..., 0]
     nz = (a > 0).any(axis=0)
     rr, cc = np.flatnonzero(nz.any(axis=1)), np.flatnonzero(nz.any(axis=0))
-    return [np.ascontiguousarray(f[rr[0] : rr[-1] + 1, cc[0] : cc[-1] + 1]) for f in a]
+    frames = [np.ascontiguousarray(f[rr[0] + 2 : rr[-1] - 1, cc[0] + 2 : cc[-1] - 1]) for f in a]
+    return Recording(name, frames, (float(spacing[0]), float(spacing[1])), REAL_DR_DB)
 
 
-def draw_hist(hists: list[np.ndarray], labels: list[str], size=(600, 220)) -> np.ndarray:
-    w, h = size
-    img = np.full((h, w, 3), 24, np.uint8)
-    colors = [(80, 200, 255), (255, 160, 60)]
-    top = max(float(hh[1:255].max()) for hh in hists) * 1.1
-    for hh, col, lab, k in zip(hists, colors, labels, range(len(hists))):
-        pts = np.stack([np.arange(256) * (w - 20) / 255 + 10,
-                        h - 20 - np.minimum(hh / top, 1.0) * (h - 50)], 1).astype(np.int32)
-        cv2.polylines(img, [pts], False, col, 2, cv2.LINE_AA)
-        cv2.putText(img, lab, (20 + 220 * k, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, col, 1, cv2.LINE_AA)
-    cv2.putText(img, "gray 0..255 (0 and 255 bins off scale)", (10, h - 4), cv2.FONT_HERSHEY_SIMPLEX,
-                0.4, (200, 200, 200), 1, cv2.LINE_AA)
-    return img
-
-
-def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
-    """The twin's default frames beside the real PLUS spine-phantom frames, statistic by statistic."""
+def twin_recording(quick: bool = False) -> tuple[Recording, object, object]:
+    """The twin's frames over kyoto-lp2a at its default settings, with the simulator and phantom."""
     from sim.phantom.library import build_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
 
-    real = real_frames()
-    real_m, real_h = measure(real, REAL_MM_PER_PX, REAL_DR_DB)
-    coarse = ctx.quick
-    phantom = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if coarse else None)
-    params = UltrasoundParams(depth_in=4, seed=0)
+    phantom = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if quick else None)
+    params = UltrasoundParams(seed=0)
     sim = UltrasoundSimulator(phantom, params)
-    frames, truth = [], []
+    frames = []
     for k in ("L1", "L2", "L3", "L4"):
         for o in ("horizontal", "vertical"):
             for dx in (-4.0, 0.0, 4.0):
                 T = probe_pose_over(phantom, k, o, lateral_offset_mm=dx if o == "vertical" else 0.0)
                 if o == "horizontal":
                     T[:3, 3] += T[:3, 2] * dx  # elevation shift: other slices of the vertebra
-                f = sim.simulate(T)
-                frames.append(f.bmode)
-                truth.append(f.bone_surface_px)
-    sv = params.pixel_spacing_mm[1]
-    sim_m, sim_h = measure(frames, sv, params.dynamic_range_db, truth)
-    table = {"real": {"source": "plus-spine-us/SpinePhantomFreehand.igs.mha",
-                      "assumed_mm_per_px": REAL_MM_PER_PX, "assumed_dynamic_range_db": REAL_DR_DB,
-                      "image_size_px": list(real[0].shape[::-1]), **real_m},
-             "sim": {"phantom": "kyoto-lp2a" + (" (coarse)" if coarse else ""),
-                     "params": {"depth_in": 4, "seed": 0, "gain": params.gain,
-                                "frequency_mhz": params.frequency_mhz},
-                     "image_size_px": [params.lines, params.samples], **sim_m},
-             "rayleigh_speckle_snr": 1.91}
-    keys = ["speckle_snr_8bit", "speckle_snr_linear", "bone_shadow_contrast_db_detected",
-            "gray_mean", "gray_median", "gray_p95", "gray_fraction_zero", "gray_fraction_255"]
-    rows = [Row("realism", f"twin {k}", sim_m[k], "", "real frames", real_m.get(k), n=len(frames),
-                ratio=False)
-            for k in keys if sim_m.get(k) is not None]
+                frames.append(sim.simulate(T).bmode)
+    return Recording("twin (kyoto-lp2a" + (", coarse)" if quick else ")"), frames,
+                     params.pixel_spacing_mm, params.dynamic_range_db), sim, phantom
+
+
+def realism_table(twin: dict, real: dict[str, dict]) -> list[dict]:
+    """One row per statistic: the twin's value, each real recording's, the target range and
+    whether the twin lies inside it."""
+    from sim.ultrasound.realism import STATISTICS, target_range
+
+    rows = []
+    for key, (what, unit) in STATISTICS.items():
+        values = [real[n][key] for n in real if np.isfinite(real[n][key])]
+        lo, hi = target_range(values) if values else (float("nan"), float("nan"))
+        rows.append({"statistic": key, "what": what, "unit": unit, "twin": twin[key],
+                     **{n: real[n][key] for n in real}, "target": [lo, hi],
+                     "inside": bool(values) and bool(lo <= twin[key] <= hi)})
+    return rows
+
+
+def markdown_table(rows: list[dict], real_names: list[str]) -> str:
+    """The README's table of :func:`realism_table`'s rows."""
+    def f(v: float) -> str:
+        return "-" if not np.isfinite(v) else f"{v:.2f}"
+
+    head = "| statistic | unit | twin | " + " | ".join(real_names) + " | target | twin inside |"
+    lines = [head, "|" + " --- |" * (5 + len(real_names))]
+    for r in rows:
+        lines.append(f"| `{r['statistic']}` | {r['unit'] or '-'} | {f(r['twin'])} | "
+                     + " | ".join(f(r[n]) for n in real_names)
+                     + f" | {f(r['target'][0])} .. {f(r['target'][1])} | {'yes' if r['inside'] else '**no**'} |")
+    return "\n".join(lines)
+
+
+def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
+    """The twin's default frames beside both real PLUS recordings, statistic by statistic."""
+    from sim.ultrasound.realism import recording_statistics
+
+    real = {n: real_recording(n) for n in REAL_RECORDINGS}
+    real_stats = {n: recording_statistics(r.grid(), r.dynamic_range_db) for n, r in real.items()}
+    twin, sim, phantom = twin_recording(ctx.quick)
+    twin_stats = recording_statistics(twin.grid(), twin.dynamic_range_db)
+    table = realism_table(twin_stats, real_stats)
+    rows = [Row("realism", f"twin {r['statistic']}", r["twin"], r["unit"],
+                f"real range +-15 % {r['target'][0]:.2f}..{r['target'][1]:.2f}", None,
+                n=len(twin.frames), ratio=False)
+            for r in table if np.isfinite(r["twin"])]
+    out = {"grid_mm": 0.15, "top_mm": 45.0,
+           "real": {n: {"frames": len(r.frames), "spacing_mm": list(r.spacing_mm),
+                        "assumed_dynamic_range_db": r.dynamic_range_db} for n, r in real.items()},
+           "twin": {"name": twin.name, "frames": len(twin.frames), "spacing_mm": list(twin.spacing_mm),
+                    "dynamic_range_db": twin.dynamic_range_db},
+           "table": table, "inside": sum(r["inside"] for r in table), "statistics": len(table),
+           "markdown": markdown_table(table, list(real))}
     if ctx.pictures:
-        atomic_write(ROOT / "docs" / "us_realism.json", json.dumps(table, indent=2) + "\n")
-        _comparison_picture(real, real_h, frames, sim_h, params, ROOT / "docs" / "us_real_vs_sim.jpg")
+        atomic_write(ROOT / "docs" / "us_realism.json", json.dumps(out, indent=2) + "\n")
+        _comparison_picture(list(real.values()) + [twin], ROOT / "docs" / "us_real_vs_sim.jpg")
         figures(sim, phantom, ROOT / "docs")
-    return rows, table
+    return rows, out
 
 
-def _comparison_picture(real, real_h, frames, sim_h, params, path: Path) -> None:
-    """real | sim, both at 0.1 mm per px over the top 50 mm, histograms below."""
+def draw_hist(hists: list[np.ndarray], labels: list[str], size=(600, 220)) -> np.ndarray:
+    w, h = size
+    img = np.full((h, w, 3), 24, np.uint8)
+    colors = [(80, 200, 255), (120, 255, 120), (255, 160, 60)]
+    top = max(float(hh[1:255].max()) for hh in hists) * 1.1
+    for hh, col, lab, k in zip(hists, colors, labels, range(len(hists))):
+        pts = np.stack([np.arange(256) * (w - 20) / 255 + 10,
+                        h - 20 - np.minimum(hh / top, 1.0) * (h - 50)], 1).astype(np.int32)
+        cv2.polylines(img, [pts], False, col, 2, cv2.LINE_AA)
+        cv2.putText(img, lab, (20 + 260 * k, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, col, 1, cv2.LINE_AA)
+    cv2.putText(img, "gray 0..255 (0 and 255 bins off scale)", (10, h - 4), cv2.FONT_HERSHEY_SIMPLEX,
+                0.4, (200, 200, 200), 1, cv2.LINE_AA)
+    return img
 
-    def panel(g: np.ndarray, mm_px: tuple[float, float], label: str) -> np.ndarray:
-        H = int(min(g.shape[0] * mm_px[1], 50.0) / 0.1)
-        rows = int(round(H * 0.1 / mm_px[1]))
-        img = cv2.resize(g[:rows], (int(g.shape[1] * mm_px[0] / 0.1), H), interpolation=cv2.INTER_AREA)
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        cv2.putText(img, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (80, 220, 255), 2, cv2.LINE_AA)
-        return img
 
-    a = panel(real[len(real) // 2], (REAL_MM_PER_PX, REAL_MM_PER_PX), "real (PLUS spine phantom)")
-    b = panel(frames[13], params.pixel_spacing_mm, "simulated (kyoto-lp2a L3, transverse)")
-    h = max(a.shape[0], b.shape[0])
-    pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT, value=0)  # noqa: E731
-    top = np.hstack([pad(a), np.zeros((h, 12, 3), np.uint8), pad(b)])
-    hist = draw_hist([real_h, sim_h], ["real", "simulated"], (top.shape[1], 220))
+def _comparison_picture(recordings: list[Recording], path: Path) -> None:
+    """Each recording's frame with the most bone (scan lines with a bone echo over a shadow) on
+    the common grid (0.15 mm, top 45 mm) side by side, and the histograms of all their frames on
+    the grid below."""
+    from sim.ultrasound.realism import GRID_MM, detect_bone_rows, histogram
+
+    panels, hists = [], []
+    for r in recordings:
+        grid = r.grid()
+        best = int(np.argmax([np.isfinite(detect_bone_rows(x, GRID_MM)).sum() for x in grid]))
+        g = np.clip(grid[best], 0, 255).astype(np.uint8)
+        img = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+        cv2.putText(img, r.name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (80, 220, 255), 1, cv2.LINE_AA)
+        panels.append(img)
+        hists.append(np.mean([histogram(np.clip(x, 0, 255).astype(np.uint8)) for x in grid], axis=0))
+    h = max(p.shape[0] for p in panels)
+    pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 12, cv2.BORDER_CONSTANT, value=0)  # noqa: E731
+    top = np.hstack([pad(p) for p in panels])
+    hist = draw_hist(hists, [r.name for r in recordings], (top.shape[1], 220))
     cv2.imwrite(str(path), np.vstack([top, hist]))
 
 

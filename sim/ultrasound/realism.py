@@ -12,14 +12,31 @@ The patch is picked the same way in both kinds of images (:func:`find_speckle_pa
 surfaces come from the truth for simulated frames and from :func:`detect_bone_rows` (a
 brightest-echo-above-a-shadow heuristic) for real ones, and from the heuristic for simulated
 frames too, for a like-for-like number.
+
+On a common grid (:func:`to_grid`: the top ``TOP_MM`` below the transducer face, resampled to
+``GRID_MM`` square pixels, so that a twin frame and a real one are compared in millimetres, not
+pixels), :func:`frame_statistics` measures every statistic of :data:`STATISTICS` the same way in
+both, and :func:`recording_statistics` takes their medians over a recording's frames.
+:func:`target_range` is the range two real recordings span, widened by 15 % at each end: where a
+twin's statistic should lie.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d, uniform_filter
 
 __all__ = [
+    "GRID_MM",
+    "STATISTICS",
+    "TOP_MM",
+    "autocorrelation_half_width_mm",
+    "echo_fwhm_mm",
+    "frame_statistics",
+    "recording_statistics",
+    "target_range",
+    "to_grid",
     "linearize",
     "find_speckle_patch",
     "speckle_snr",
@@ -131,3 +148,137 @@ def image_stats(gray: np.ndarray) -> dict[str, float]:
     return {"mean": float(g.mean()), "p5": float(p[0]), "p25": float(p[1]), "median": float(p[2]),
             "p75": float(p[3]), "p95": float(p[4]), "fraction_zero": float(np.mean(g == 0)),
             "fraction_255": float(np.mean(g == 255))}
+
+
+#: The common grid: square pixels (mm) and the depth below the transducer face that is compared (mm).
+GRID_MM = 0.15
+TOP_MM = 45.0
+
+#: Every statistic of :func:`frame_statistics`: key -> (what it is, unit).
+STATISTICS: dict[str, tuple[str, str]] = {
+    "gray_p10": ("10th percentile of the gray values", "0-255"),
+    "gray_p50": ("median gray value", "0-255"),
+    "gray_p90": ("90th percentile of the gray values", "0-255"),
+    "speckle_snr": ("mean / std of the gray values in the most homogeneous 4 x 4 mm tissue patch", ""),
+    "speckle_half_width_lateral_mm": ("half-width at half maximum of that patch's autocorrelation, "
+                                      "laterally", "mm"),
+    "speckle_half_width_axial_mm": ("the same, axially", "mm"),
+    "bone_columns_fraction": ("fraction of the scan lines with a bone echo over a shadow "
+                              "(detect_bone_rows)", ""),
+    "bone_echo_fwhm_mm": ("axial full width at half maximum of the bone echo above its surroundings",
+                          "mm"),
+    "echo_to_tissue_db": ("bone echo over the tissue 2-5 mm above it (envelope)", "dB"),
+    "shadow_to_tissue_db": ("the shadow 2-10 mm below the bone echo over that tissue (envelope)", "dB"),
+    "depth_slope_db_per_cm": ("slope of the mean log intensity against depth, 3-45 mm", "dB/cm"),
+}
+
+
+def to_grid(gray: np.ndarray, spacing_mm: tuple[float, float], grid_mm: float = GRID_MM,
+            top_mm: float = TOP_MM) -> np.ndarray:
+    """The top ``top_mm`` of a B-mode image (row 0 at the transducer face, ``spacing_mm`` =
+    (lateral, axial) mm per pixel) resampled to square ``grid_mm`` pixels (float32): area
+    averaging where the image is finer than the grid, linear interpolation where it is coarser."""
+    su, sv = (float(x) for x in spacing_mm)
+    rows = min(gray.shape[0], int(round(top_mm / sv)))
+    g = np.asarray(gray[:rows], np.float32)
+    size = (max(1, int(round(g.shape[1] * su / grid_mm))), max(1, int(round(rows * sv / grid_mm))))
+    finer = su < grid_mm and sv < grid_mm
+    return cv2.resize(g, size, interpolation=cv2.INTER_AREA if finer else cv2.INTER_LINEAR)
+
+
+def autocorrelation_half_width_mm(patch: np.ndarray, axis: int, grid_mm: float = GRID_MM) -> float:
+    """Half-width at half maximum (mm) of a patch's normalised autocorrelation (its mean removed)
+    along ``axis`` (0: axial, 1: lateral): the speckle's size. NaN if it never falls to half."""
+    x = np.asarray(patch, float) - float(np.mean(patch))
+    F = np.fft.rfft2(x, s=(2 * x.shape[0], 2 * x.shape[1]))  # zero-padded: no wrap-around
+    ac = np.fft.irfft2(F * np.conj(F), s=(2 * x.shape[0], 2 * x.shape[1]))
+    if not ac[0, 0] > 0:
+        return float("nan")
+    prof = (ac[:, 0] if axis == 0 else ac[0, :])[: x.shape[axis]] / ac[0, 0]
+    below = np.flatnonzero(prof < 0.5)
+    if not len(below):
+        return float("nan")
+    k = int(below[0])
+    a, b = prof[k - 1], prof[k]
+    return float((k - 1 + (a - 0.5) / (a - b)) * grid_mm)
+
+
+def echo_fwhm_mm(profile: np.ndarray, row: int, grid_mm: float = GRID_MM, window_mm: float = 3.0) -> float:
+    """Axial full width at half maximum (mm) of the echo at ``row`` of a column's profile (its
+    peak within 3 pixels of it), above the profile's floor (20th percentile) within
+    +-``window_mm``; NaN when the echo does not fall to half inside the window."""
+    w = int(round(window_mm / grid_mm))
+    lo = max(0, row - w)
+    seg = np.asarray(profile[lo : row + w + 1], float)
+    k0 = row - lo
+    k = int(np.argmax(seg[max(0, k0 - 3) : k0 + 4])) + max(0, k0 - 3)
+    floor = float(np.percentile(seg, 20))
+    half = floor + 0.5 * (seg[k] - floor)
+    above = seg >= half
+    a = k - int(np.argmin(above[k::-1])) + 1 if not above[: k + 1].all() else 0
+    b = k + int(np.argmin(above[k:])) - 1 if not above[k:].all() else len(seg) - 1
+    if a == 0 or b == len(seg) - 1 or seg[k] <= floor:
+        return float("nan")
+    left = a - (seg[a] - half) / (seg[a] - seg[a - 1])
+    right = b + (seg[b] - half) / (seg[b] - seg[b + 1])
+    return float((right - left) * grid_mm)
+
+
+def frame_statistics(gray_grid: np.ndarray, dynamic_range_db: float, grid_mm: float = GRID_MM) -> dict:
+    """Every statistic of :data:`STATISTICS` of one frame on the grid (:func:`to_grid`); NaN
+    where the frame has none (no homogeneous patch, no bone echo). ``dynamic_range_db``: the
+    log compression's range (the simulator's own; for a real scanner an assumption)."""
+    g = np.asarray(gray_grid, float)
+    nan = float("nan")
+    out = dict.fromkeys(STATISTICS, nan)
+    out["gray_p10"], out["gray_p50"], out["gray_p90"] = (float(v) for v in np.percentile(g, [10, 50, 90]))
+    n = int(round(4.0 / grid_mm))
+    pos = find_speckle_patch(g, (n, n))
+    if pos is not None:
+        patch = g[pos[0] : pos[0] + n, pos[1] : pos[1] + n]
+        out["speckle_snr"] = float(patch.mean() / patch.std())
+        out["speckle_half_width_lateral_mm"] = autocorrelation_half_width_mm(patch, 1, grid_mm)
+        out["speckle_half_width_axial_mm"] = autocorrelation_half_width_mm(patch, 0, grid_mm)
+    rows = detect_bone_rows(g, grid_mm)
+    out["bone_columns_fraction"] = float(np.mean(np.isfinite(rows)))
+    env = linearize(g, dynamic_range_db)
+    smooth = gaussian_filter1d(g, 1.0, axis=1)  # across 3 columns: the echo, not one column's speckle
+    above2, above5, below2, below10, half = (int(round(x / grid_mm)) for x in (2.0, 5.0, 2.0, 10.0, 0.5))
+    widths, echo_db, shadow_db = [], [], []
+    for c in np.flatnonzero(np.isfinite(rows)):
+        r = int(rows[c])
+        if r - above5 < 0 or r + below10 >= g.shape[0]:
+            continue
+        widths.append(echo_fwhm_mm(smooth[:, c], r, grid_mm))
+        tissue = max(float(env[r - above5 : r - above2, c].mean()), 1e-12)
+        echo_db.append(20.0 * np.log10(env[r - half : r + half + 1, c].max() / tissue))
+        shadow_db.append(20.0 * np.log10(max(float(env[r + below2 : r + below10, c].mean()), 1e-12) / tissue))
+    if np.any(np.isfinite(widths)):
+        out["bone_echo_fwhm_mm"] = float(np.nanmedian(widths))
+    if echo_db:
+        out["echo_to_tissue_db"] = float(np.median(echo_db))
+        out["shadow_to_tissue_db"] = float(np.median(shadow_db))
+    depth_cm = np.arange(g.shape[0]) * grid_mm / 10.0
+    keep = depth_cm >= 0.3  # below the skin / gel line
+    if keep.sum() >= 2:
+        level_db = g.mean(axis=1) / 255.0 * dynamic_range_db  # the gray value is log-compressed
+        out["depth_slope_db_per_cm"] = float(np.polyfit(depth_cm[keep], level_db[keep], 1)[0])
+    return out
+
+
+def recording_statistics(frames_grid: list[np.ndarray], dynamic_range_db: float,
+                         grid_mm: float = GRID_MM) -> dict:
+    """The median over a recording's frames (on the grid) of each statistic (NaN: in none)."""
+    per = [frame_statistics(f, dynamic_range_db, grid_mm) for f in frames_grid]
+    out = {}
+    for k in STATISTICS:
+        v = np.array([d[k] for d in per], float)
+        out[k] = float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan")
+    return out
+
+
+def target_range(values: list[float], widen: float = 0.15) -> tuple[float, float]:
+    """The range the real recordings' values span, each end moved out by ``widen`` of its own
+    magnitude: where a twin's statistic should lie."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    return lo - widen * abs(lo), hi + widen * abs(hi)
