@@ -27,6 +27,7 @@ ultrasound:
   speckle: 1.0  # scatterer strength (tissue echogenicity) relative to the default
   noise_floor: 1.0  # electronic noise relative to the default (-24 dB re speckle)
   reverberation: 0.0  # reverberation strength (0 = off)
+  appearance: ideal  # display, attenuation, aperture and bone-echo settings: ideal (the twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: plus-fit, to the two PLUS recordings; python -m experiments.fit_appearance)
 tracking:
   marker_noise_mm: 0.15  # Gaussian noise per marker per axis, mm (Vicon static accuracy)
   rate_hz: 100.0  # tracker rate, Hz

@@ -27,6 +27,7 @@ from sim.faults import TRACKING_FAULTS
 from sim.motion import MotionParams
 from sim.mri_params import MRIParams
 from sim.tracking import TrackingParams
+from sim.ultrasound.appearance import appearance_names
 from sim.ultrasound.params import UltrasoundParams
 
 # the parameter classes own the defaults; the schema documents and validates them
@@ -83,6 +84,10 @@ SPEC: dict[str, Key] = {
     "ultrasound.speckle": Key(_US.tissue_echogenicity, NUM, "scatterer strength (tissue echogenicity) relative to the default", lo=0, hi=10),
     "ultrasound.noise_floor": Key(1.0, NUM, f"electronic noise relative to the default ({_US.noise_floor_db:g} dB re speckle)", lo=0, hi=100),
     "ultrasound.reverberation": Key(_US.reverberation, NUM, "reverberation strength (0 = off)", lo=0, hi=1),
+    "ultrasound.appearance": Key("ideal", str, "display, attenuation, aperture and bone-echo settings: ideal (the "
+                                 "twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: "
+                                 "plus-fit, to the two PLUS recordings; python -m experiments.fit_appearance)",
+                                 choices=appearance_names()),
     # tracking (Vicon, three markers on the probe cuff)
     "tracking.marker_noise_mm": Key(_TR.marker_noise_mm, NUM, "Gaussian noise per marker per axis, mm (Vicon static accuracy)", lo=0, hi=20),
     "tracking.rate_hz": Key(_TR.rate_hz, NUM, "tracker rate, Hz", lo=1, hi=2000),

@@ -59,10 +59,14 @@ def phantom_from_scenario(s: dict) -> Phantom:
 
 
 def ultrasound_params_from_scenario(s: dict, seed: int) -> UltrasoundParams:
-    """Scanner settings of the scenario's ``ultrasound`` section."""
+    """Scanner settings of the scenario's ``ultrasound`` section (its ``appearance`` first, then
+    the section's own keys, which it never sets: :mod:`sim.ultrasound.appearance`)."""
+    from sim.ultrasound.appearance import appearance_overrides
+
     u = s["ultrasound"]
     nf = u["noise_floor"]
     return UltrasoundParams(
+        **appearance_overrides(u["appearance"]),
         depth_in=u["depth_in"], gain=float(u["gain"]), frequency_mhz=float(u["frequency_mhz"]),
         lines=u["lines"], samples=u["samples"], dynamic_range_db=float(u["dynamic_range_db"]),
         tgc_db=tuple(u["tgc_db"]), tissue_echogenicity=float(u["speckle"]),

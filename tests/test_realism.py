@@ -86,16 +86,98 @@ def test_the_real_recordings_are_read_with_their_calibrated_spacing():
         assert all(np.isfinite(v) for v in stats.values()), stats
 
 
-def test_the_realism_table_says_where_the_twin_lies():
+def test_the_realism_table_says_where_each_twin_lies():
     from experiments.bench.realism import markdown_table, realism_table
 
     real = {"A": dict.fromkeys(STATISTICS, 10.0), "B": dict.fromkeys(STATISTICS, 20.0)}
     twin = dict.fromkeys(STATISTICS, 22.0)
     twin["gray_p50"] = 40.0
     twin["speckle_snr"] = float("nan")
-    rows = {r["statistic"]: r for r in realism_table(twin, real)}
-    assert rows["gray_p10"]["target"] == pytest.approx([8.5, 23.0]) and rows["gray_p10"]["inside"]
-    assert not rows["gray_p50"]["inside"] and not rows["speckle_snr"]["inside"]
-    md = markdown_table(list(rows.values()), ["A", "B"])
-    assert "| `gray_p50` | 0-255 | 40.00 | 10.00 | 20.00 | 8.50 .. 23.00 | **no** |" in md
+    rows = {r["statistic"]: r for r in realism_table({"ideal": twin, "fit": dict.fromkeys(STATISTICS, 15.0)}, real)}
+    assert rows["gray_p10"]["target"] == pytest.approx([8.5, 23.0]) and rows["gray_p10"]["inside"]["ideal"]
+    assert not rows["gray_p50"]["inside"]["ideal"] and not rows["speckle_snr"]["inside"]["ideal"]
+    assert all(r["inside"]["fit"] for r in rows.values())
+    md = markdown_table(list(rows.values()))
+    assert "| statistic | unit | twin, ideal | twin, fit | A | B | target |" in md
+    assert "| `gray_p50` | 0-255 | **40.00** | 15.00 | 10.00 | 20.00 | 8.50 .. 23.00 |" in md
     assert md.count("\n") == len(STATISTICS) + 1
+
+
+# -- appearances -----------------------------------------------------------------------------------
+
+def test_the_fitted_appearance_is_valid_and_says_where_it_came_from():
+    import json
+
+    from sim.ultrasound import UltrasoundParams
+    from sim.ultrasound.appearance import (
+        APPEARANCE_DIR,
+        BOUNDS,
+        appearance_names,
+        appearance_overrides,
+    )
+
+    assert appearance_names()[0] == "ideal" and "plus-fit" in appearance_names()
+    assert appearance_overrides("ideal") == {}
+    over = appearance_overrides("plus-fit")
+    assert set(over) == set(BOUNDS) and all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
+    UltrasoundParams(**over)  # a valid scanner
+    doc = json.loads((APPEARANCE_DIR / "plus-fit.json").read_text())
+    assert doc["loss_after"] < doc["loss_before"] and doc["command"].startswith("python -m experiments.fit_appearance")
+    assert set(doc["fitted_to"]) == {"SpinePhantomFreehand", "BoneUltrasound_L14"}
+    # on the fit's own frames more statistics lie in the real range than before, and the loss
+    # fell five-fold (which ones stay out is in the README)
+    def inside(stats: dict) -> int:
+        return sum(target_range([r[k] for r in doc["statistics_real"].values()])[0] <= stats[k]
+                   <= target_range([r[k] for r in doc["statistics_real"].values()])[1] for k in STATISTICS)
+
+    assert set(doc["statistics_after"]) == set(STATISTICS)
+    assert inside(doc["statistics_after"]) > inside(doc["statistics_before"])
+    assert doc["loss_after"] < 0.2 * doc["loss_before"]
+    with pytest.raises(ValueError, match="unknown ultrasound appearance 'nope'"):
+        appearance_overrides("nope")
+
+
+def test_an_appearance_file_may_only_set_appearance_settings(tmp_path, monkeypatch):
+    import sim.ultrasound.appearance as A
+
+    monkeypatch.setattr(A, "APPEARANCE_DIR", tmp_path)
+    (tmp_path / "odd.json").write_text('{"params": {"white_level_db": 40, "depth_in": 6}}')
+    assert A.appearance_names() == ("ideal", "odd")
+    with pytest.raises(ValueError, match=r"params \['depth_in'\] are not appearance settings"):
+        A.appearance_overrides("odd")
+
+
+def test_the_loss_is_zero_outside_nothing_and_the_fit_finds_a_known_optimum():
+    from sim.ultrasound import UltrasoundParams
+    from sim.ultrasound.appearance import appearance_loss, fit_appearance
+
+    real = {"A": dict.fromkeys(STATISTICS, 10.0), "B": dict.fromkeys(STATISTICS, 20.0)}
+    lo, hi = target_range([10.0, 20.0])
+    mid, width = 0.5 * (lo + hi), hi - lo
+    assert appearance_loss(dict.fromkeys(STATISTICS, mid), real) == pytest.approx(0.0)
+    inside = appearance_loss(dict.fromkeys(STATISTICS, hi - 0.01), real)
+    assert 0.0 < inside < 0.03 * len(STATISTICS)  # only the pull to the middle
+    assert appearance_loss(dict.fromkeys(STATISTICS, hi + width), real) > len(STATISTICS)
+    assert appearance_loss(dict.fromkeys(STATISTICS, float("nan")), real) == pytest.approx(len(STATISTICS))
+
+    # statistics that sit at the middle when the white level is 50 dB, whatever else
+    def statistics_of(p: UltrasoundParams) -> dict:
+        return dict.fromkeys(STATISTICS, mid + (p.white_level_db - 50.0) * width / 10.0)
+
+    fit = fit_appearance(statistics_of, UltrasoundParams(), real, max_evaluations=120)
+    assert fit.params["white_level_db"] == pytest.approx(50.0, abs=0.1)
+    assert fit.loss_after < 1e-3 < fit.loss_before
+
+
+def test_a_scenario_picks_an_appearance():
+    from lpguide.errors import UsageError
+    from sim.scenario import validate
+    from sim.session import ultrasound_params_from_scenario
+    from sim.ultrasound.appearance import appearance_overrides
+
+    s = validate({"ultrasound": {"appearance": "plus-fit"}}, "s.yaml")
+    p = ultrasound_params_from_scenario(s, seed=0)
+    assert all(getattr(p, k) == v for k, v in appearance_overrides("plus-fit").items())
+    assert ultrasound_params_from_scenario(validate({}, "s.yaml"), seed=0).white_level_db == 34.0
+    with pytest.raises(UsageError, match="ultrasound.appearance = 'x'"):
+        validate({"ultrasound": {"appearance": "x"}}, "s.yaml")

@@ -80,79 +80,110 @@ def real_recording(name: str, directory: Path | None = None) -> Recording:
     return Recording(name, frames, (float(spacing[0]), float(spacing[1])), REAL_DR_DB)
 
 
-def twin_recording(quick: bool = False) -> tuple[Recording, object, object]:
-    """The twin's frames over kyoto-lp2a at its default settings, with the simulator and phantom."""
-    from sim.phantom.library import build_phantom
-    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
+def twin_poses(phantom, levels=("L1", "L2", "L3", "L4")) -> list[np.ndarray]:
+    """Probe poses over each level: transverse and sagittal, three offsets each (transverse:
+    along the spine, other slices of the vertebra; sagittal: to the side)."""
+    from sim.ultrasound import probe_pose_over
 
-    phantom = build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if quick else None)
-    params = UltrasoundParams(seed=0)
-    sim = UltrasoundSimulator(phantom, params)
-    frames = []
-    for k in ("L1", "L2", "L3", "L4"):
+    poses = []
+    for k in levels:
         for o in ("horizontal", "vertical"):
             for dx in (-4.0, 0.0, 4.0):
                 T = probe_pose_over(phantom, k, o, lateral_offset_mm=dx if o == "vertical" else 0.0)
                 if o == "horizontal":
-                    T[:3, 3] += T[:3, 2] * dx  # elevation shift: other slices of the vertebra
-                frames.append(sim.simulate(T).bmode)
-    return Recording("twin (kyoto-lp2a" + (", coarse)" if quick else ")"), frames,
-                     params.pixel_spacing_mm, params.dynamic_range_db), sim, phantom
+                    T[:3, 3] += T[:3, 2] * dx
+                poses.append(T)
+    return poses
 
 
-def realism_table(twin: dict, real: dict[str, dict]) -> list[dict]:
-    """One row per statistic: the twin's value, each real recording's, the target range and
-    whether the twin lies inside it."""
+def twin_phantom(quick: bool = False):
+    """The kyoto-lp2a phantom the twin's frames are made over (``quick``: a 1 mm mesh)."""
+    from sim.phantom.library import build_phantom
+
+    return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if quick else None)
+
+
+def twin_recording(phantom, appearance: str = "ideal") -> tuple[Recording, object]:
+    """The twin's frames over ``phantom`` (:func:`twin_poses`) at its default settings with
+    ``appearance`` (:mod:`sim.ultrasound.appearance`), and the simulator that made them."""
+    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
+    from sim.ultrasound.appearance import appearance_overrides
+
+    params = UltrasoundParams(seed=0, **appearance_overrides(appearance))
+    sim = UltrasoundSimulator(phantom, params)
+    frames = [sim.simulate(T).bmode for T in twin_poses(phantom)]
+    return Recording(f"twin ({appearance})", frames, params.pixel_spacing_mm, params.dynamic_range_db), sim
+
+
+def realism_table(twins: dict[str, dict], real: dict[str, dict]) -> list[dict]:
+    """One row per statistic: each twin's value (``twins``: appearance -> statistics), each real
+    recording's, the target range and whether each twin lies inside it."""
     from sim.ultrasound.realism import STATISTICS, target_range
 
     rows = []
     for key, (what, unit) in STATISTICS.items():
         values = [real[n][key] for n in real if np.isfinite(real[n][key])]
         lo, hi = target_range(values) if values else (float("nan"), float("nan"))
-        rows.append({"statistic": key, "what": what, "unit": unit, "twin": twin[key],
-                     **{n: real[n][key] for n in real}, "target": [lo, hi],
-                     "inside": bool(values) and bool(lo <= twin[key] <= hi)})
+        rows.append({"statistic": key, "what": what, "unit": unit,
+                     "twin": {a: t[key] for a, t in twins.items()},
+                     "real": {n: real[n][key] for n in real}, "target": [lo, hi],
+                     "inside": {a: bool(values) and bool(lo <= t[key] <= hi) for a, t in twins.items()}})
     return rows
 
 
-def markdown_table(rows: list[dict], real_names: list[str]) -> str:
+def markdown_table(rows: list[dict]) -> str:
     """The README's table of :func:`realism_table`'s rows."""
     def f(v: float) -> str:
         return "-" if not np.isfinite(v) else f"{v:.2f}"
 
-    head = "| statistic | unit | twin | " + " | ".join(real_names) + " | target | twin inside |"
-    lines = [head, "|" + " --- |" * (5 + len(real_names))]
+    twins, real = list(rows[0]["twin"]), list(rows[0]["real"])
+    head = ("| statistic | unit | " + " | ".join(f"twin, {a}" for a in twins) + " | "
+            + " | ".join(real) + " | target |")
+    lines = [head, "|" + " --- |" * (3 + len(twins) + len(real))]
     for r in rows:
-        lines.append(f"| `{r['statistic']}` | {r['unit'] or '-'} | {f(r['twin'])} | "
-                     + " | ".join(f(r[n]) for n in real_names)
-                     + f" | {f(r['target'][0])} .. {f(r['target'][1])} | {'yes' if r['inside'] else '**no**'} |")
+        cells = [f(r["twin"][a]) if r["inside"][a] else f"**{f(r['twin'][a])}**" for a in twins]
+        lines.append(f"| `{r['statistic']}` | {r['unit'] or '-'} | " + " | ".join(cells) + " | "
+                     + " | ".join(f(r["real"][n]) for n in real)
+                     + f" | {f(r['target'][0])} .. {f(r['target'][1])} |")
     return "\n".join(lines)
 
 
-def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
-    """The twin's default frames beside both real PLUS recordings, statistic by statistic."""
+def real_statistics() -> tuple[dict[str, Recording], dict[str, dict]]:
+    """Both real recordings and their statistics on the grid."""
     from sim.ultrasound.realism import recording_statistics
 
     real = {n: real_recording(n) for n in REAL_RECORDINGS}
-    real_stats = {n: recording_statistics(r.grid(), r.dynamic_range_db) for n, r in real.items()}
-    twin, sim, phantom = twin_recording(ctx.quick)
-    twin_stats = recording_statistics(twin.grid(), twin.dynamic_range_db)
+    return real, {n: recording_statistics(r.grid(), r.dynamic_range_db) for n, r in real.items()}
+
+
+def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
+    """The twin's default frames (each appearance) beside both real PLUS recordings, statistic
+    by statistic."""
+    from sim.ultrasound.appearance import appearance_names
+    from sim.ultrasound.realism import recording_statistics
+
+    real, real_stats = real_statistics()
+    phantom = twin_phantom(ctx.quick)
+    twins, sims = {}, {}
+    for a in appearance_names():
+        twins[a], sims[a] = twin_recording(phantom, a)
+    twin_stats = {a: recording_statistics(t.grid(), t.dynamic_range_db) for a, t in twins.items()}
     table = realism_table(twin_stats, real_stats)
-    rows = [Row("realism", f"twin {r['statistic']}", r["twin"], r["unit"],
+    rows = [Row("realism", f"twin {a} {r['statistic']}", r["twin"][a], r["unit"],
                 f"real range +-15 % {r['target'][0]:.2f}..{r['target'][1]:.2f}", None,
-                n=len(twin.frames), ratio=False)
-            for r in table if np.isfinite(r["twin"])]
+                n=len(twins[a].frames), ratio=False)
+            for a in twins for r in table if np.isfinite(r["twin"][a])]
     out = {"grid_mm": 0.15, "top_mm": 45.0,
            "real": {n: {"frames": len(r.frames), "spacing_mm": list(r.spacing_mm),
                         "assumed_dynamic_range_db": r.dynamic_range_db} for n, r in real.items()},
-           "twin": {"name": twin.name, "frames": len(twin.frames), "spacing_mm": list(twin.spacing_mm),
-                    "dynamic_range_db": twin.dynamic_range_db},
-           "table": table, "inside": sum(r["inside"] for r in table), "statistics": len(table),
-           "markdown": markdown_table(table, list(real))}
+           "twin": {a: {"name": t.name, "frames": len(t.frames), "spacing_mm": list(t.spacing_mm),
+                        "dynamic_range_db": t.dynamic_range_db} for a, t in twins.items()},
+           "table": table, "inside": {a: sum(r["inside"][a] for r in table) for a in twins},
+           "statistics": len(table), "markdown": markdown_table(table)}
     if ctx.pictures:
         atomic_write(ROOT / "docs" / "us_realism.json", json.dumps(out, indent=2) + "\n")
-        _comparison_picture(list(real.values()) + [twin], ROOT / "docs" / "us_real_vs_sim.jpg")
-        figures(sim, phantom, ROOT / "docs")
+        _comparison_picture(list(real.values()) + list(twins.values()), ROOT / "docs" / "us_real_vs_sim.jpg")
+        figures(sims["ideal"], phantom, ROOT / "docs")
     return rows, out
 
 

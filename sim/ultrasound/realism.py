@@ -159,6 +159,9 @@ STATISTICS: dict[str, tuple[str, str]] = {
     "gray_p10": ("10th percentile of the gray values", "0-255"),
     "gray_p50": ("median gray value", "0-255"),
     "gray_p90": ("90th percentile of the gray values", "0-255"),
+    "gray_p99": ("99th percentile of the gray values", "0-255"),
+    "gray_p99_deep": ("99th percentile of the gray values 15-45 mm deep (the brightest echoes there: "
+                      "bone)", "0-255"),
     "speckle_snr": ("mean / std of the gray values in the most homogeneous 4 x 4 mm tissue patch", ""),
     "speckle_half_width_lateral_mm": ("half-width at half maximum of that patch's autocorrelation, "
                                       "laterally", "mm"),
@@ -231,7 +234,11 @@ def frame_statistics(gray_grid: np.ndarray, dynamic_range_db: float, grid_mm: fl
     g = np.asarray(gray_grid, float)
     nan = float("nan")
     out = dict.fromkeys(STATISTICS, nan)
-    out["gray_p10"], out["gray_p50"], out["gray_p90"] = (float(v) for v in np.percentile(g, [10, 50, 90]))
+    out["gray_p10"], out["gray_p50"], out["gray_p90"], out["gray_p99"] = (
+        float(v) for v in np.percentile(g, [10, 50, 90, 99]))
+    deep = g[int(round(15.0 / grid_mm)) :]
+    if deep.size:
+        out["gray_p99_deep"] = float(np.percentile(deep, 99))
     n = int(round(4.0 / grid_mm))
     pos = find_speckle_patch(g, (n, n))
     if pos is not None:
