@@ -27,6 +27,9 @@ ultrasound:
   speckle: 1.0  # scatterer strength (tissue echogenicity) relative to the default
   noise_floor: 1.0  # electronic noise relative to the default (-24 dB re speckle)
   reverberation: 0.0  # reverberation strength (0 = off)
+  tissue_sound_speed_m_s: 1540.0  # speed of sound in the tissue under the fat, m/s; the scanner assumes 1540 (muscle about 1580, Duck 1990)
+  fat_sound_speed_m_s: 1540.0  # speed of sound in the subcutaneous fat, m/s (about 1450, Duck 1990)
+  fat_thickness_mm: 0.0  # subcutaneous fat under the skin along each scan line at fat_sound_speed_m_s, mm (0: none)
   appearance: ideal  # display, attenuation, aperture and bone-echo settings: ideal (the twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: plus-fit, to the two PLUS recordings; python -m experiments.fit_appearance)
 tracking:
   marker_noise_mm: 0.15  # Gaussian noise per marker per axis, mm (Vicon static accuracy)

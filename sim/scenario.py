@@ -84,6 +84,13 @@ SPEC: dict[str, Key] = {
     "ultrasound.speckle": Key(_US.tissue_echogenicity, NUM, "scatterer strength (tissue echogenicity) relative to the default", lo=0, hi=10),
     "ultrasound.noise_floor": Key(1.0, NUM, f"electronic noise relative to the default ({_US.noise_floor_db:g} dB re speckle)", lo=0, hi=100),
     "ultrasound.reverberation": Key(_US.reverberation, NUM, "reverberation strength (0 = off)", lo=0, hi=1),
+    "ultrasound.tissue_sound_speed_m_s": Key(_US.tissue_sound_speed_m_s, NUM, "speed of sound in the tissue "
+                                             "under the fat, m/s; the scanner assumes 1540 (muscle about 1580, "
+                                             "Duck 1990)", lo=1300, hi=1800),
+    "ultrasound.fat_sound_speed_m_s": Key(_US.fat_sound_speed_m_s, NUM, "speed of sound in the subcutaneous fat, "
+                                          "m/s (about 1450, Duck 1990)", lo=1300, hi=1800),
+    "ultrasound.fat_thickness_mm": Key(_US.fat_thickness_mm, NUM, "subcutaneous fat under the skin along each "
+                                       "scan line at fat_sound_speed_m_s, mm (0: none)", lo=0, hi=200),
     "ultrasound.appearance": Key("ideal", str, "display, attenuation, aperture and bone-echo settings: ideal (the "
                                  "twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: "
                                  "plus-fit, to the two PLUS recordings; python -m experiments.fit_appearance)",

@@ -72,6 +72,8 @@ def ultrasound_params_from_scenario(s: dict, seed: int) -> UltrasoundParams:
         tgc_db=tuple(u["tgc_db"]), tissue_echogenicity=float(u["speckle"]),
         noise_floor_db=UltrasoundParams().noise_floor_db + (20 * math.log10(nf) if nf > 0 else -96.0),
         reverberation=float(u["reverberation"]), seed=seed,
+        tissue_sound_speed_m_s=float(u["tissue_sound_speed_m_s"]),
+        fat_sound_speed_m_s=float(u["fat_sound_speed_m_s"]), fat_thickness_mm=float(u["fat_thickness_mm"]),
     )
 
 

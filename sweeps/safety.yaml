@@ -5,7 +5,7 @@
 description: >-
   The default scenario and the conditions a real rig meets: the thesis' own pipeline (landmarks +
   point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion (with and without interleaved transverse frames, and with a registration sweep that comes back; on a rig with a patient reference, with its faults),
-  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, the spine flexed by 8 deg per level against the MRI, and each tracking fault of poses.csv; three seeds each.
+  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, tissue not at the scanner's 1540 m/s, the spine flexed by 8 deg per level against the MRI, and each tracking fault of poses.csv; three seeds each.
 base: ../scenarios/default.yaml
 mode: cases
 cases:
@@ -65,6 +65,10 @@ cases:
   occlusion-0.3: {tracking.occlusion_rate: 0.3}
   flexion-8:  # scenarios/posture-flexion.yaml: the MRI neutral, the puncture flexed 8 deg per level
     posture.flexion_deg_per_level: 8.0
+  sound-speed:  # scenarios/sound-speed.yaml: 15 mm of fat at 1450 m/s over muscle at 1580 m/s
+    ultrasound.fat_thickness_mm: 15.0
+    ultrasound.fat_sound_speed_m_s: 1450.0
+    ultrasound.tissue_sound_speed_m_s: 1580.0
   calibration-error:  # scenarios/calibration-error.yaml
     tracking.calibration_error_mm: 0.5
     tracking.calibration_error_deg: 0.5

@@ -159,3 +159,31 @@ def test_invalid_params_name_the_key(key, value):
         UltrasoundParams(**{key: value})
     with pytest.raises(LpguideError, match="bogus"):
         UltrasoundParams.from_dict({"bogus": 1})
+
+
+def test_speed_of_sound_moves_the_echoes_not_the_truth(sim, pose):
+    """The scanner shows every echo as if sound went at 1540 m/s. Tissue at 1440 m/s puts the
+    bone echo deeper by its depth x (1540 / 1440 - 1); 10 mm of fat at 1450 m/s over tissue at
+    1580 m/s by 10 x (1540 / 1450 - 1) + (d - 10) x (1540 / 1580 - 1). The truth (where the bone
+    is) does not move."""
+    from lpguide.imaging.edges import detect_edges
+
+    base = sim.simulate(pose)
+    sv = base.pixel_spacing_mm[1]
+    d = float(np.nanmedian(base.bone_surface_px)) * sv  # the bone's depth below the face, mm
+    assert d > 15.0
+
+    def shift(**speeds) -> float:
+        f = sim.replace(**speeds).simulate(pose)
+        assert np.array_equal(f.bone_surface_px, base.bone_surface_px, equal_nan=True)
+        rows = detect_edges(f.bmode, f.pixel_spacing_mm).rows
+        return float(np.nanmedian(rows - base.bone_surface_px)) * sv
+
+    assert abs(shift()) < 0.1
+    assert shift(tissue_sound_speed_m_s=1440.0) == pytest.approx(d * (1540 / 1440 - 1), abs=0.35)
+    layered = 10 * (1540 / 1450 - 1) + (d - 10) * (1540 / 1580 - 1)
+    assert shift(tissue_sound_speed_m_s=1580.0, fat_sound_speed_m_s=1450.0,
+                 fat_thickness_mm=10.0) == pytest.approx(layered, abs=0.35)
+    # a speed equal to the scanner's changes nothing at all
+    same = sim.replace(tissue_sound_speed_m_s=1540.0, fat_thickness_mm=10.0).simulate(pose)
+    assert np.array_equal(same.bmode, base.bmode)

@@ -94,6 +94,12 @@ class UltrasoundParams:
     noise_frames : distinct noise realisations, picked by ``frame_index % noise_frames``.
     ray_standoff_mm : rays start this far behind the transducer face (the probe may press into
         the skin by less than this); the ray origin must lie outside every mesh.
+    tissue_sound_speed_m_s : the speed of sound in the soft tissue under the fat (muscle about
+        1580 m/s); the scanner places every echo as if sound went at 1540 m/s, so a different
+        speed moves the echoes below it deeper or shallower (no refraction is modelled).
+    fat_sound_speed_m_s, fat_thickness_mm : the subcutaneous fat, the first ``fat_thickness_mm``
+        of tissue under the skin along each line (about 1450 m/s). Attenuation stays per
+        displayed millimetre (an error of c / 1540, a few %, in the attenuation).
     seed : seeds the scatterer lattice and the noise; same seed + same pose = identical frames.
     """
 
@@ -141,6 +147,9 @@ class UltrasoundParams:
     noise_floor_db: float = -24.0
     noise_frames: int = 4
     ray_standoff_mm: float = 60.0
+    tissue_sound_speed_m_s: float = 1540.0
+    fat_sound_speed_m_s: float = 1540.0
+    fat_thickness_mm: float = 0.0
     seed: int = 0
 
     # ranges (inclusive) of the plain numbers; None = unbounded on that side
@@ -164,7 +173,8 @@ class UltrasoundParams:
         "specular_exponent": (0.0, 50.0), "specular_echo_db": (-100.0, 200.0),
         "reverberation": (0.0, 1.0), "reverberation_orders": (0, 10),
         "noise_floor_db": (-200.0, 100.0), "noise_frames": (1, 64),
-        "ray_standoff_mm": (0.0, 1000.0),
+        "ray_standoff_mm": (0.0, 1000.0), "tissue_sound_speed_m_s": (1300.0, 1800.0),
+        "fat_sound_speed_m_s": (1300.0, 1800.0), "fat_thickness_mm": (0.0, 200.0),
     }
     _INTS = frozenset({"lines", "samples", "elevation_rays", "speckle_cells",
                        "reverberation_orders", "noise_frames", "speckle_elevation_samples", "depth_in", "seed"})

@@ -13,7 +13,7 @@ import open3d as o3d
 
 from lpguide.calibration import ProbeCalibration, default_probetip_T_image
 from sim.phantom.model import Phantom
-from sim.ultrasound.params import UltrasoundParams
+from sim.ultrasound.params import SPEED_OF_SOUND_MM_PER_US, UltrasoundParams
 from sim.ultrasound.speckle import ScattererField
 
 __all__ = ["SimFrame", "UltrasoundSimulator", "MEDIA"]
@@ -207,6 +207,9 @@ class UltrasoundSimulator:
         self._lnamp = np.log(np.maximum(self._amp, math.exp(-50.0)))  # zero backscatter -> e**-50
         self._Z = np.array([p.impedance_gel_mrayl, p.impedance_tissue_mrayl, p.impedance_csf_mrayl,
                             p.impedance_bone_mrayl])
+        c0 = SPEED_OF_SOUND_MM_PER_US * 1000.0
+        self._speed_errors = (p.tissue_sound_speed_m_s != c0
+                              or (p.fat_thickness_mm > 0 and p.fat_sound_speed_m_s != c0))
         # PSF kernels (unit energy, so the speckle RMS stays 1 for unit echogenicity)
         self._k_ax = _gauss_kernel(self.axial_fwhm_mm() / 2.3548 / sv)
         depths = np.arange(S) * sv
@@ -381,7 +384,6 @@ class UltrasoundSimulator:
         med_before[1:] = med_after[:-1]
         med_before[first] = GEL
         depth = t_hit - p.ray_standoff_mm
-        ks = np.clip(np.ceil(depth / self._dz), 0, S).astype(np.int64)
         e_idx, l_idx = np.divmod(ray, L)
         changed = med_before != med_after
         Z1, Z2 = self._Z[med_before], self._Z[med_after]
@@ -389,9 +391,42 @@ class UltrasoundSimulator:
         # first entry into tissue per ray: skin (dermis band, fascia layers)
         skin = changed & (med_before == GEL) & (med_after == TISSUE)
         skin_first = skin & (np.cumsum(skin) - (np.cumsum(skin) - skin)[start] == 1)
-        return _Crossings(n=n, ray=ray, depth=depth, ks=ks, e_idx=e_idx, l_idx=l_idx,
+        shown = depth
+        if self._speed_errors:
+            shown = self._displayed_depth(depth, ray, first, med_before, skin_first)
+        ks = np.clip(np.ceil(shown / self._dz), 0, S).astype(np.int64)
+        return _Crossings(n=n, ray=ray, depth=shown, ks=ks, e_idx=e_idx, l_idx=l_idx,
                           med_before=med_before, med_after=med_after, changed=changed, rc=rc,
-                          cosang=np.abs(dot), skin_first=skin_first)
+                          cosang=np.abs(dot), skin_first=skin_first, true_depth=depth)
+
+    def _displayed_depth(self, depth: np.ndarray, ray: np.ndarray, first: np.ndarray,
+                         med_before: np.ndarray, skin_first: np.ndarray) -> np.ndarray:
+        """Where the scanner shows each crossing: the echo's travel time times 1540 m/s / 2, i.e.
+        the sum over the segments above it (below the transducer face) of their length times
+        1540 / c, c the speed of sound of the segment's medium (in tissue: the fat's for the
+        first ``fat_thickness_mm`` under the skin, the tissue's below)."""
+        p = self.params
+        c0 = SPEED_OF_SOUND_MM_PER_US * 1000.0  # m/s the scanner assumes
+        below = np.maximum(depth, 0.0)
+        prev = np.empty_like(below)
+        prev[0] = 0.0
+        prev[1:] = below[:-1]
+        prev[first] = 0.0  # each ray's first segment starts at the face
+        shown = below - prev  # gel, CSF and bone keep 1540 m/s (nothing below bone shows)
+        tissue = med_before == TISSUE
+        if np.any(tissue):
+            # the ray's skin depth (+inf where it never enters tissue), for every crossing
+            skin_at = np.full(int(ray.max()) + 1, np.inf)
+            skin_at[ray[skin_first]] = depth[skin_first]
+            ds = skin_at[ray]
+            a, b = prev[tissue], below[tissue]
+            fat = np.clip(np.minimum(b, ds[tissue] + p.fat_thickness_mm) - np.maximum(a, ds[tissue]), 0.0, None)
+            shown[tissue] = fat * (c0 / p.fat_sound_speed_m_s) + (b - a - fat) * (c0 / p.tissue_sound_speed_m_s)
+        # a cumulative sum per ray
+        cum = np.cumsum(shown)
+        start = np.maximum.accumulate(np.where(first, np.arange(len(depth)), 0))
+        out = cum - (cum - shown)[start]
+        return np.where(depth > 0.0, out, depth)
 
     def _profiles(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """The diffuse echo level of every sample: ``(integ, diffuse (S, L), col, EL)``.
@@ -548,7 +583,7 @@ class UltrasoundSimulator:
         """Truth on the central ray of each line: bone surface row, its (u, v), bone and shadow masks."""
         p = self.params
         L, n = p.lines, cr.n
-        med_after, med_before, depth = cr.med_after, cr.med_before, cr.depth
+        med_after, med_before, depth = cr.med_after, cr.med_before, cr.true_depth  # the geometry
         c = self._center_ray
         on_c = cr.e_idx == c
         entry = on_c & cr.changed & (med_after == BONE) & (med_before != BONE)
@@ -592,3 +627,4 @@ class _Crossings:
     rc: np.ndarray  # amplitude reflection coefficient
     cosang: np.ndarray  # |cos| of the incidence angle
     skin_first: np.ndarray  # the ray's first entry into tissue (the skin)
+    true_depth: np.ndarray  # the geometric depth (``depth`` is where the scanner shows it)
