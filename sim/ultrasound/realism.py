@@ -1,17 +1,13 @@
 """Realism measures of B-mode images, the same for simulated and real frames.
 
-- Speckle SNR: mean / std of the envelope in a homogeneous tissue patch; fully developed speckle
-  (Rayleigh envelope) gives 1.91. Reported on the 8-bit (log-compressed) values as they are and
-  on the envelope recovered by undoing the log compression with a dynamic range (the
-  simulator's own for simulated frames, an assumed one for real frames).
-- Bone echo vs shadow contrast, dB: per scan line, the brightest envelope within +-0.5 mm of the
-  bone surface over the mean envelope 2-10 mm below it; the median over lines.
-- Intensity histogram (256 bins, normalised) and its percentiles.
-
-The patch is picked the same way in both kinds of images (:func:`find_speckle_patch`); bone
-surfaces come from the truth for simulated frames and from :func:`detect_bone_rows` (a
-brightest-echo-above-a-shadow heuristic) for real ones, and from the heuristic for simulated
-frames too, for a like-for-like number.
+- Speckle SNR (:func:`speckle_snr`): mean / std of the envelope in a homogeneous tissue patch
+  (:func:`find_speckle_patch`); fully developed speckle (Rayleigh envelope) gives 1.91. On the
+  8-bit (log-compressed) values as they are, and on the envelope recovered by undoing the log
+  compression (:func:`linearize`) with a dynamic range (the simulator's own for simulated
+  frames, an assumed one for real frames).
+- Bone surfaces (:func:`detect_bone_rows`): a brightest-echo-above-a-shadow heuristic, applied
+  alike to real and simulated frames for like-for-like numbers.
+- Intensity histogram (:func:`histogram`, 256 bins, normalised).
 
 On a common grid (:func:`to_grid`: the top ``TOP_MM`` below the transducer face, resampled to
 ``GRID_MM`` square pixels, so that a twin frame and a real one are compared in millimetres, not
@@ -41,9 +37,7 @@ __all__ = [
     "find_speckle_patch",
     "speckle_snr",
     "detect_bone_rows",
-    "bone_shadow_contrast_db",
     "histogram",
-    "image_stats",
 ]
 
 
@@ -117,37 +111,11 @@ def detect_bone_rows(gray: np.ndarray, sv_mm: float, min_peak: float = 150.0,
     return rows
 
 
-def bone_shadow_contrast_db(gray: np.ndarray, surface_rows: np.ndarray, sv_mm: float,
-                            dynamic_range_db: float) -> float:
-    """Median over lines of 20 log10(bone echo / shadow), on the linearised envelope (dB)."""
-    env = linearize(gray, dynamic_range_db)
-    H = env.shape[0]
-    half, a, b = max(1, int(round(0.5 / sv_mm))), int(2 / sv_mm), int(10 / sv_mm)
-    vals = []
-    for c in np.flatnonzero(np.isfinite(surface_rows)):
-        r = int(round(surface_rows[c]))
-        if r + b >= H:
-            continue
-        echo = env[max(0, r - half) : r + half + 1, c].max()
-        shadow = env[r + a : r + b, c].mean()
-        vals.append(20.0 * np.log10(echo / max(shadow, 1e-12)))
-    return float(np.median(vals)) if vals else float("nan")
-
-
 def histogram(gray: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """Normalised 256-bin histogram of 8-bit values (inside ``mask`` if given)."""
     v = np.asarray(gray)[mask] if mask is not None else np.asarray(gray).ravel()
     h = np.bincount(v.astype(np.int64).ravel(), minlength=256)[:256].astype(float)
     return h / max(h.sum(), 1.0)
-
-
-def image_stats(gray: np.ndarray) -> dict[str, float]:
-    """Mean, percentiles and clipped fractions of 8-bit values."""
-    g = np.asarray(gray)
-    p = np.percentile(g, [5, 25, 50, 75, 95])
-    return {"mean": float(g.mean()), "p5": float(p[0]), "p25": float(p[1]), "median": float(p[2]),
-            "p75": float(p[3]), "p95": float(p[4]), "fraction_zero": float(np.mean(g == 0)),
-            "fraction_255": float(np.mean(g == 255))}
 
 
 #: The common grid: square pixels (mm) and the depth below the transducer face that is compared (mm).
