@@ -29,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", default="plus-fit", help="the appearance's name (default plus-fit)")
     ap.add_argument("--evaluations", type=int, default=150, help="most loss evaluations (default 150)")
     ap.add_argument("--quick", action="store_true", help="a 1 mm phantom mesh (a faster, rougher fit)")
+    ap.add_argument("--recordings", default=None, metavar="NAME,...",
+                    help="fit to these real recordings only (default: every one of "
+                         "experiments.bench.realism.REAL_RECORDINGS)")
+    ap.add_argument("--start", default="ideal", help="the appearance the search starts from (default ideal)")
     a = ap.parse_args(argv)
     if not a.name.replace("-", "").replace("_", "").isalnum() or a.name == "ideal":
         print(f"fit_appearance: --name {a.name!r}: use letters, digits, - and _ (not 'ideal')", file=sys.stderr)
@@ -41,6 +45,14 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.time()
     _, real = real_statistics()
+    if a.recordings:
+        wanted = [r.strip() for r in a.recordings.split(",") if r.strip()]
+        unknown = [r for r in wanted if r not in real]
+        if unknown or not wanted:
+            print(f"fit_appearance: --recordings: unknown {', '.join(unknown) or '(none given)'} "
+                  f"(known: {', '.join(real)})", file=sys.stderr)
+            return 2
+        real = {r: real[r] for r in wanted}
     phantom = twin_phantom(a.quick)
     poses = twin_poses(phantom, levels=("L2", "L3"))
 
@@ -49,14 +61,22 @@ def main(argv: list[str] | None = None) -> int:
         frames = [to_grid(sim.simulate(T).bmode, params.pixel_spacing_mm) for T in poses]
         return recording_statistics(frames, params.dynamic_range_db)
 
-    fit = fit_appearance(statistics_of, UltrasoundParams(seed=0), real, max_evaluations=a.evaluations)
+    from sim.ultrasound.appearance import appearance_names, appearance_overrides
+
+    if a.start not in appearance_names():
+        print(f"fit_appearance: --start {a.start!r}: unknown (known: {', '.join(appearance_names())})",
+              file=sys.stderr)
+        return 2
+    base = UltrasoundParams(seed=0, **appearance_overrides(a.start))
+    fit = fit_appearance(statistics_of, base, real, max_evaluations=a.evaluations)
     commit = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
                             capture_output=True, text=True).stdout.strip() or None
     doc = {
         "name": a.name,
         "params": fit.params,
         "bounds": BOUNDS,
-        "fitted_to": {n: f"plus-spine-us/{f}" for n, (f, _) in REAL_RECORDINGS.items()},
+        "fitted_to": {n: f"plus-spine-us/{f}" for n, (f, _) in REAL_RECORDINGS.items() if n in real},
+        "started_from": a.start,
         "grid_mm": GRID_MM, "top_mm": TOP_MM,
         "twin_frames": f"kyoto-lp2a{' (1 mm mesh)' if a.quick else ''}, L2 and L3, transverse and sagittal, "
                        "3 offsets each, seed 0",

@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The benchmark suite (experiments/bench): by default the simulator (frames/s and "
                     "stages), the per-frame guidance (Algorithm 2, p50/p95), the registration and "
                     "the nearest-neighbour search, each beside a baseline measured in the same run; "
-                    "with --only or --all also edges, plus, realism, foundation, memory. Prints a "
+                    "with --only or --all also edges, edges-real, plus, realism, foundation, memory. Prints a "
                     "table and merges the results into benchmarks/results/bench.json. Timings are "
                     "reported, never asserted.")
     bn.add_argument("--quick", action="store_true", help="fewer frames and repeats (under a minute)")
@@ -188,10 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JSON file to write (default benchmarks/results/bench.json)")
     bn.add_argument("--only", default=None, metavar="NAME,...",
                     help="run these benchmarks (sim, guidance, registration, nn: the default set; "
-                         "edges, plus, realism, foundation, memory)")
+                         "edges, edges-real, plus, realism, foundation, memory)")
     bn.add_argument("--all", action="store_true", help="run every benchmark (tens of minutes)")
     bn.add_argument("--pictures", action="store_true",
-                    help="also redraw the pictures in docs/ (edges, plus, realism)")
+                    help="also redraw the pictures in docs/ (edges, edges-real, plus, realism)")
     bn.add_argument("--seed", type=int, default=0, help="seed of the simulated frames (default 0)")
     return p
 

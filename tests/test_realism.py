@@ -119,7 +119,7 @@ def test_the_fitted_appearance_is_valid_and_says_where_it_came_from():
     assert appearance_names()[0] == "ideal" and "plus-fit" in appearance_names()
     assert appearance_overrides("ideal") == {}
     over = appearance_overrides("plus-fit")
-    assert set(over) == set(BOUNDS) and all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
+    assert set(over) <= set(BOUNDS) and all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
     UltrasoundParams(**over)  # a valid scanner
     doc = json.loads((APPEARANCE_DIR / "plus-fit.json").read_text())
     assert doc["loss_after"] < doc["loss_before"] and doc["command"].startswith("python -m experiments.fit_appearance")
@@ -164,7 +164,7 @@ def test_the_loss_is_zero_outside_nothing_and_the_fit_finds_a_known_optimum():
     def statistics_of(p: UltrasoundParams) -> dict:
         return dict.fromkeys(STATISTICS, mid + (p.white_level_db - 50.0) * width / 10.0)
 
-    fit = fit_appearance(statistics_of, UltrasoundParams(), real, max_evaluations=120)
+    fit = fit_appearance(statistics_of, UltrasoundParams(), real, max_evaluations=400)
     assert fit.params["white_level_db"] == pytest.approx(50.0, abs=0.1)
     assert fit.loss_after < 1e-3 < fit.loss_before
 

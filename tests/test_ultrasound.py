@@ -187,3 +187,38 @@ def test_speed_of_sound_moves_the_echoes_not_the_truth(sim, pose):
     # a speed equal to the scanner's changes nothing at all
     same = sim.replace(tissue_sound_speed_m_s=1540.0, fat_thickness_mm=10.0).simulate(pose)
     assert np.array_equal(same.bmode, base.bmode)
+
+
+def test_tissue_texture_breaks_rayleigh_keeps_the_mean_and_stays_in_the_phantom(sim, pose):
+    """Tissue structure (``tissue_texture_db``): the envelope's SNR drops below Rayleigh's 1.91
+    (bright clusters and dark gaps), the mean power stays, the truth does not move, and the
+    structure is fixed in the phantom like the speckle (the same tissue when the probe returns)."""
+    from sim.ultrasound.realism import speckle_snr
+
+    plain = sim.simulate(pose)
+    tex = sim.replace(tissue_texture_db=6.0, tissue_texture_mm=1.0, tissue_texture_anisotropy=3.0)
+    f = tex.simulate(pose)
+    sv = f.pixel_spacing_mm[1]
+    rows, cols = slice(int(16 / sv), int(22 / sv)), slice(20, 90)
+    snr = speckle_snr(f.bmode[rows, cols], sim.params.dynamic_range_db)["snr_linear"]
+    assert snr < 1.6, snr
+    lin = lambda b: np.mean(10 ** (b[rows, cols].astype(float) / 255 * sim.params.dynamic_range_db / 10))  # noqa: E731
+    assert abs(10 * np.log10(lin(f.bmode) / lin(plain.bmode))) < 2.0  # mean power kept, dB
+    assert np.array_equal(f.bone_surface_px, plain.bone_surface_px, equal_nan=True)
+    far = tex.simulate(_shift(pose, 5.0))
+    k = int(round(5.0 / f.pixel_spacing_mm[0]))
+    assert _ncc(f.bmode[rows, 20 + k : 100 + k], far.bmode[rows, 20:100]) > 0.8
+    assert np.array_equal(tex.simulate(pose).bmode, f.bmode)
+
+
+def test_the_subcutaneous_band_changes_the_level_under_the_skin_only(sim, pose):
+    plain = sim.simulate(pose)
+    band = sim.replace(subcutaneous_mm=6.0, subcutaneous_echogenicity_db=10.0).simulate(pose)
+    sv = plain.pixel_spacing_mm[1]
+    skin = int(np.median(np.argmax(plain.bmode[:, 20:90] > 0, axis=0)))  # first non-black row
+    inside = slice(skin + int(3.0 / sv), skin + int(6.0 / sv))
+    below = slice(skin + int(10.0 / sv), skin + int(14.0 / sv))
+    dr = sim.params.dynamic_range_db
+    gain_db = lambda s: (band.bmode[s, 20:90].astype(float).mean() - plain.bmode[s, 20:90].astype(float).mean()) / 255 * dr  # noqa: E731
+    assert 7.0 < gain_db(inside) < 13.0, gain_db(inside)
+    assert abs(gain_db(below)) < 1.0, gain_db(below)

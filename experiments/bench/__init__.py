@@ -21,6 +21,9 @@ and the per-frame pipeline; the others, which take minutes or real data, run wit
     20 mm / 20 deg, and whether each failure is caught by the integrity checks (withheld).
 ``edges`` (:mod:`.edges`)
     Every edge detector on seeded twin frames against the truth; the thesis loop vs vectorised.
+``edges-real`` (:mod:`.edges_real`)
+    Every edge detector on the real PLUS spine-phantom frames against the project's hand
+    annotation, beside the same detectors on twin frames of each appearance.
 ``plus`` (:mod:`.plus`)
     Real PLUS data: detected bone points through PLUS's chain onto PLUS's own reconstruction.
 ``realism`` (:mod:`.realism`)
@@ -32,8 +35,8 @@ and the per-frame pipeline; the others, which take minutes or real data, run wit
 
 Results go to ``benchmarks/results/bench.json`` (or ``--out``): each benchmark's latest rows and
 details with the machine, date and commit of its run; running a subset replaces only those
-entries. ``--pictures`` also redraws the pictures in ``docs/`` that ``edges``, ``plus`` and
-``realism`` make. Nothing here asserts a time: timings are reported, never asserted.
+entries. ``--pictures`` also redraws the pictures in ``docs/`` that ``edges``, ``edges-real``,
+``plus`` and ``realism`` make. Nothing here asserts a time: timings are reported, never asserted.
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ BENCHMARKS: dict[str, str] = {
     "nn": "registration:bench_nn",
     "robustness": "registration:bench_robustness",
     "edges": "edges:bench_edges",
+    "edges-real": "edges_real:bench_edges_real",
     "plus": "plus:bench_plus",
     "realism": "realism:bench_realism",
     "foundation": "foundation:bench_foundation",

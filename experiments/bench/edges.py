@@ -32,13 +32,15 @@ COLORS = {"thesis": (0, 0, 255), "dp": (0, 255, 255), "canny": (255, 0, 255),
 LEVELS = ["L1", "L2", "L3", "L4", "L5", "L1/L2", "L2/L3", "L3/L4", "L4/L5"]
 
 
-def make_frames(n: int, seed: int, fine: bool) -> tuple[list, list[dict]]:
-    """Simulate ``n`` seeded twin frames; returns the SimFrames and their pose descriptions."""
+def make_frames(n: int, seed: int, fine: bool, appearance: str = "ideal") -> tuple[list, list[dict]]:
+    """Simulate ``n`` seeded twin frames with the named ``appearance``
+    (:mod:`sim.ultrasound.appearance`); returns the SimFrames and their pose descriptions."""
     from sim.phantom.library import build_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
+    from sim.ultrasound.appearance import appearance_overrides
 
     ph = build_phantom("kyoto-lp2a", overrides=None if fine else {"mesh": {"voxel_mm": 1.0}})
-    base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed))
+    base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **appearance_overrides(appearance)))
     sims = {g: base.replace(gain=float(g)) for g in (40, 60, 80)}
     rng = np.random.default_rng(seed)
     frames, info = [], []

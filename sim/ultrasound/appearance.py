@@ -3,7 +3,10 @@
 An appearance is a set of :class:`~sim.ultrasound.UltrasoundParams` fields that the scenario's
 ``ultrasound`` section does not set itself (:data:`FITTED`): the display's white level, the
 tissue's attenuation and how much of it the depth gain makes up, the transmit aperture (which
-sets the lateral speckle size), and the bone's specular echo and own backscatter. ``ideal`` is the twin as it was built (the dataclass defaults); every
+sets the lateral speckle size), the bone's specular echo, own backscatter and attenuation (how
+deep its echo reaches), the soft tissue's structure (its echogenicity's spread in dB, its size
+and elongation along the skin) and a band under the skin brighter or darker than the tissue
+below it. A file that predates a setting leaves it at the default. ``ideal`` is the twin as it was built (the dataclass defaults); every
 other one is a JSON file in ``sim/ultrasound/appearances/`` written by the fitting procedure
 (``python -m experiments.fit_appearance``, :func:`fit_appearance`), which holds the fitted
 values beside its provenance: the real recordings, the statistics before and after, the loss and
@@ -42,6 +45,14 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "specular_echo_db": (30.0, 70.0),
     "tgc_compensation": (0.0, 1.2),  # the share of the attenuation the console's depth gain makes up
     "bone_echogenicity": (0.5, 10.0),  # the cortex's own backscatter
+    # the bone's attenuation sets how deep its own echo reaches: cortical bone about 20
+    # dB/cm/MHz (a sub-millimetre echo); a phantom's resin bone is far less
+    "bone_attenuation_db_cm_mhz": (2.0, 20.0),
+    "tissue_texture_db": (0.0, 12.0),  # soft-tissue structure: the local echogenicity's spread
+    "tissue_texture_mm": (0.3, 4.0),  # its correlation length along the skin
+    "tissue_texture_anisotropy": (1.0, 6.0),  # along the skin / in depth
+    "subcutaneous_mm": (0.0, 20.0),  # a band under the dermis ...
+    "subcutaneous_echogenicity_db": (-10.0, 15.0),  # ... this much brighter (or darker) than below
 }
 FITTED = tuple(BOUNDS)
 

@@ -72,7 +72,22 @@ class UltrasoundParams:
     tissue_echogenicity, csf_echogenicity, bone_echogenicity : diffuse backscatter amplitude of
         each medium relative to soft tissue (bone's acts only in the first ~1 mm, where its
         attenuation has not yet extinguished the beam: the bright cortex).
+    tissue_texture_db, tissue_texture_mm : soft-tissue structure. Real tissue is not one uniform
+        scattering medium: fat lobules, septa and muscle fibres make the local echogenicity vary
+        by several dB over about a millimetre, so real B-mode shows bright clusters and dark
+        gaps beyond the speckle (non-Rayleigh statistics; the speckle SNR of real frames). The
+        diffuse level is multiplied by ``10**(texture_db * g / 20)``, g a unit-variance Gaussian
+        random field fixed in the mri frame with correlation length ``tissue_texture_mm``
+        (mean power kept); ``tissue_texture_db`` is the standard deviation of the local
+        echogenicity in dB (0 = uniform tissue, the ideal twin).
+    tissue_texture_anisotropy : how many times longer the structures are along the skin than
+        in depth (the mri frame's posterior-anterior axis, y): fat septa and fascia run parallel
+        to the skin (1 = round blobs).
     skin_echogenicity : extra backscatter amplitude of the dermis band under the skin.
+    subcutaneous_mm, subcutaneous_echogenicity_db : a band of that thickness under the dermis
+        whose backscatter differs from the tissue below by that many dB (the subcutaneous
+        layer: echogenic in many phantoms' skin-and-fat layer, darker in a lean patient's fat
+        with bright septa; 0 dB = none).
     skin_thickness_mm : thickness of that band, mm.
     layer_depths_mm : depths below the skin of weak fascia-like layer echoes, mm.
     layer_reflection : intensity reflection coefficient of those layers.
@@ -130,10 +145,15 @@ class UltrasoundParams:
     speckle_smoothing_mm: float = 0.2
     speckle_elevation_samples: int = 1
     tissue_echogenicity: float = 1.0
+    tissue_texture_db: float = 0.0
+    tissue_texture_mm: float = 1.0
+    tissue_texture_anisotropy: float = 1.0
     csf_echogenicity: float = 0.05
     bone_echogenicity: float = 3.0
     skin_echogenicity: float = 2.0
     skin_thickness_mm: float = 1.5
+    subcutaneous_mm: float = 0.0
+    subcutaneous_echogenicity_db: float = 0.0
     layer_depths_mm: tuple[float, ...] = (6.0, 14.0)
     layer_reflection: float = 0.0003
     impedance_gel_mrayl: float = 1.48
@@ -166,8 +186,11 @@ class UltrasoundParams:
         "speckle_cells": (16, 160), "scatterer_fraction": (0.001, 1.0), "speckle_smoothing_mm": (0.0, 2.0),
         "speckle_elevation_samples": (1, 9),
         "tissue_echogenicity": (0.0, 100.0), "csf_echogenicity": (0.0, 100.0),
+        "tissue_texture_db": (0.0, 30.0), "tissue_texture_mm": (0.1, 10.0),
+        "tissue_texture_anisotropy": (1.0, 20.0),
         "bone_echogenicity": (0.0, 100.0), "skin_echogenicity": (0.0, 100.0),
-        "skin_thickness_mm": (0.0, 20.0), "layer_reflection": (0.0, 1.0),
+        "skin_thickness_mm": (0.0, 20.0),
+        "subcutaneous_mm": (0.0, 60.0), "subcutaneous_echogenicity_db": (-30.0, 30.0), "layer_reflection": (0.0, 1.0),
         "impedance_gel_mrayl": (0.01, 100.0), "impedance_tissue_mrayl": (0.01, 100.0),
         "impedance_csf_mrayl": (0.01, 100.0), "impedance_bone_mrayl": (0.01, 100.0),
         "specular_exponent": (0.0, 50.0), "specular_echo_db": (-100.0, 200.0),

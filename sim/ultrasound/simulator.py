@@ -130,10 +130,31 @@ class UltrasoundSimulator:
             self._field = ScattererField(p.seed, p.speckle_spacing_mm, p.speckle_cells,
                                          p.scatterer_fraction, p.speckle_smoothing_mm)
             self._field._key = fkey
+        self._texture = self._texture_field(p, _field)
         self._setup()
 
     # ---------------------------------------------------------------------------------------
     # set-up (once per settings)
+
+    @staticmethod
+    def _texture_field(p: UltrasoundParams, shared: ScattererField | None) -> ScattererField | None:
+        """The tissue-structure field (:attr:`UltrasoundParams.tissue_texture_db`), or None.
+
+        A second scatterer lattice, its own seed, band-limited to the texture's correlation
+        length (lattice spacing half of it, 96 cells: it repeats every 48 correlation lengths
+        along its own rotated axes)."""
+        if p.tissue_texture_db <= 0:
+            return None
+        key = ("texture", p.seed, p.tissue_texture_mm)
+        cached = getattr(shared, "_texture", None)
+        if cached is not None and getattr(cached, "_key", None) == key:
+            return cached
+        tex = ScattererField(p.seed ^ 0x7E47, 0.5 * p.tissue_texture_mm, 96,
+                             smoothing_mm=p.tissue_texture_mm)
+        tex._key = key
+        if shared is not None:
+            shared._texture = tex
+        return tex
 
     def replace(self, **changes: Any) -> UltrasoundSimulator:
         """A simulator with some settings changed, sharing this one's scene (and lattice)."""
@@ -315,6 +336,8 @@ class UltrasoundSimulator:
         idx2, a2 = self._specular(cr, integ, col, EL)
         tk["specular"] = time.perf_counter()
         f_re, f_im = self._speckle(T)
+        if self._texture is not None:
+            diffuse *= self._tissue_texture(T)
         tk["speckle"] = time.perf_counter()
         power = self._echo_power(f_re, f_im, diffuse, idx2, a2, frame_index)
         tk["psf"] = time.perf_counter()
@@ -464,6 +487,15 @@ class UltrasoundSimulator:
             i2 = ks2[sf2] * (2 * EL) + EL + col[sf2]
             np.add.at(D, i2, -jump)
             touched.append(i2)
+        if p.subcutaneous_echogenicity_db != 0 and p.subcutaneous_mm > 0:
+            # the band under the dermis: its echogenicity relative to the tissue below
+            jump = p.subcutaneous_echogenicity_db * c_ln
+            for dd, sign in ((p.skin_thickness_mm, 1.0), (p.skin_thickness_mm + p.subcutaneous_mm, -1.0)):
+                kb = np.clip(np.ceil((depth + dd) / dz), 0, S).astype(np.int64)
+                sb = cr.skin_first & (kb < S)
+                ib = kb[sb] * (2 * EL) + EL + col[sb]
+                np.add.at(D, ib, sign * jump)
+                touched.append(ib)
         integ = cv2.integral(D.reshape(S, 2 * EL), sdepth=cv2.CV_32F)[1:]
         for ix in touched:  # reset the buffer for the next frame
             D[ix] = 0.0
@@ -547,6 +579,19 @@ class UltrasoundSimulator:
                 f_re += a_re * w_e
                 f_im += a_im * w_e
         return f_re, f_im
+
+    def _tissue_texture(self, T: np.ndarray) -> np.ndarray:
+        """The tissue structure's amplitude factor on the image plane, (S, L), mean power 1."""
+        p = self.params
+        R3, t3 = T[:3, :3], T[:3, 3]
+        o_mri = R3 @ np.array([self._x_lines[0], 0.0, 0.0]) + t3
+        stretch = np.array([1.0, p.tissue_texture_anisotropy, 1.0])  # short along mri y (depth)
+        g, _ = self._texture.sample_plane(o_mri * stretch, R3[:, 0] * self._su * stretch,
+                                          R3[:, 1] * self._dz * stretch, (p.samples, p.lines))
+        k = np.float32(p.tissue_texture_db * _LN10_20)
+        g *= np.float32(math.sqrt(2.0)) * k  # the real part has variance 1/2
+        g -= k * k  # E[exp(2 k g)] = exp(2 k^2): keep the mean power
+        return cv2.exp(g)
 
     def _echo_power(self, f_re: np.ndarray, f_im: np.ndarray, diffuse: np.ndarray,
                     idx2: np.ndarray, a2: np.ndarray, frame_index: int) -> np.ndarray:

@@ -17,7 +17,8 @@ from lpguide.imaging.edges.kernels import combine_compiled, shadow_compiled, vit
 def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm: float = 0.4,
                sigma_v_mm: float = 0.3, gap_mm: float = 0.8, shadow_mm: float = 8.0,
                above_mm: float = 3.0, bright_ref: float = 160.0,
-               shadow_pow: float = 1.0, deep_mm: float = 20.0) -> dict[str, np.ndarray]:
+               shadow_pow: float = 1.0, deep_mm: float = 20.0, contrast_lo: float = 0.0,
+               contrast_hi: float = 3.0, contrast_pct: float = 50.0) -> dict[str, np.ndarray]:
     """Per-pixel bone score of the ``dp`` method, in [0, 1].
 
     ``score = intensity * shadow * last_bright``, with ``intensity = min(I / bright_ref, 1)``
@@ -34,11 +35,19 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     sigma_u_mm, sigma_v_mm : smoothing, mm (lateral, axial).
     gap_mm, shadow_mm, above_mm : window geometry, mm.
     bright_ref : gray level counted as a fully bright echo.
+    contrast_lo, contrast_hi, contrast_pct : off unless ``contrast_lo > 0``. The score is then
+        multiplied by ``contrast = clip((c - contrast_lo) / (contrast_hi - contrast_lo), 0, 1)``,
+        ``c = I / ref(v)`` with ``ref(v)`` the ``contrast_pct`` percentile of I over the image's
+        columns at that depth (black columns outside the B-mode region left out): an echo must be
+        brighter than the tissue at its own depth. Real tissue is echogenic and textured and its
+        mean falls with depth, so that the absolute terms above find bone in nearly every column
+        of a real frame (``lpguide bench --only edges-real``); on the ideal twin the tissue is
+        uniform and the term costs recall. Measured there, not on by default.
 
     Returns
     -------
     dict of (H, W) float32 arrays: ``smooth``, ``intensity``, ``shadow``, ``last_bright``,
-    ``score``.
+    ``score`` (and ``contrast`` when on).
     """
     img, su, sv = check_image(image, spacing_mm)
     H, W = img.shape
@@ -56,8 +65,17 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     inten, last, score = combine_compiled(np.ascontiguousarray(Is, np.float32),
                                            np.ascontiguousarray(max_below, np.float32), shadow,
                                            float(bright_ref), float(shadow_pow))
-    return {"smooth": Is, "intensity": inten, "shadow": shadow, "last_bright": last,
-            "score": score}
+    out = {"smooth": Is, "intensity": inten, "shadow": shadow, "last_bright": last,
+           "score": score}
+    if contrast_lo > 0:
+        region = img.max(axis=0) > 0
+        cols = np.flatnonzero(region) if region.any() else np.arange(W)
+        ref = np.maximum(np.percentile(Is[:, cols], contrast_pct, axis=1), 1.0)
+        c = Is / ref[:, None]
+        contrast = np.clip((c - contrast_lo) / (contrast_hi - contrast_lo), 0.0, 1.0)
+        out["contrast"] = contrast.astype(np.float32)
+        out["score"] = (score * contrast).astype(np.float32)
+    return out
 
 
 def _crossing(Is: np.ndarray, u: np.ndarray, v0: np.ndarray, level: np.ndarray, step: int,

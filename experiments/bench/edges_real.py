@@ -1,0 +1,250 @@
+"""Edge detectors on real frames against a hand annotation, beside the same detectors on twin frames.
+
+Real frames: the 21 frames of the PLUS ``SpinePhantomFreehand`` sequence (a spine phantom,
+820 x 616 px, 0.085 x 0.079 mm/px from its calibration), scored against the project's annotation
+``annotations/SpinePhantomFreehand.bone.json`` (:mod:`lpguide.imaging.annotation`; procedure in
+``annotations/README.md``), which must belong to that very file (SHA-256 checked). Twin frames:
+the seeded poses of the ``edges`` benchmark (:func:`experiments.bench.edges.make_frames`) at each
+named appearance (:mod:`sim.ultrasound.appearance`), scored against the twin's truth. Both by
+:func:`lpguide.imaging.scoring.edge_scores` (in-plane distance to the other curve, tolerance 1 mm).
+
+Per method: error (mean and 95th percentile), recall and precision against every annotated
+polyline; the recall against the clear echoes only; and the median signed axial offset (detected
+minus annotated row, mm; positive = deeper) over the columns where both exist, which shows how
+much of the error is where on a thick echo a method puts the surface (the annotation marks the
+echo's proximal boundary). ``dp+contrast`` is ``dp`` with its depth-relative contrast term on
+(:func:`lpguide.imaging.edges.dp.bone_score`, ``contrast_lo``). The annotation's repeatability:
+a second pass over five frames (``SpinePhantomFreehand.bone.pass2.json``) scored against the
+first, as if it were a detector. With ``--pictures`` it writes ``docs/edges_real.json`` and
+``docs/edges_real_annotated.jpg`` (real frames: annotation green, detector yellow; twin frames:
+truth green).
+
+    lpguide bench --only edges-real [--quick] [--pictures]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from experiments.bench.core import Context, Row
+from experiments.bench.edges import _no_nan as _clean
+from lpguide.errors import InputError
+from lpguide.imaging.annotation import BoneAnnotation, load_annotation
+from lpguide.imaging.edges import METHODS
+from lpguide.imaging.scoring import edge_scores
+from lpguide.io_utils import atomic_write
+from lpguide.paths import REPO_ROOT
+
+ROOT = REPO_ROOT
+ANNOTATION = ROOT / "annotations" / "SpinePhantomFreehand.bone.json"
+REPEAT = ROOT / "annotations" / "SpinePhantomFreehand.bone.pass2.json"
+CALIBRATION_XML = "plus-spine-us/PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"
+#: name -> (method of lpguide.imaging.edges.METHODS, keyword arguments)
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "thesis": ("thesis", {}),
+    "dp": ("dp", {}),
+    "dp+contrast": ("dp", {"contrast_lo": 1.4, "contrast_hi": 2.2}),
+    "canny": ("canny", {}),
+    "threshold": ("threshold", {}),
+}
+APPEARANCES = ("ideal", "plus-fit")
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def annotated_frames(ann: BoneAnnotation) -> tuple[np.ndarray, tuple[float, float]]:
+    """The frames of the recording ``ann`` was drawn on, (N, H, W) uint8, and their spacing (mm);
+    an :class:`InputError` when the file is missing or is not the one annotated."""
+    from lpguide.paths import shared_data_dir
+    from lpguide.plus.device_set import image_to_probe
+    from lpguide.plus.sequence import read_plus_sequence
+
+    seq = shared_data_dir() / ann.source_file
+    if not seq.is_file():
+        raise InputError(seq, f"not found (the recording {ann.path.name} annotates)")
+    if sha256(seq) != ann.source_sha256:
+        raise InputError(seq, f"is not the file {ann.path.name} was drawn on (SHA-256 differs)")
+    imgs = np.asarray(read_plus_sequence(seq).images)
+    imgs = imgs[..., 0] if imgs.ndim == 4 else imgs
+    if (imgs.shape[2], imgs.shape[1]) != ann.image_size_px:
+        raise InputError(seq, f"frames are {imgs.shape[2]} x {imgs.shape[1]} px, the annotation's "
+                              f"{ann.image_size_px[0]} x {ann.image_size_px[1]}")
+    if max(ann.frame_indices) >= len(imgs):
+        raise InputError(seq, f"has {len(imgs)} frames; the annotation has frame {max(ann.frame_indices)}")
+    _, spacing = image_to_probe(shared_data_dir() / CALIBRATION_XML)
+    return imgs, (float(spacing[0]), float(spacing[1]))
+
+
+def signed_offset_mm(est: np.ndarray, ref: np.ndarray, sv: float) -> float:
+    """Median of (detected - reference) row over the columns where both exist, mm (+ = deeper)."""
+    both = np.isfinite(est) & np.isfinite(ref)
+    return float(np.median((est[both] - ref[both]) * sv)) if both.any() else float("nan")
+
+
+def scores(est: np.ndarray, ref: np.ndarray, spacing: tuple[float, float],
+           ref_clear: np.ndarray | None = None) -> dict:
+    """``edge_scores`` of ``est`` against ``ref`` (N, W), its 95th percentile, the recall on
+    ``ref_clear`` and the signed axial offset."""
+    s = edge_scores(est, ref, spacing)
+    out = {k: s[k] for k in ("edge_error_mm_mean", "edge_error_mm_median", "edge_error_mm_p95",
+                             "edge_recall", "edge_precision", "n_true", "n_detected")}
+    if ref_clear is not None:
+        out["edge_recall_clear_echoes"] = edge_scores(est, ref_clear, spacing)["edge_recall"]
+    out["signed_axial_offset_mm_median"] = signed_offset_mm(est, ref, spacing[1])
+    return out
+
+
+def detect(frames, spacing, variant: str) -> np.ndarray:
+    method, kw = VARIANTS[variant]
+    return np.stack([METHODS[method](np.ascontiguousarray(f), spacing, **kw).rows for f in frames])
+
+
+def real_scores(ann: BoneAnnotation, imgs: np.ndarray, spacing) -> tuple[dict, dict]:
+    """Every variant on the annotated frames; returns the scores and the detected rows."""
+    idx = ann.frame_indices
+    ref = np.stack([ann.rows(i) for i in idx])
+    clear = np.stack([ann.rows(i, kinds=("echo",), confidences=("clear",)) for i in idx])
+    found = {v: detect(imgs[idx], spacing, v) for v in VARIANTS}
+    return {v: scores(e, ref, spacing, clear) for v, e in found.items()}, found
+
+
+def repeatability(ann: BoneAnnotation, again: BoneAnnotation, spacing) -> dict:
+    """The second pass scored against the first on the frames both have (echo polylines)."""
+    idx = [i for i in again.frame_indices if i in ann.frames]
+    first = np.stack([ann.rows(i, kinds=("echo",)) for i in idx])
+    second = np.stack([again.rows(i, kinds=("echo",)) for i in idx])
+    return {"frames": idx, **scores(second, first, spacing)}
+
+
+def twin_scores(n: int, seed: int, appearance: str) -> tuple[dict, list]:
+    """Every variant on ``n`` seeded twin frames of ``appearance`` against the truth."""
+    from experiments.bench.edges import make_frames
+
+    frames, _ = make_frames(n, seed, False, appearance)
+    true = np.stack([f.bone_surface_px for f in frames])
+    spacing = frames[0].pixel_spacing_mm
+    out = {v: scores(detect([f.bmode for f in frames], spacing, v), true, spacing) for v in VARIANTS}
+    return out, frames
+
+
+def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
+    """Every edge detector on the annotated real frames beside the twin's frames."""
+    ann = load_annotation(ANNOTATION)
+    imgs, spacing = annotated_frames(ann)
+    real, found = real_scores(ann, imgs, spacing)
+    rep = repeatability(ann, load_annotation(REPEAT), spacing) if REPEAT.is_file() else None
+    n = ctx.size("edges_frames")
+    twin, twin_frames = {}, {}
+    for a in APPEARANCES:
+        twin[a], twin_frames[a] = twin_scores(n, ctx.seed + 1, a)
+    rows = []
+    for v in VARIANTS:
+        r, t = real[v], twin["ideal"][v]
+        rows += [Row("edges-real", f"{v}: error on real frames, mean", r["edge_error_mm_mean"], "mm",
+                     "twin (ideal)", t["edge_error_mm_mean"], n=len(ann.frames), ratio=False),
+                 Row("edges-real", f"{v}: recall on real frames", r["edge_recall"], "",
+                     "twin (ideal)", t["edge_recall"], higher_is_better=True, ratio=False),
+                 Row("edges-real", f"{v}: precision on real frames", r["edge_precision"], "",
+                     "twin (ideal)", t["edge_precision"], higher_is_better=True, ratio=False)]
+    if rep:
+        rows.append(Row("edges-real", "annotation second pass vs first, mean distance",
+                        rep["edge_error_mm_mean"], "mm", n=len(rep["frames"]), ratio=False))
+    dp_real, dp_twin = real["dp"]["edge_error_mm_mean"], twin["ideal"]["dp"]["edge_error_mm_mean"]
+    out = {
+        "annotation": str(ANNOTATION.relative_to(ROOT)), "recording": ann.source_file,
+        "frames_real": len(ann.frames), "frames_twin": n, "seed_twin": ctx.seed + 1,
+        "spacing_real_mm": list(spacing), "tolerance_mm": 1.0, "variants": VARIANTS,
+        "real": real, "twin": twin, "annotation_repeatability": rep,
+        "dp_twin_over_real_error": dp_twin / dp_real if dp_real else None,
+        "targets": {"real_error_mm_mean_max": 0.5, "real_recall_min": 0.9,
+                    "twin_error_within_of_real": 0.3},
+        "markdown": markdown_table(real, twin),
+    }
+    if ctx.pictures:
+        atomic_write(ROOT / "docs" / "edges_real.json", json.dumps(_clean(out), indent=2) + "\n")
+        _picture(ann, imgs, spacing, found, twin_frames, ROOT / "docs" / "edges_real_annotated.jpg")
+    return rows, _clean(out)
+
+
+def markdown_table(real: dict, twin: dict) -> str:
+    """Per variant: error mean / p95, recall and precision on real frames and on each twin."""
+    def f(x, d=2):
+        return "-" if x is None or not np.isfinite(x) else f"{x:.{d}f}"
+
+    head = ("| method | real: error mean / p95 (mm) | real: recall (clear echoes) | real: precision "
+            "| real: axial offset (mm) | " + " | ".join(f"twin {a}: error / recall / precision"
+                                                        for a in twin) + " |")
+    lines = [head, "|" + " --- |" * (5 + len(twin))]
+    for v, r in real.items():
+        cells = [v, f"{f(r['edge_error_mm_mean'])} / {f(r['edge_error_mm_p95'])}",
+                 f"{f(r['edge_recall'])} ({f(r['edge_recall_clear_echoes'])})",
+                 f(r["edge_precision"]), f(r["signed_axial_offset_mm_median"])]
+        for a in twin:
+            t = twin[a][v]
+            cells.append(f"{f(t['edge_error_mm_mean'])} / {f(t['edge_recall'])} / "
+                         f"{f(t['edge_precision'])}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _draw_rows(img: np.ndarray, rows: np.ndarray, color, fx: float, fy: float) -> None:
+    for u in np.flatnonzero(np.isfinite(rows)):
+        cv2.circle(img, (int(u * fx), int(rows[u] * fy)), 1, color, -1)
+
+
+def _tile(gray: np.ndarray, spacing, width: int, curves, label: str) -> np.ndarray:
+    """``gray`` at square pixels, ``width`` columns wide, with ``curves`` [(rows, color)] on it."""
+    su, sv = spacing
+    fx = width / gray.shape[1]
+    fy = fx * sv / su
+    pic = cv2.cvtColor(cv2.resize(np.ascontiguousarray(gray), (width, int(gray.shape[0] * fy)),
+                                  interpolation=cv2.INTER_AREA), cv2.COLOR_GRAY2BGR)
+    for rows, color in curves:
+        _draw_rows(pic, rows, color, fx, fy)
+    cv2.putText(pic, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
+    return pic
+
+
+def _picture(ann, imgs, spacing, found, twin_frames, path: Path) -> None:
+    """Real frames (cropped to the B-mode region) with the annotation and dp, dp+contrast; the
+    twin's first frames of each appearance with truth and dp."""
+    green, yellow, magenta = (0, 255, 0), (0, 255, 255), (255, 0, 255)
+    nz = (imgs > 0).any(axis=0)
+    r1 = int(np.flatnonzero(nz.any(axis=1))[-1])
+    c0, c1 = (int(x) for x in np.flatnonzero(nz.any(axis=0))[[0, -1]])
+    idx = ann.frame_indices
+    show = [idx[k] for k in np.linspace(0, len(idx) - 1, 4).round().astype(int)]
+    rows_out = []
+    for v, color in (("dp", yellow), ("dp+contrast", magenta)):
+        tiles = []
+        for i in show:
+            k = idx.index(i)
+            crop = imgs[i][: r1 + 1, c0 : c1 + 1]
+            sl = slice(c0, c1 + 1)
+            tiles.append(_tile(crop, spacing, 300, [(ann.rows(i)[sl], green), (found[v][k][sl], color)],
+                               f"real frame {i}: {v}"))
+        rows_out.append(np.hstack(tiles))
+    twin_tiles = []
+    for a, frames in twin_frames.items():
+        for f in frames[:2]:
+            d = METHODS["dp"](f.bmode, f.pixel_spacing_mm).rows
+            twin_tiles.append(_tile(f.bmode, f.pixel_spacing_mm, 300,
+                                    [(f.bone_surface_px, green), (d, yellow)], f"twin {a}: dp"))
+    rows_out.append(np.hstack(twin_tiles[:4]))
+    w = max(r.shape[1] for r in rows_out)
+    rows_out = [np.pad(r, ((0, 4), (0, w - r.shape[1]), (0, 0))) for r in rows_out]
+    h = [r.shape[0] for r in rows_out]
+    ok, buf = cv2.imencode(".jpg", np.vstack(rows_out), [cv2.IMWRITE_JPEG_QUALITY, 88])
+    if ok and max(h):
+        atomic_write(path, buf.tobytes())
