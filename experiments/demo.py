@@ -56,6 +56,7 @@ def run_demo(out: Path, scenario: Path | None = None) -> dict:
     """Run the demo into ``out`` (one unit, :func:`experiments.run.run_scenario`); returns the
     metrics, with the segmented MRI bone's surface error, the wall time and the peak memory."""
     from experiments.run import run_scenario
+    from lpguide.evaluation.truth import read_truth
     from lpguide.geometry.surface_distance import surface_distances
 
     t0 = time.perf_counter()
@@ -64,7 +65,7 @@ def run_demo(out: Path, scenario: Path | None = None) -> dict:
     def surface_and_cost(run: Path) -> dict:
         """The segmented MRI bone against the phantom's true bone; wall time and memory so far."""
         est = trimesh.load(run / "results" / "mri_bone.stl", force="mesh")
-        truth = trimesh.load(run / "dataset" / "phantom" / "bone.stl", force="mesh")
+        truth = trimesh.load(read_truth(run / "dataset").mri_bone_mesh_path, force="mesh")
         d = surface_distances(est, truth)
         return {"surface_assd_mm": round(d["assd_mm"], 4), "surface_p95_mm": round(d["p95_mm"], 4),
                 "total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)}

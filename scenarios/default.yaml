@@ -16,6 +16,7 @@ mri:
   voxel_mm: [0.293, 0.293, 1.0]  # MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)
   noise_sigma: 20.0  # Rician noise sigma (soft tissue reads 600, bone 1200)
   bias_field: 0.1  # bias field amplitude (fraction, +-)
+  landmark_error_mm: 0.0  # error of each planning landmark the clinician marks on the MRI (spinous tips, alignment centres, interspinous targets): RMS over the three axes of a seeded Gaussian draw, mm; the truth keeps the true ones (manual landmarks on MR: about 2 mm)
 ultrasound:
   depth_in: 5  # console depth setting, inches (thesis: 5)
   gain: 60.0  # console gain 0-100 (thesis: 60)
@@ -46,6 +47,7 @@ protocol:
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
   registration_return: false  # the registration sweep goes back up to L1 after L5 (each level seen twice: patient drift during it moves the registration instead of turning it, and shows as the passes' difference)
   landmark_captures: [L1, L2, L3, L4]  # levels with a landmark capture (thesis: L1-L4); [] = none
+  landmark_capture_offset_mm: 0.0  # how far from each landmark the operator holds the probe for its capture, mm, in a seeded direction along the skin (placed by eye over a spinous process: 3-5 mm)
   dynamic_frames: 44  # frames of the vertical dynamic sweep (thesis: 44)
   dynamic_transverse_every: 0  # every N-th dynamic frame transverse (probe across the spine, re-observing lateral motion; experimental, see the README's safety matrix); 0 = all sagittal
   pairing: latest  # pose for each frame: the thesis' latest sample, or interpolated

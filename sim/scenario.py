@@ -72,6 +72,10 @@ SPEC: dict[str, Key] = {
                         item_lo=0.05, item_hi=10.0),
     "mri.noise_sigma": Key(_MRI.noise_sigma, NUM, "Rician noise sigma (soft tissue reads 600, bone 1200)", lo=0, hi=400),
     "mri.bias_field": Key(_MRI.bias_field, NUM, "bias field amplitude (fraction, +-)", lo=0, hi=0.5),
+    "mri.landmark_error_mm": Key(0.0, NUM, "error of each planning landmark the clinician marks on the MRI "
+                                 "(spinous tips, alignment centres, interspinous targets): RMS over the three "
+                                 "axes of a seeded Gaussian draw, mm; the truth keeps the true ones (manual "
+                                 "landmarks on MR: about 2 mm)", lo=0, hi=20),
     # ultrasound (GE Logiq E9 with the 9L probe)
     "ultrasound.depth_in": Key(_US.depth_in, int, "console depth setting, inches (thesis: 5)", choices=(4, 5, 6)),
     "ultrasound.gain": Key(_US.gain, NUM, "console gain 0-100 (thesis: 60)", lo=0, hi=100),
@@ -119,6 +123,9 @@ SPEC: dict[str, Key] = {
                                         "level seen twice: patient drift during it moves the registration "
                                         "instead of turning it, and shows as the passes' difference)"),
     "protocol.landmark_captures": Key(["L1", "L2", "L3", "L4"], list, "levels with a landmark capture (thesis: L1-L4); [] = none"),
+    "protocol.landmark_capture_offset_mm": Key(0.0, NUM, "how far from each landmark the operator holds the probe "
+                                               "for its capture, mm, in a seeded direction along the skin (placed "
+                                               "by eye over a spinous process: 3-5 mm)", lo=0, hi=30),
     "protocol.dynamic_frames": Key(44, int, "frames of the vertical dynamic sweep (thesis: 44)", lo=0, hi=10000),
     "protocol.dynamic_transverse_every": Key(0, int, "every N-th dynamic frame transverse (probe across the "
                                              "spine, re-observing lateral motion; experimental, see the README's safety "

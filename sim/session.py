@@ -1,10 +1,11 @@
 """Simulate a scenario into a dataset: the twin's screen grabber and Vicon through the real recorder.
 
 What the rig would record goes into the dataset (``images/``, ``poses.csv``, ``session.json``, and
-``phantom/`` holding the MRI DICOM series with its landmarks, as the clinician's planning data);
+``phantom/`` holding only the MRI DICOM series and its landmarks, the clinician's planning data);
 what only the twin knows goes into the truth sidecar ``truth/`` (true poses, true ``world_T_mri(t)``,
-true bone surface and masks per frame, the scenario and every seed). The pipeline never reads
-``truth/``.
+true bone surface and masks per frame, the scenario and every seed, and in ``truth/phantom/`` the
+true meshes, the phantom's parameters, the MRI's generation record and the true landmarks). The
+pipeline never reads ``truth/``: a dataset without it processes to the same results.
 
 Seeds: the scenario's master ``seed`` is split with :class:`numpy.random.SeedSequence` into one
 stream per purpose (ultrasound speckle and noise, tracking, motion, each trajectory), so that
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +40,7 @@ from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
 from sim.ultrasound.screen import compose_screen
 
 SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep", "calibration",
-                 "reference")
+                 "reference", "planning")
 SWEEP_GAP_S = 10.0  # between the registration sweep and the dynamic sweep
 DATASET_KIND = "simulated-dataset"  # the output kind of ``lpguide simulate`` (io_utils markers)
 
@@ -93,7 +95,8 @@ def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Tra
         levels = [lv for lv in p["landmark_captures"] if lv in phantom.landmarks.alignment_centres]
         parts.append(registration_sweep(phantom, frame_rate_hz=p["frame_rate_hz"], landmark_levels=levels,
                                         dwell_frames=2, seed=seeds["registration_sweep"],
-                                        return_pass=p["registration_return"]))
+                                        return_pass=p["registration_return"],
+                                        landmark_offset_mm=float(p["landmark_capture_offset_mm"])))
     if p["dynamic_frames"] > 0:
         parts.append(dynamic_sweep(phantom, n_frames=p["dynamic_frames"], frame_rate_hz=p["frame_rate_hz"],
                                    seed=seeds["dynamic_sweep"], transverse_every=p["dynamic_transverse_every"]))
@@ -301,6 +304,9 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
                                              "bias_field": scenario["mri"]["bias_field"]},
                                  with_mri=with_mri)
         write_truth(tmp / "truth", run)
+        move_truth_out_of_planning(tmp / "phantom", tmp / "truth")
+        mark_planning_landmarks(tmp / "phantom" / "landmarks.json", float(scenario["mri"]["landmark_error_mm"]),
+                                run.seeds["planning"], tmp / "truth" / "planning_error.json")
         phase = run.session["protocol"]["phase"]
         summary = {"n_frames": rec["n_frames"], "n_frames_registration": phase.count("registration"),
                    "n_frames_dynamic": phase.count("dynamic"),
@@ -310,6 +316,46 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
                    **timings, "total_s": round(time.perf_counter() - t0, 2)}
         (tmp / "truth" / "summary.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
     return summary
+
+
+#: What export_phantom writes that a clinician would not have: the true meshes, the phantom's
+#: parameters and the synthetic MRI's generation record (its true intensity classes).
+TRUTH_ONLY = ("bones", "bone.stl", "skin.stl", "tissue.stl", "dural_sac.stl", "phantom.json", "mri.json")
+
+
+def move_truth_out_of_planning(planning: Path, truth: Path) -> None:
+    """Leave in ``planning`` (the dataset's ``phantom/``) only the MRI series and the planning
+    landmarks; the rest (:data:`TRUTH_ONLY`) moves to ``truth/phantom/``, beside a copy of the
+    true landmarks (the planning ones may carry an error)."""
+    dest = truth / "phantom"
+    dest.mkdir()
+    for name in TRUTH_ONLY:
+        if (planning / name).exists():
+            (planning / name).rename(dest / name)
+    shutil.copy2(planning / "landmarks.json", dest / "landmarks.json")
+
+
+def mark_planning_landmarks(path: Path, error_mm: float, seed: int, record_to: Path) -> None:
+    """The clinician's landmarks: each spinous tip, alignment centre and interspinous target of
+    the true ``landmarks.json`` at ``path`` moved by a seeded Gaussian error whose RMS over the
+    three axes is ``error_mm`` (rewritten in place; nothing to do at 0). What each moved is
+    written to ``record_to`` (truth)."""
+    if error_mm <= 0:
+        return
+    from lpguide.landmarks import Landmarks
+
+    lm = Landmarks.load(path)
+    rng = np.random.default_rng(seed)
+    sigma = error_mm / math.sqrt(3.0)
+    moved: dict[str, dict[str, list[float]]] = {}
+    for kind in ("spinous_tips", "alignment_centres", "interspinous_targets"):
+        pts = getattr(lm, kind)
+        d = {k: rng.normal(0.0, sigma, 3) for k in sorted(pts)}
+        setattr(lm, kind, {k: np.asarray(v, float) + d[k] for k, v in pts.items()})
+        moved[kind] = {k: [round(float(x), 4) for x in v] for k, v in d.items()}
+    lm.save(path)
+    record_to.write_text(json.dumps({"landmark_error_mm": error_mm, "seed": seed,
+                                     "planning_minus_true_mm": moved}, indent=2) + "\n")
 
 
 def scenario_inputs(scenario: dict) -> list[Path]:

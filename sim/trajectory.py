@@ -425,6 +425,7 @@ def registration_sweep(
     t_start_s: float = 0.0,
     seed: int | None = 0,
     return_pass: bool = False,
+    landmark_offset_mm: float = 0.0,
 ) -> Trajectory:
     """The horizontal registration sweep from L1 to L5 with landmark captures over L1-L4.
 
@@ -474,6 +475,12 @@ def registration_sweep(
         registration instead of turning it, and the sweep's halves (the two passes) differ by the
         drift itself (:func:`lpguide.registration.repeatability.split_sweep`).
 
+    landmark_offset_mm : float
+        How far from its landmark the operator holds the probe for each capture, mm: each
+        capture's centre moves this far along the skin (x and z) in its own seeded direction
+        (drawn from ``seed`` apart from the hand's tremor, so 0 leaves every other draw alone).
+        The probe is placed by eye over a spinous process: 3-5 mm off is usual.
+
     Returns
     -------
     Trajectory
@@ -512,7 +519,12 @@ def registration_sweep(
     xs: list[float | None] = [None]
     tags = ["sweep"]
     z_here = z_top
-    legs = [(p[2], p[0], f"landmark:{k}") for k, p in zip(levels, stops)]
+    offsets = np.zeros((len(stops), 2))
+    if landmark_offset_mm > 0 and stops:
+        rng = np.random.default_rng(np.random.SeedSequence(None if seed is None else [int(seed), 0x1A4D]))
+        ang = rng.uniform(0.0, 2.0 * math.pi, len(stops))
+        offsets = landmark_offset_mm * np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (dx, dz)
+    legs = [(p[2] + o[1], p[0] + o[0], f"landmark:{k}") for k, p, o in zip(levels, stops, offsets)]
     for target_z, target_x, tag in [*legs, (z_bottom, None, "sweep")]:
         length = z_here - target_z
         n_steps = max(int(math.ceil(length / ds - 1e-9)), 0)
@@ -552,6 +564,8 @@ def registration_sweep(
         "frame_rate_hz": frame_rate_hz,
         "landmark_levels": levels,
         "landmark_source": landmark_source,
+        "landmark_offset_mm": float(landmark_offset_mm),
+        "landmark_offsets_xz_mm": {k: [round(float(v), 4) for v in o] for k, o in zip(levels, offsets)},
         "dwell_frames": dwell_frames,
         "margin_mm": margin_mm,
         "tremor_mm": tremor_mm,

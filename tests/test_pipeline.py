@@ -187,3 +187,43 @@ def test_a_clearly_better_hypothesis_is_taken_and_verified(wrong_runs, kind):
     assert moved.max() < 1.0, moved
     with np.load(res / "estimates.npz") as z:
         assert (z["status"] == "valid").any()
+
+
+def test_the_planning_folder_is_what_a_clinician_has_and_the_truth_is_never_read(metrics, tmp_path):
+    """``phantom/`` holds the MRI series and the landmarks only (the true meshes, the phantom's
+    parameters and the MRI's generation record are in ``truth/phantom/``), and a copy of the
+    dataset without ``truth/`` processes to the same registration, estimates and overlays
+    (the frames shown, withheld and why)."""
+    import shutil
+
+    import numpy as np
+
+    import lpguide.pipeline as pipeline
+    from lpguide.config import load_pipeline_config
+
+    run = metrics["_out"]
+    ds = run / "dataset"
+    assert sorted(p.name for p in (ds / "phantom").iterdir()) == ["landmarks.json", "mri"]
+    assert {"bone.stl", "bones", "skin.stl", "phantom.json", "mri.json", "landmarks.json"} <= {
+        p.name for p in (ds / "truth" / "phantom").iterdir()}
+    copy = tmp_path / "dataset"
+    shutil.copytree(ds, copy, ignore=shutil.ignore_patterns("truth"))
+    assert not (copy / "truth").exists()
+    cfg = load_pipeline_config(run / "scenario.yaml")
+    pipeline.process(copy, copy / "phantom", tmp_path / "res", cfg, show_progress=False)
+    a = json.loads((run / "results" / "registration.json").read_text())
+    b = json.loads((tmp_path / "res" / "registration.json").read_text())
+    # the same up to the order of multithreaded sums (1e-15 mm)
+    assert np.allclose(a["world_T_mri"], b["world_T_mri"], rtol=0, atol=1e-9)
+    with np.load(run / "results" / "estimates.npz") as za, np.load(tmp_path / "res" / "estimates.npz") as zb:
+        assert set(za.files) == set(zb.files)
+        for k in za.files:
+            if k.endswith("_ms") or "_ms_" in k:  # timings
+                continue
+            if za[k].dtype.kind in "fc":
+                assert np.allclose(za[k], zb[k], rtol=1e-9, atol=1e-9, equal_nan=True), k
+            else:
+                assert np.array_equal(za[k], zb[k]), k
+    overlays = sorted((run / "results" / "overlay").glob("*.png"))
+    assert overlays and all((tmp_path / "res" / "overlay" / p.name).read_bytes() == p.read_bytes()
+                            for p in overlays)

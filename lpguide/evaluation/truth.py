@@ -67,10 +67,12 @@ class Truth:
 
     def true_targets(self, mri_targets: dict) -> dict:
         """Where each interspinous target truly is, in the frame of ``world_T_mri``: the truth's
-        own landmarks when the procedure's spine differs from the MRI's (a posture change,
-        ``truth/landmarks.json``), else the MRI's."""
-        path = self.dataset / "truth" / "landmarks.json"
-        if not path.is_file():
+        own landmarks (``truth/landmarks.json`` when the procedure's spine differs from the
+        MRI's, a posture change; else the phantom's, ``truth/phantom/landmarks.json``), else, in
+        a dataset older than those, the planning ones given."""
+        path = next((p for p in (self.dataset / "truth" / "landmarks.json",
+                                  self.dataset / "truth" / "phantom" / "landmarks.json") if p.is_file()), None)
+        if path is None:
             return dict(mri_targets)
         from lpguide.landmarks import Landmarks
 
@@ -79,11 +81,20 @@ class Truth:
 
     @property
     def bone_mesh_path(self) -> Path:
-        """The phantom's true bone surface (STL, mri frame)."""
-        for p in (self.dataset / "truth" / "bone.stl", self.dataset / "phantom" / "bone.stl"):
+        """The true bone surface as the probe meets it (STL, mri frame): the flexed spine's
+        (``truth/bone.stl``) after a posture change, else the phantom's."""
+        if (self.dataset / "truth" / "bone.stl").is_file():
+            return self.dataset / "truth" / "bone.stl"
+        return self.mri_bone_mesh_path
+
+    @property
+    def mri_bone_mesh_path(self) -> Path:
+        """The true bone of the phantom the MRI shows (STL, mri frame): ``truth/phantom/bone.stl``
+        (``phantom/bone.stl`` in datasets made before the truth left the planning folder)."""
+        for p in (self.dataset / "truth" / "phantom" / "bone.stl", self.dataset / "phantom" / "bone.stl"):
             if p.is_file():
                 return p
-        raise InputError(self.dataset / "truth", "no true bone mesh (truth/bone.stl or phantom/bone.stl)")
+        raise InputError(self.dataset / "truth", "no true bone mesh (truth/phantom/bone.stl)")
 
 
 def find_truth(dataset: str | Path) -> Truth | None:
