@@ -17,6 +17,7 @@ from lpguide.paths import REPO_ROOT
 
 ANNOTATION = REPO_ROOT / "annotations" / "SpinePhantomFreehand.bone.json"
 PASS2 = REPO_ROOT / "annotations" / "SpinePhantomFreehand.bone.pass2.json"
+L14 = REPO_ROOT / "annotations" / "BoneUltrasound_L14.bone.json"
 
 
 def _doc(frames, size=(100, 80)):
@@ -82,6 +83,9 @@ def test_the_committed_annotations_are_valid_and_consistent():
     assert set(b.frame_indices) <= set(a.frame_indices)
     for i in a.frame_indices:  # every frame of this sweep shows bone
         assert np.isfinite(a.rows(i)).sum() > 20, i
+    t = load_annotation(L14)
+    assert t.frame_indices == list(range(0, 21, 3)) and t.source_file == "plus-spine-us/BoneUltrasound_L14.igs.mha"
+    assert all(np.isfinite(t.rows(i)).sum() > 300 for i in t.frame_indices)  # one long arc each
 
 
 @pytest.mark.shared_data
@@ -91,6 +95,8 @@ def test_the_annotation_belongs_to_the_shared_recording_and_another_file_is_refu
     a = load_annotation(ANNOTATION)
     imgs, spacing = edges_real.annotated_frames(a)
     assert imgs.shape == (21, 616, 820) and spacing == pytest.approx((0.0854, 0.0790), abs=5e-4)
+    _, sp14 = edges_real.annotated_frames(load_annotation(L14))  # its own calibration
+    assert sp14 == pytest.approx((0.0854, 0.0854), abs=5e-4)
     # each clear echo line lies on bright pixels: the 1 mm below it is brighter than the tissue
     # 1-2.4 mm above it, and far brighter than the shadow 6-8 mm below it
     echo, above, deep = [], [], []
@@ -113,6 +119,10 @@ def test_the_annotation_belongs_to_the_shared_recording_and_another_file_is_refu
     doc["source"]["file"] = "plus-spine-us/nothing.mha"
     with pytest.raises(InputError, match="not found"):
         edges_real.annotated_frames(load_annotation(_write(tmp_path, doc, "b.json")))
+    doc = json.loads(ANNOTATION.read_text())
+    doc["source"]["calibration"] = "plus-spine-us/none.xml"
+    with pytest.raises(InputError, match="is not a device-set XML"):
+        edges_real.annotated_frames(load_annotation(_write(tmp_path, doc, "c.json")))
 
 
 def test_the_benchmark_scores_a_perfect_and_a_shifted_detector_as_such():

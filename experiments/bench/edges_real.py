@@ -1,9 +1,11 @@
 """Edge detectors on real frames against a hand annotation, beside the same detectors on twin frames.
 
-Real frames: the 21 frames of the PLUS ``SpinePhantomFreehand`` sequence (a spine phantom,
-820 x 616 px, 0.085 x 0.079 mm/px from its calibration), scored against the project's annotation
-``annotations/SpinePhantomFreehand.bone.json`` (:mod:`lpguide.imaging.annotation`; procedure in
-``annotations/README.md``), which must belong to that very file (SHA-256 checked). Twin frames:
+Real frames: the two PLUS recordings in the shared data, each scored against the project's
+annotation of it (:data:`ANNOTATIONS`, :mod:`lpguide.imaging.annotation`; procedure in
+``annotations/README.md``), which must belong to that very file (SHA-256 checked) and names its
+calibration (the pixel spacing): ``SpinePhantomFreehand`` (a spine phantom, all 21 frames,
+0.085 x 0.079 mm/px) and ``BoneUltrasound_L14`` (real tissue over a rounded bone, every third
+frame, 0.085 mm/px). Twin frames:
 the seeded poses of the ``edges`` benchmark (:func:`experiments.bench.edges.make_frames`) at each
 named appearance (:mod:`sim.ultrasound.appearance`), scored against the twin's truth. Both by
 :func:`lpguide.imaging.scoring.edge_scores` (in-plane distance to the other curve, tolerance 1 mm).
@@ -41,9 +43,13 @@ from lpguide.io_utils import atomic_write
 from lpguide.paths import REPO_ROOT
 
 ROOT = REPO_ROOT
-ANNOTATION = ROOT / "annotations" / "SpinePhantomFreehand.bone.json"
+#: recording -> its annotation (each names its recording and calibration)
+ANNOTATIONS = {
+    "SpinePhantomFreehand": ROOT / "annotations" / "SpinePhantomFreehand.bone.json",
+    "BoneUltrasound_L14": ROOT / "annotations" / "BoneUltrasound_L14.bone.json",
+}
+ANNOTATION = ANNOTATIONS["SpinePhantomFreehand"]
 REPEAT = ROOT / "annotations" / "SpinePhantomFreehand.bone.pass2.json"
-CALIBRATION_XML = "plus-spine-us/PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"
 #: name -> (method of lpguide.imaging.edges.METHODS, keyword arguments)
 VARIANTS: dict[str, tuple[str, dict]] = {
     "thesis": ("thesis", {}),
@@ -82,7 +88,10 @@ def annotated_frames(ann: BoneAnnotation) -> tuple[np.ndarray, tuple[float, floa
                               f"{ann.image_size_px[0]} x {ann.image_size_px[1]}")
     if max(ann.frame_indices) >= len(imgs):
         raise InputError(seq, f"has {len(imgs)} frames; the annotation has frame {max(ann.frame_indices)}")
-    _, spacing = image_to_probe(shared_data_dir() / CALIBRATION_XML)
+    xml = ann.meta["source"].get("calibration")
+    if not isinstance(xml, str) or not (shared_data_dir() / xml).is_file():
+        raise InputError(ann.path, f"source.calibration {xml!r} is not a device-set XML in the shared data")
+    _, spacing = image_to_probe(shared_data_dir() / xml)
     return imgs, (float(spacing[0]), float(spacing[1]))
 
 
@@ -140,61 +149,70 @@ def twin_scores(n: int, seed: int, appearance: str) -> tuple[dict, list]:
 
 def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
     """Every edge detector on the annotated real frames beside the twin's frames."""
-    ann = load_annotation(ANNOTATION)
-    imgs, spacing = annotated_frames(ann)
-    real, found = real_scores(ann, imgs, spacing)
-    rep = repeatability(ann, load_annotation(REPEAT), spacing) if REPEAT.is_file() else None
+    real, found, anns, frames = {}, {}, {}, {}
+    for name, path in ANNOTATIONS.items():
+        anns[name] = load_annotation(path)
+        frames[name] = annotated_frames(anns[name])
+        real[name], found[name] = real_scores(anns[name], *frames[name])
+    spine = anns["SpinePhantomFreehand"]
+    rep = repeatability(spine, load_annotation(REPEAT), frames["SpinePhantomFreehand"][1]) \
+        if REPEAT.is_file() else None
     n = ctx.size("edges_frames")
     twin, twin_frames = {}, {}
     for a in APPEARANCES:
         twin[a], twin_frames[a] = twin_scores(n, ctx.seed + 1, a)
     rows = []
-    for v in VARIANTS:
-        r, t = real[v], twin["ideal"][v]
-        rows += [Row("edges-real", f"{v}: error on real frames, mean", r["edge_error_mm_mean"], "mm",
-                     "twin (ideal)", t["edge_error_mm_mean"], n=len(ann.frames), ratio=False),
-                 Row("edges-real", f"{v}: recall on real frames", r["edge_recall"], "",
-                     "twin (ideal)", t["edge_recall"], higher_is_better=True, ratio=False),
-                 Row("edges-real", f"{v}: precision on real frames", r["edge_precision"], "",
-                     "twin (ideal)", t["edge_precision"], higher_is_better=True, ratio=False)]
+    for name, r_all in real.items():
+        for v in VARIANTS:
+            r, t = r_all[v], twin["ideal"][v]
+            rows += [Row("edges-real", f"{name} {v}: error, mean", r["edge_error_mm_mean"], "mm",
+                         "twin (ideal)", t["edge_error_mm_mean"], n=len(anns[name].frames), ratio=False),
+                     Row("edges-real", f"{name} {v}: recall", r["edge_recall"], "",
+                         "twin (ideal)", t["edge_recall"], higher_is_better=True, ratio=False),
+                     Row("edges-real", f"{name} {v}: precision", r["edge_precision"], "",
+                         "twin (ideal)", t["edge_precision"], higher_is_better=True, ratio=False)]
     if rep:
         rows.append(Row("edges-real", "annotation second pass vs first, mean distance",
                         rep["edge_error_mm_mean"], "mm", n=len(rep["frames"]), ratio=False))
-    dp_real, dp_twin = real["dp"]["edge_error_mm_mean"], twin["ideal"]["dp"]["edge_error_mm_mean"]
+    dp_twin = twin["ideal"]["dp"]["edge_error_mm_mean"]
     out = {
-        "annotation": str(ANNOTATION.relative_to(ROOT)), "recording": ann.source_file,
-        "frames_real": len(ann.frames), "frames_twin": n, "seed_twin": ctx.seed + 1,
-        "spacing_real_mm": list(spacing), "tolerance_mm": 1.0, "variants": VARIANTS,
-        "real": real, "twin": twin, "annotation_repeatability": rep,
-        "dp_twin_over_real_error": dp_twin / dp_real if dp_real else None,
+        "annotations": {k: str(p.relative_to(ROOT)) for k, p in ANNOTATIONS.items()},
+        "frames_real": {k: len(a.frames) for k, a in anns.items()}, "frames_twin": n,
+        "seed_twin": ctx.seed + 1,
+        "spacing_real_mm": {k: list(f[1]) for k, f in frames.items()}, "tolerance_mm": 1.0,
+        "variants": VARIANTS, "real": real, "twin": twin, "annotation_repeatability": rep,
+        "dp_twin_over_real_error": {k: dp_twin / r["dp"]["edge_error_mm_mean"]
+                                    for k, r in real.items() if r["dp"]["edge_error_mm_mean"]},
         "targets": {"real_error_mm_mean_max": 0.5, "real_recall_min": 0.9,
                     "twin_error_within_of_real": 0.3},
         "markdown": markdown_table(real, twin),
     }
     if ctx.pictures:
         atomic_write(ROOT / "docs" / "edges_real.json", json.dumps(_clean(out), indent=2) + "\n")
-        _picture(ann, imgs, spacing, found, twin_frames, ROOT / "docs" / "edges_real_annotated.jpg")
+        _picture(anns, frames, found, twin_frames, ROOT / "docs" / "edges_real_annotated.jpg")
     return rows, _clean(out)
 
 
 def markdown_table(real: dict, twin: dict) -> str:
-    """Per variant: error mean / p95, recall and precision on real frames and on each twin."""
+    """Per recording and variant: error mean / p95, recall and precision on its real frames, and
+    the same variant on each twin."""
     def f(x, d=2):
         return "-" if x is None or not np.isfinite(x) else f"{x:.{d}f}"
 
-    head = ("| method | real: error mean / p95 (mm) | real: recall (clear echoes) | real: precision "
-            "| real: axial offset (mm) | " + " | ".join(f"twin {a}: error / recall / precision"
-                                                        for a in twin) + " |")
-    lines = [head, "|" + " --- |" * (5 + len(twin))]
-    for v, r in real.items():
-        cells = [v, f"{f(r['edge_error_mm_mean'])} / {f(r['edge_error_mm_p95'])}",
-                 f"{f(r['edge_recall'])} ({f(r['edge_recall_clear_echoes'])})",
-                 f(r["edge_precision"]), f(r["signed_axial_offset_mm_median"])]
-        for a in twin:
-            t = twin[a][v]
-            cells.append(f"{f(t['edge_error_mm_mean'])} / {f(t['edge_recall'])} / "
-                         f"{f(t['edge_precision'])}")
-        lines.append("| " + " | ".join(cells) + " |")
+    head = ("| recording | method | real: error mean / p95 (mm) | real: recall (clear echoes) | "
+            "real: precision | real: axial offset (mm) | " + " | ".join(
+                f"twin {a}: error / recall / precision" for a in twin) + " |")
+    lines = [head, "|" + " --- |" * (6 + len(twin))]
+    for name, per in real.items():
+        for v, r in per.items():
+            cells = [name, v, f"{f(r['edge_error_mm_mean'])} / {f(r['edge_error_mm_p95'])}",
+                     f"{f(r['edge_recall'])} ({f(r['edge_recall_clear_echoes'])})",
+                     f(r["edge_precision"]), f(r["signed_axial_offset_mm_median"])]
+            for a in twin:
+                t = twin[a][v]
+                cells.append(f"{f(t['edge_error_mm_mean'])} / {f(t['edge_recall'])} / "
+                             f"{f(t['edge_precision'])}")
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -216,35 +234,39 @@ def _tile(gray: np.ndarray, spacing, width: int, curves, label: str) -> np.ndarr
     return pic
 
 
-def _picture(ann, imgs, spacing, found, twin_frames, path: Path) -> None:
-    """Real frames (cropped to the B-mode region) with the annotation and dp, dp+contrast; the
-    twin's first frames of each appearance with truth and dp."""
+def _picture(anns, frames, found, twin_frames, path: Path) -> None:
+    """Per recording, four annotated frames (cropped to the B-mode region) with the annotation
+    and dp (the spine phantom also with dp+contrast); then the twin's first frames of each
+    appearance with truth and dp."""
     green, yellow, magenta = (0, 255, 0), (0, 255, 255), (255, 0, 255)
-    nz = (imgs > 0).any(axis=0)
-    r1 = int(np.flatnonzero(nz.any(axis=1))[-1])
-    c0, c1 = (int(x) for x in np.flatnonzero(nz.any(axis=0))[[0, -1]])
-    idx = ann.frame_indices
-    show = [idx[k] for k in np.linspace(0, len(idx) - 1, 4).round().astype(int)]
     rows_out = []
-    for v, color in (("dp", yellow), ("dp+contrast", magenta)):
-        tiles = []
-        for i in show:
-            k = idx.index(i)
-            crop = imgs[i][: r1 + 1, c0 : c1 + 1]
-            sl = slice(c0, c1 + 1)
-            tiles.append(_tile(crop, spacing, 300, [(ann.rows(i)[sl], green), (found[v][k][sl], color)],
-                               f"real frame {i}: {v}"))
-        rows_out.append(np.hstack(tiles))
+    for name, ann in anns.items():
+        imgs, spacing = frames[name]
+        nz = (imgs > 0).any(axis=0)
+        r1 = int(np.flatnonzero(nz.any(axis=1))[-1])
+        c0, c1 = (int(x) for x in np.flatnonzero(nz.any(axis=0))[[0, -1]])
+        idx = ann.frame_indices
+        show = [idx[k] for k in np.linspace(0, len(idx) - 1, 4).round().astype(int)]
+        variants = (("dp", yellow), ("dp+contrast", magenta)) if name == "SpinePhantomFreehand" \
+            else (("dp", yellow),)
+        for v, color in variants:
+            tiles = []
+            for i in show:
+                k = idx.index(i)
+                sl = slice(c0, c1 + 1)
+                tiles.append(_tile(imgs[i][: r1 + 1, sl], spacing, 300,
+                                   [(ann.rows(i)[sl], green), (found[name][v][k][sl], color)],
+                                   f"{name[:12]} {i}: {v}"))
+            rows_out.append(np.hstack(tiles))
     twin_tiles = []
-    for a, frames in twin_frames.items():
-        for f in frames[:2]:
+    for a, tf in twin_frames.items():
+        for f in tf[:2]:
             d = METHODS["dp"](f.bmode, f.pixel_spacing_mm).rows
             twin_tiles.append(_tile(f.bmode, f.pixel_spacing_mm, 300,
                                     [(f.bone_surface_px, green), (d, yellow)], f"twin {a}: dp"))
     rows_out.append(np.hstack(twin_tiles[:4]))
     w = max(r.shape[1] for r in rows_out)
     rows_out = [np.pad(r, ((0, 4), (0, w - r.shape[1]), (0, 0))) for r in rows_out]
-    h = [r.shape[0] for r in rows_out]
     ok, buf = cv2.imencode(".jpg", np.vstack(rows_out), [cv2.IMWRITE_JPEG_QUALITY, 88])
-    if ok and max(h):
+    if ok:
         atomic_write(path, buf.tobytes())
