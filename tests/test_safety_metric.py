@@ -103,7 +103,7 @@ class Scene:
         self.truth = Truth(dataset=NO_DATASET, frames={"world_T_mri": np.stack([np.eye(4)] * n),
                                                                "world_T_probetip": poses})
         if true_targets is not None:
-            self.truth.true_targets = lambda mri: {k: true_targets.get(k, v) for k, v in mri.items()}
+            self.truth.true_targets = lambda mri, **_: {k: true_targets.get(k, v) for k, v in mri.items()}
         self.n = n
 
     def score(self, estimates=None, status=None, regions=REGIONS, recover_frames=1,
@@ -522,3 +522,29 @@ def test_shown_without_a_pose_is_wrong_by_definition():
     sc.ds.positions_mm[0, 1] = np.nan
     s = sc.score()
     assert np.isinf(s.target_error_mm[0]) and s.unsafe[0] and not s.unsafe[1]
+
+
+def test_the_display_is_held_to_the_plan_and_the_plans_own_error_is_reported_apart(tmp_path):
+    """With the planning landmarks marked off (truth/phantom/landmarks.json holds the true ones),
+    the true target is the anatomy's, the planned one is the clinician's; after a posture change
+    (truth/landmarks.json) the planned target moves with its true one, its planning error kept."""
+    from lpguide.landmarks import Landmarks
+
+    def lm(targets):
+        return Landmarks(interspinous_targets={k: np.asarray(v, float) for k, v in targets.items()})
+
+    truth_dir = tmp_path / "truth" / "phantom"
+    truth_dir.mkdir(parents=True)
+    lm({"L3/L4": [0, 0, 0], "L4/L5": [0, 0, -40]}).save(truth_dir / "landmarks.json")
+    t = Truth(dataset=tmp_path, frames={})
+    planned = {"L3/L4": np.array([2.0, 0.0, 0.0]), "L4/L5": np.array([0.0, 0.0, -40.0])}
+    assert np.allclose(t.true_targets(planned)["L3/L4"], [0, 0, 0])  # the anatomy's
+    assert np.allclose(t.true_targets(planned, planned=True)["L3/L4"], [2, 0, 0])  # the plan's
+    assert t.planning_errors_mm(planned) == pytest.approx({"L3/L4": 2.0, "L4/L5": 0.0})
+    lm({"L3/L4": [0, 5, 0], "L4/L5": [0, 7, -40]}).save(tmp_path / "truth" / "landmarks.json")  # flexed
+    assert np.allclose(t.true_targets(planned)["L3/L4"], [0, 5, 0])
+    assert np.allclose(t.true_targets(planned, planned=True)["L3/L4"], [2, 5, 0])
+    assert np.allclose(t.true_targets(planned, planned=True)["L4/L5"], [0, 7, -40])
+    old = Truth(dataset=tmp_path / "none", frames={})  # a dataset from before truth/phantom/
+    assert old.planning_errors_mm(planned) == {"L3/L4": 0.0, "L4/L5": 0.0}
+    assert np.allclose(old.true_targets(planned, planned=True)["L3/L4"], [2, 0, 0])

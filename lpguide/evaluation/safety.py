@@ -12,8 +12,11 @@ MRI's regions in the image through the frame's tracked pose and the frame's esti
 in the true ``mri`` frame (the identity when everything is right; the frame's own tracking error
 is part of it, as the clinician's needle sees it). Per shown frame:
 
-- **target error**: ``|to_true @ target - target|`` of each level's interspinous target; the
-  frame's figure is that of its *nearest* target (truly nearest the image's field of view:
+- **target error**: ``|to_true @ target - target|`` of each level's interspinous target as
+  planned (the clinician's point on the MRI, carried with its vertebra after a posture change:
+  the display is held to drawing the plan where it truly is; an error in the plan itself, a
+  landmark marked a few mm off, is the plan's, reported apart as ``planning_target_error_mm``);
+  the frame's figure is that of its *nearest* target (truly nearest the image's field of view:
   :func:`lpguide.guidance.nearest_target`), the one the clinician aims at in that image;
 - **drawn paths through bone**: up to :data:`PATHS_PER_LEVEL` of the safe paths drawn in the frame
   (those the overlay fills: within the slab of the image plane), evenly spread across the drawn
@@ -177,7 +180,9 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
     predicted = drawn_bound(est)
     levels = sorted(regions)
     P = np.array([regions[k].target for k in levels]) if levels else np.zeros((0, 3))
-    true_t = truth.true_targets({k: regions[k].target for k in levels})  # the MRI's, unless flexed
+    # the planned targets where the true anatomy carries them: the display's own error, not the
+    # planning's (the MRI's, unless the spine flexed)
+    true_t = truth.true_targets({k: regions[k].target for k in levels}, planned=True)
     Pt = np.array([true_t[k] for k in levels]) if levels else np.zeros((0, 3))
     spacing = np.asarray(calib.pixel_spacing_mm, float)
     w, h = calib.image_size_px

@@ -132,6 +132,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         "iou_after_mean": mean_scored(ious["iou_after"]),
         "iou_truth_before_mean": mean_scored(ious["iou_truth_before"]),
         "iou_truth_after_mean": mean_scored(ious["iou_truth_after"]),
+        "planning_target_error_mm": r(float(np.median(list(truth.planning_errors_mm(targets).values())))),
         "tre_mm_median": r(np.median(tre_reg)),
         "tre_mm_p95": r(np.percentile(tre_reg, 95)),
         "tre_mm_per_target": {k: r(v) for k, v in zip(names, tre_reg)},

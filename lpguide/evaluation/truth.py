@@ -65,19 +65,46 @@ class Truth:
         pTi = np.asarray(true, float) if true is not None else probetip_T_image
         return self.frames["world_T_probetip"][i] @ pTi
 
-    def true_targets(self, mri_targets: dict) -> dict:
-        """Where each interspinous target truly is, in the frame of ``world_T_mri``: the truth's
-        own landmarks (``truth/landmarks.json`` when the procedure's spine differs from the
-        MRI's, a posture change; else the phantom's, ``truth/phantom/landmarks.json``), else, in
-        a dataset older than those, the planning ones given."""
-        path = next((p for p in (self.dataset / "truth" / "landmarks.json",
-                                  self.dataset / "truth" / "phantom" / "landmarks.json") if p.is_file()), None)
-        if path is None:
+    def true_targets(self, mri_targets: dict, *, planned: bool = False) -> dict:
+        """Where each interspinous target truly is, in the frame of ``world_T_mri``.
+
+        ``planned=False``: the true interspinous point, what the needle should reach (the truth's
+        own landmarks: ``truth/landmarks.json`` when the procedure's spine differs from the MRI's,
+        a posture change; else the phantom's, ``truth/phantom/landmarks.json``; in a dataset older
+        than those, the ``mri_targets`` given). ``planned=True``: the planned point (``mri_targets``,
+        as the clinician marked it on the MRI, with its marking error) where the true anatomy
+        carries it: after a posture change it moves with its level's true target, its planning
+        error kept as an offset. What the display drew is judged against this (its own error);
+        the planning error is the gap between the two (:meth:`planning_errors_mm`)."""
+        flexed = self._landmarks("landmarks.json")
+        phantom = self._landmarks("phantom", "landmarks.json")
+        if planned:
+            if flexed is None:
+                return dict(mri_targets)
+            base = phantom if phantom is not None else mri_targets
+            return {k: flexed[k] + (np.asarray(v, float) - base[k]) if k in flexed and k in base else v
+                    for k, v in mri_targets.items()}
+        true = flexed if flexed is not None else phantom
+        if true is None:
             return dict(mri_targets)
+        return {k: true.get(k, v) for k, v in mri_targets.items()}
+
+    def planning_errors_mm(self, mri_targets: dict) -> dict:
+        """Per target, how far the planned point (``mri_targets``) lies from the true one in the
+        MRI (mm; the landmarks' marking error; 0 where the truth has no landmarks of its own)."""
+        phantom = self._landmarks("phantom", "landmarks.json")
+        if phantom is None:
+            return {k: 0.0 for k in mri_targets}
+        return {k: float(np.linalg.norm(np.asarray(v, float) - phantom[k])) if k in phantom else 0.0
+                for k, v in mri_targets.items()}
+
+    def _landmarks(self, *parts: str) -> dict | None:
+        path = self.dataset.joinpath("truth", *parts)
+        if not path.is_file():
+            return None
         from lpguide.landmarks import Landmarks
 
-        true = Landmarks.load(path).interspinous_targets
-        return {k: true.get(k, v) for k, v in mri_targets.items()}
+        return Landmarks.load(path).interspinous_targets
 
     @property
     def bone_mesh_path(self) -> Path:
