@@ -114,6 +114,19 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     rows += [Row("sim", f"stage {k[len('physics_'):]} p50", v, "ms/frame", n=len(poses))
              for k, v in ms.items() if k.startswith("physics_")]
     rows.append(Row("sim", "truth (bone surface and masks) p50", ms["truth"], "ms/frame", n=len(poses)))
+    # the same frames with the tissue's structure on (sim/ultrasound/params.py tissue_texture_*)
+    tex = sim.replace(tissue_texture_db=6.0, tissue_texture_mm=1.0, tissue_texture_anisotropy=3.0)
+    tex.simulate(poses[0])
+    wall_tex, tex_ms = [], []
+    for i, T in enumerate(poses):
+        t0 = time.perf_counter()
+        f = tex.simulate(T, frame_index=i)
+        wall_tex.append(time.perf_counter() - t0)
+        tex_ms.append(1e3 * f.timings_s["physics_texture"])
+    fps_tex = 1.0 / float(np.median(wall_tex))
+    rows.append(Row("sim", "frames/s with tissue texture (6 dB, 1 mm, x3)", fps_tex, "frames/s",
+                    "without", fps, higher_is_better=True, n=len(poses)))
+    rows.append(Row("sim", "stage texture p50", float(np.median(tex_ms)), "ms/frame", n=len(poses)))
     detail = {
         "frames": len(poses), "frames_per_line_baseline": n_slow,
         "lines": p.lines, "samples": p.samples, "elevation_rays": p.elevation_rays,
@@ -125,5 +138,6 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
                      "frames_per_s_mean": n_slow / sum(wall["per_line"]),
                      "stages_ms_median": ms_slow},
         "identical_frames": identical,
+        "frames_per_s_with_texture": fps_tex,
     }
     return rows, detail

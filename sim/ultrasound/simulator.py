@@ -308,7 +308,9 @@ class UltrasoundSimulator:
         The stages, in order (``timings_s`` reports each): :meth:`_cast` (one batched Embree ray
         cast), :meth:`_crossings` (the media along each ray), :meth:`_profiles` (diffuse echo
         level per sample, with attenuation), :meth:`_specular` (interface echoes and their
-        reverberations), :meth:`_echo_power` (speckle, the PSF, noise), :meth:`_display`
+        reverberations), :meth:`_speckle` (the scatterer field on the plane),
+        :meth:`_tissue_texture` (the tissue's structure, when on), :meth:`_echo_power` (the PSF,
+        noise), :meth:`_display`
         (gain, TGC, log compression, 8 bit) and :meth:`_truth` (bone surface and masks).
 
         Parameters
@@ -336,9 +338,10 @@ class UltrasoundSimulator:
         idx2, a2 = self._specular(cr, integ, col, EL)
         tk["specular"] = time.perf_counter()
         f_re, f_im = self._speckle(T)
-        if self._texture is not None:
-            diffuse *= self._tissue_texture(T)
         tk["speckle"] = time.perf_counter()
+        if self._texture is not None:  # the tissue's structure (tissue_texture_db > 0)
+            diffuse *= self._tissue_texture(T)
+            tk["texture"] = time.perf_counter()
         power = self._echo_power(f_re, f_im, diffuse, idx2, a2, frame_index)
         tk["psf"] = time.perf_counter()
         bmode = self._display(power)
@@ -586,8 +589,9 @@ class UltrasoundSimulator:
         R3, t3 = T[:3, :3], T[:3, 3]
         o_mri = R3 @ np.array([self._x_lines[0], 0.0, 0.0]) + t3
         stretch = np.array([1.0, p.tissue_texture_anisotropy, 1.0])  # short along mri y (depth)
-        g, _ = self._texture.sample_plane(o_mri * stretch, R3[:, 0] * self._su * stretch,
-                                          R3[:, 1] * self._dz * stretch, (p.samples, p.lines))
+        (g,) = self._texture.sample_plane(o_mri * stretch, R3[:, 0] * self._su * stretch,
+                                          R3[:, 1] * self._dz * stretch, (p.samples, p.lines),
+                                          real_only=True)
         k = np.float32(p.tissue_texture_db * _LN10_20)
         g *= np.float32(math.sqrt(2.0)) * k  # the real part has variance 1/2
         g -= k * k  # E[exp(2 k g)] = exp(2 k^2): keep the mean power

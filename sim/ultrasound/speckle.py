@@ -94,8 +94,10 @@ class ScattererField:
         return tuple(np.add.outer((r * qb[k]).astype(np.float32), (q0[k] + c * qa[k]).astype(np.float32))
                      for k in range(3))
 
-    def _sample_lattice(self, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Trilinear samples at lattice coordinates: (real, imag) float32 arrays of qx's shape."""
+    def _sample_lattice(self, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray,
+                        parts: int = 2) -> tuple[np.ndarray, ...]:
+        """Trilinear samples at lattice coordinates: (real, imag) float32 arrays of qx's shape
+        (``parts=1``: the real part only, half the work)."""
         n = np.float32(self.cells)
         inv = np.float32(1.0 / self.cells)
         t = np.float32(self._tile)
@@ -110,22 +112,23 @@ class ScattererField:
         my0 += fz * t
         my1 = my0 + t
         out = []
-        for atlas in self._atlas:
+        for atlas in self._atlas[:parts]:
             v0 = cv2.remap(atlas, mx, my0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             v1 = cv2.remap(atlas, mx, my1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             v1 -= v0
             v1 *= wz
             v1 += v0
             out.append(v1.reshape(qx.shape))
-        return out[0], out[1]
+        return tuple(out)
 
     def sample_plane(self, origin_mri: np.ndarray, du_mri: np.ndarray, dv_mri: np.ndarray,
-                     shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+                     shape: tuple[int, int], *, real_only: bool = False) -> tuple[np.ndarray, ...]:
         """Complex field on an image-plane grid, RMS 1.
 
         Returns
         -------
-        (real, imag) : two (rows, cols) float32 arrays.
+        (real, imag) : two (rows, cols) float32 arrays; ``(real,)`` with ``real_only`` (a real
+        Gaussian field of variance 1/2, at half the cost).
         """
         qx, qy, qz = self.plane_coords(origin_mri, du_mri, dv_mri, shape)
-        return self._sample_lattice(qx, qy, qz)
+        return self._sample_lattice(qx, qy, qz, parts=1 if real_only else 2)
