@@ -222,3 +222,13 @@ def test_the_subcutaneous_band_changes_the_level_under_the_skin_only(sim, pose):
     gain_db = lambda s: (band.bmode[s, 20:90].astype(float).mean() - plain.bmode[s, 20:90].astype(float).mean()) / 255 * dr  # noqa: E731
     assert 7.0 < gain_db(inside) < 13.0, gain_db(inside)
     assert abs(gain_db(below)) < 1.0, gain_db(below)
+
+
+def test_the_real_part_alone_is_the_full_fields_real_part():
+    from sim.ultrasound.speckle import ScattererField
+
+    f = ScattererField(3, 0.5, 32, smoothing_mm=1.0)
+    args = (np.array([1.0, 2.0, 3.0]), np.array([0.2, 0.0, 0.05]), np.array([0.0, 0.13, 0.0]), (40, 30))
+    re, im = f.sample_plane(*args)
+    (only,) = f.sample_plane(*args, real_only=True)
+    assert np.array_equal(only, re) and not np.array_equal(re, im)
