@@ -100,6 +100,11 @@ class ErrorModel:
                                     "plane all of it unless the frame's in-plane refinement placed the "
                                     "targets (then its step counts instead; 0: not added)",
                                  lo=0, hi=1000)
+    drift_settle_s: float = setting(
+        10.0, "the patient's drift (carried on along a frame's normal while no frame sees that "
+              "direction) is measured from where the estimate stood this long after the registration, "
+              "over at least this long: the first frames' step corrects the registration and is not a "
+              "drift (until then: the whole move since the registration), s", lo=0, hi=3600)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
     split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "
                                       "registration's prior and sets the least motion rate the filter allows for")

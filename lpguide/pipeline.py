@@ -286,6 +286,8 @@ class DynamicGuidance:
                                             prior_extra=prior_extra, process_rate=process_rate)
         self._drawn_pivots: list[np.ndarray] = []  # where the last frames drew the pivot, world
         self._normals: list[tuple[float, np.ndarray]] = []  # (time, image-plane normal) of frames seen
+        self._drift_anchor: tuple[float, np.ndarray] | None = None  # (time, kept pivot) once settled
+        self._t_first_frame: float | None = None  # the first dynamic frame's time
 
     @property
     def T(self) -> np.ndarray:
@@ -297,11 +299,11 @@ class DynamicGuidance:
         """A copy of everything :meth:`frame` changes (estimate, filter, gate), for :meth:`restore`."""
         return (self._T.copy(), None if self.tracker is None else self.tracker.state(),
                 copy.deepcopy(self.gate), list(self._drawn_pivots), list(self._normals),
-                self._reference_last, self.P_registration.copy())
+                self._reference_last, self.P_registration.copy(), self._drift_anchor, self._t_first_frame)
 
     def restore(self, state: tuple) -> None:
         """Go back to a :meth:`state` (e.g. to replay a frame with other settings)."""
-        T, tracker_state, gate, pivots, normals, ref_last, P_reg = state
+        T, tracker_state, gate, pivots, normals, ref_last, P_reg, self._drift_anchor, self._t_first_frame = state
         self._T, self.gate, self._drawn_pivots = T.copy(), copy.deepcopy(gate), list(pivots)
         self._reference_last, self.P_registration = ref_last, P_reg.copy()
         self._normals = list(normals)
@@ -481,16 +483,14 @@ class DynamicGuidance:
                                         extra=extra, in_plane_step_mm=step)
         C[near] += self.target_var[near, None, None] * np.eye(3)  # e.g. the deformation's own move
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
-        # see lateral motion, so the drift the filter has observed (its displacement at the pivot
-        # since the registration, per second) is assumed to go on unseen along this frame's normal
-        # for as long as no frame's plane has contained it (the registration sweep's did)
+        # see lateral motion, so the drift the filter has observed (:meth:`drift_speed`) is
+        # assumed to go on unseen along this frame's normal for as long as no frame's plane has
+        # contained it (the registration sweep's did)
         n_now = wTi[:3, 2] / np.linalg.norm(wTi[:3, 2])
         if self.t_registration is not None and t_s > self.t_registration:
-            p_kept = self.T[:3, :3] @ self.pivot_mri + self.T[:3, 3]
-            speed = float(np.linalg.norm(p_kept - self.pivot_world)) / (t_s - self.t_registration)
             seen = [t for t, n in self._normals if abs(float(n @ n_now)) < 0.5]
             unseen_s = t_s - max(seen + [self.t_registration])
-            C[:, 2, 2] += (speed * unseen_s) ** 2
+            C[:, 2, 2] += (self.drift_speed(t_s, n_now) * unseen_s) ** 2
         self._normals = (self._normals + [(t_s, n_now)])[-200:]
         # what the models above do not know (breathing, a patient moving faster than the motion
         # model) shows as the drawn estimate jittering from frame to frame over the last frames
@@ -506,6 +506,41 @@ class DynamicGuidance:
         bounds = np.full(K, np.nan)
         bounds[near] = [quantile_norm(c) for c in C[near]]
         return bounds, C, k
+
+    def drift_speed(self, t_s: float, n_now: np.ndarray) -> float:
+        """How fast the patient has been seen to drift, mm/s: the maintained estimate's move at
+        the pivot in this frame's plane (the directions this view sees; what the filter makes of
+        the normal comes from the anatomy's shape, not from a drift it saw), per second.
+
+        Two readings of it, and the slower is taken:
+
+        - *whole*: the move since the registration over the time since. The first frames of a new
+          view move the estimate at once by what the registration's view saw least (along the
+          spine; a probe calibration error seen from the side; refraction), by up to 2-3 mm in a
+          step (measured on the calibration-error and realistic scenarios), which this reading
+          counts as drift;
+        - *settled*: the move since the anchor, where the estimate stood ``drift_settle_s`` after
+          the first dynamic frame, over at least ``drift_settle_s`` more: the step is left out,
+          and on its short baseline the estimate's frame-to-frame noise counts as drift.
+
+        Each overstates in one case and neither understates a steady drift (the step only adds to
+        the first; the noise only adds to the second), so the smaller of them still holds a steady
+        drift; the settled one exists only once its baseline is long enough."""
+        settle = self.config.error_model.drift_settle_s
+        p_kept = self.T[:3, :3] @ self.pivot_mri + self.T[:3, 3]
+        if self._t_first_frame is None:
+            self._t_first_frame = t_s
+        if self._drift_anchor is None and t_s - self._t_first_frame >= settle:
+            self._drift_anchor = (t_s, p_kept.copy())
+
+        def in_plane(d: np.ndarray) -> float:
+            return float(np.linalg.norm(d - float(d @ n_now) * n_now))
+
+        speed = in_plane(p_kept - self.pivot_world) / max(t_s - self.t_registration, 1e-9)
+        if self._drift_anchor is not None and t_s - self._drift_anchor[0] >= settle:
+            t0, p0 = self._drift_anchor
+            speed = min(speed, in_plane(p_kept - p0) / (t_s - t0))
+        return speed
 
     def _jitter_variances(self, n_now: np.ndarray) -> tuple[float, float]:
         """The drawn estimate's jitter over the last frames as error variances (mm^2): in this

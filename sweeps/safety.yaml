@@ -5,7 +5,7 @@
 description: >-
   The default scenario and the conditions a real rig meets: the thesis' own pipeline (landmarks +
   point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion (with and without interleaved transverse frames, and with a registration sweep that comes back; on a rig with a patient reference, with its faults),
-  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, tissue not at the scanner's 1540 m/s, the spine flexed by 8 deg per level against the MRI, and each tracking fault of poses.csv; three seeds each.
+  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, tissue not at the scanner's 1540 m/s, the spine flexed by 8 deg per level against the MRI, all of a real rig's modelled error sources together (scenarios/realistic.yaml), and each tracking fault of poses.csv; three seeds each.
 base: ../scenarios/default.yaml
 mode: cases
 cases:
@@ -72,6 +72,14 @@ cases:
   calibration-error:  # scenarios/calibration-error.yaml
     tracking.calibration_error_mm: 0.5
     tracking.calibration_error_deg: 0.5
+  realistic:  # scenarios/realistic.yaml: every error source of a real rig that the twin models, stacked
+    tracking.calibration_error_mm: 0.5
+    tracking.calibration_error_deg: 0.5
+    ultrasound.fat_thickness_mm: 15.0
+    ultrasound.fat_sound_speed_m_s: 1450.0
+    ultrasound.tissue_sound_speed_m_s: 1580.0
+    mri.landmark_error_mm: 2.0
+    protocol.landmark_capture_offset_mm: 4.0
   fault-swap-m1-m2: {faults.tracking: [swap-m1-m2]}
   fault-metres: {faults.tracking: [metres]}
   fault-stale-pose: {faults.tracking: [stale-pose]}

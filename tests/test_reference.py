@@ -479,3 +479,46 @@ def test_a_reference_that_jumps_during_the_sweep_refuses_the_registration():
     last, _, _ = dataset_with_reference(n=20)
     last.positions_mm[19, 3:] += [0.0, 5.0, 0.0]  # knocked at the sweep's very last frame
     assert "between frames 18 and 19" in patient_reference(last).largest_step(range(20), near, lim)
+
+
+def _speeds(moves, times, n_now=np.array([1.0, 0, 0])):
+    """``drift_speed`` at each time, the maintained estimate moved by ``moves(t)`` (mm, world)
+    from the registration (made at t = 0; the first dynamic frame is ``times[0]``)."""
+    g = _guidance_with_reference()
+    g.t_registration = 0.0
+    out = []
+    for t in times:
+        g.tracker.T = make_transform(np.eye(3), moves(t))
+        out.append(g.drift_speed(t, n_now))
+    return np.array(out)
+
+
+def test_the_new_views_settling_step_is_not_a_drift():
+    """The first sagittal frames step the estimate 2.5 mm along the spine (what the transverse
+    sweep saw least) and it stays there: once the settled reading exists, the drift carried on
+    over the 140 s since the registration is under 0.1 mm, where the whole move would be 2.5 mm."""
+    times = np.arange(60.0, 142.0, 2.0)
+    v = _speeds(lambda t: [0.0, 0.0, 2.5], times)
+    settle = PipelineConfig().error_model.drift_settle_s
+    assert v[0] * times[0] == pytest.approx(2.5)  # before the anchor's baseline: the whole move
+    later = times >= times[0] + 2 * settle
+    assert np.all(v[later] * times[later] < 0.1)
+
+
+def test_a_steady_drift_is_still_a_drift():
+    """A patient drifting 3 mm/min in the frame's plane from the registration on, with or
+    without a settling step on top: the speed is the drift's, from the first frame to the last."""
+    times = np.arange(60.0, 142.0, 2.0)
+    rate = 0.05
+    steady = _speeds(lambda t: [0.0, 0.6 * rate * t, 0.8 * rate * t], times)
+    assert steady == pytest.approx(rate, rel=1e-6)
+    stepped = _speeds(lambda t: [0.0, 0.6 * rate * t, 0.8 * rate * t + (2.5 if t >= 60 else 0.0)], times)
+    assert np.all(stepped >= rate - 1e-9)
+
+
+def test_a_move_along_the_frames_normal_is_not_seen_drift():
+    """The estimate moving along the frame's normal (laterally, under sagittal frames) is the
+    filter reading the anatomy's shape, not a drift this view saw."""
+    times = np.arange(60.0, 142.0, 2.0)
+    v = _speeds(lambda t: [0.05 * t, 0.0, 0.0], times)
+    assert np.all(v == 0.0)
