@@ -57,6 +57,8 @@ def phantom_from_scenario(s: dict) -> Phantom:
     overrides: dict = {"tissue": {"skin_depth_mm": ph["skin_depth_mm"]}}
     if ph["name"] == "kyoto-lp2a" and ph["scoliosis_cobb_deg"]:
         overrides["scoliosis"] = {"cobb_deg": ph["scoliosis_cobb_deg"]}
+    if ph["name"] == "kyoto-lp2a":
+        overrides["vertebrae"] = ph["vertebrae"]
     return build_phantom(ph["name"], seed=ph["seed"], overrides=overrides, levels=ph["levels"])
 
 

@@ -91,10 +91,14 @@ def test_registration_sweep_can_come_back(phantom, reg):
 
 
 def test_dynamic_sweep_vertical_over_targets(phantom, dyn):
-    """The dynamic sweep has 44 'dynamic' frames, array along the spine, over L2/L3-L4/L5."""
+    """The dynamic sweep has 44 'dynamic' frames, array along the spine (the midline's direction
+    made orthogonal to the beam: a lordotic spine's tips dip away from the skin), over L2/L3-L4/L5."""
     assert len(dyn) == 44 and set(dyn.tags) == {"dynamic"}
     d = phantom.landmarks.midline_direction / np.linalg.norm(phantom.landmarks.midline_direction)
-    assert np.all(dyn.poses[:, :3, 0] @ d > COS_10)
+    beam = dyn.poses[:, :3, 1]
+    d = d - (beam @ d)[:, None] * beam
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.all(np.sum(dyn.poses[:, :3, 0] * d, axis=1) > COS_10)
     z = dyn.poses[:, 2, 3]
     t = phantom.landmarks.interspinous_targets
     assert z.max() > t["L2/L3"][2] and z.min() < t["L4/L5"][2]

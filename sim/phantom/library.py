@@ -2,7 +2,10 @@
 
 Names (each with a parameter file ``phantoms/NAME.yaml``):
 
-- ``kyoto-lp2a``: procedural model of a Kyoto Kagaku Lumbar Puncture Simulator IIA-like phantom.
+- ``kyoto-lp2a``: a Kyoto Kagaku Lumbar Puncture Simulator IIA-like phantom: its layout and
+  dimensions from ``phantoms/kyoto-lp2a.yaml``, its vertebrae either procedural
+  (:mod:`sim.phantom.kyoto`) or the real Visible Human shapes fitted to it
+  (``vertebrae: visible-human``, :mod:`sim.phantom.kyoto_real`).
 - ``visible-human``: real L1-L5 + sacrum meshes (Visible Human male, ../shared/data).
 - ``ssm-mean``: real mean L2-L5 shape of a statistical shape model from 87 patients' CT.
 - ``totalseg-ct``: L1-L5 + S1 of a real patient CT, from its automatic vertebra label map.
@@ -163,7 +166,14 @@ def build_phantom(name: str, seed: int | None = None, overrides: dict | None = N
         tissue = TissueParams.from_dict(params.get("tissue"))
     except (TypeError, ValueError) as err:
         raise UsageError(f"phantom '{name}': {err}") from None
-    if name == "kyoto-lp2a":
+    if name == "kyoto-lp2a" and params.get("vertebrae", "visible-human") == "visible-human":
+        from sim.phantom.kyoto_real import build_kyoto_real_bones
+
+        bones, fit = build_kyoto_real_bones(params, seed=seed)
+        params = dict(params, vertebrae_fit=fit)
+    elif name == "kyoto-lp2a":
+        if params.get("vertebrae") != "procedural":
+            raise UsageError(f"phantom kyoto-lp2a: vertebrae '{params['vertebrae']}' is not one of procedural, visible-human")
         from sim.phantom.kyoto import build_kyoto_bones
 
         bones = build_kyoto_bones(params, seed=seed)
