@@ -2,7 +2,10 @@
 
     .venv/bin/python docs/make_figures.py
 
-Writes docs/phantoms.png and docs/mri_segmentation.jpg (small pictures, committed).
+    .venv/bin/python docs/make_figures.py kyoto-shapes   # only docs/kyoto_shapes.jpg
+
+Writes docs/phantoms.png, docs/mri_segmentation.jpg and docs/kyoto_shapes.jpg (small pictures,
+committed).
 """
 
 from __future__ import annotations
@@ -100,10 +103,43 @@ def mri_figure(out: Path, name: str = "kyoto-lp2a") -> None:
     cv2.imwrite(str(out), img, [cv2.IMWRITE_JPEG_QUALITY, 85])
 
 
+def kyoto_shapes_figure(out: Path) -> None:
+    """kyoto-lp2a's two vertebra shapes side by side: the procedural model and the real Visible
+    Human vertebrae fitted to it (nominal and seed 3), posterior and lateral, and the twin's
+    sagittal and transverse frames over each (ideal appearance, depth 5 in, gain 60)."""
+    from experiments.bench.realism import _frame_picture
+    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
+
+    rows = []
+    for vert, seed in (("procedural", None), ("visible-human", None), ("visible-human", 3)):
+        p = build_phantom("kyoto-lp2a", seed=seed, overrides={"vertebrae": vert})
+        pts = [(np.array(list(p.landmarks.interspinous_targets.values())), (1, 0, 0, 1), 2.5),
+               (np.array(list(p.landmarks.spinous_tips.values())), (1, 0.55, 0, 1), 2.0)]
+        parts = [(m, BONE) for m in p.bones.values()] + [(p.dural_sac, SAC)]
+        post = render_meshes(parts, view_dir=(0, 1, 0), points=pts, size=(240, 420))
+        lat = render_meshes(parts, view_dir=(1, 0, 0), points=pts, size=(240, 420))
+        sim = UltrasoundSimulator(p, UltrasoundParams(seed=0))
+        us = []
+        for where, how in (("L3/L4", "vertical"), ("L3", "horizontal")):
+            f = sim.simulate(probe_pose_over(p, where, how))
+            pic = _frame_picture(f.bmode, f.pixel_spacing_mm, 0.2, f"{how} over {where}")
+            us.append(cv2.resize(pic, (int(pic.shape[1] * 420 / pic.shape[0]), 420))[..., ::-1])
+        name = f"{vert}" + ("" if seed is None else f", seed {seed}")
+        rows.append(np.hstack([_label(post, name), _label(lat, "left lateral")] + us))
+    w = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 4), (0, w - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    cv2.imwrite(str(out), np.vstack(rows)[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])
+
+
 def main() -> int:
+    if sys.argv[1:] == ["kyoto-shapes"]:
+        kyoto_shapes_figure(DOCS / "kyoto_shapes.jpg")
+        print(f"written {DOCS / 'kyoto_shapes.jpg'}")
+        return 0
     phantoms_figure(DOCS / "phantoms.png")
     mri_figure(DOCS / "mri_segmentation.jpg")
-    print(f"written {DOCS / 'phantoms.png'} and {DOCS / 'mri_segmentation.jpg'}")
+    kyoto_shapes_figure(DOCS / "kyoto_shapes.jpg")
+    print(f"written {DOCS / 'phantoms.png'}, {DOCS / 'mri_segmentation.jpg'} and {DOCS / 'kyoto_shapes.jpg'}")
     return 0
 
 
