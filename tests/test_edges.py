@@ -123,7 +123,8 @@ def test_thesis_debug_picture_colours(frames):
 def test_dp_no_bone(twin):
     """dp finds (almost) no bone lateral of the spine nor in pure speckle."""
     ph, sim, pose = twin
-    f = sim.simulate(pose(ph, "L3", "vertical", lateral_offset_mm=50.0))
+    # 65 mm off the midline: clear of the real L3's transverse process (it reaches about 52 mm)
+    f = sim.simulate(pose(ph, "L3", "vertical", lateral_offset_mm=65.0))
     assert np.isfinite(f.bone_surface_px).sum() == 0
     res = detect_edges(f.bmode, f.pixel_spacing_mm, "dp")
     assert np.isfinite(res.rows).sum() <= 0.02 * len(res.rows)

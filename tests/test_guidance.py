@@ -58,6 +58,12 @@ def _green(img):
     return (g > r + 40) & (g > b + 40)
 
 
+def _yellow(img):
+    """The path's yellow, blended at its anti-aliased edges (BGR)."""
+    b, g, r = (img[..., i].astype(int) for i in range(3))
+    return (r > 100) & (g > 100) & (b < 90)
+
+
 def test_every_target_has_a_wide_safe_cone(phantom, regions):
     """Every kyoto target gets a non-empty safe region whose inscribed cone exceeds 5 deg."""
     assert set(regions) == set(phantom.landmarks.interspinous_targets)
@@ -180,7 +186,12 @@ def test_overlay_withheld_has_no_region_and_red_banner(phantom, regions):
     assert ((rch > 150) & (g < 60) & (b < 60)).mean() > 0.5  # the banner
     assert np.array_equal(withheld[200:], np.repeat(bmode[200:, :, None], 3, axis=2))
     valid = draw_overlay(bmode, masks, paths, "valid")
-    assert _green(valid)[100:][masks["L3/L4"][100:]].mean() > 0.9  # below the text lines
+    # below the text lines, the region is green where the yellow needle path is not drawn over it
+    # (the path takes 15 % of the real L3/L4 gap's region here)
+    inside = masks["L3/L4"][100:]
+    green = _green(valid)[100:][inside]
+    assert green.mean() > 0.75
+    assert (green | _yellow(valid)[100:][inside]).mean() > 0.98
 
 
 def _feed(gate, n, t0, dt=1 / 30, T=None, fitness=0.9, rmse=1.0, bone=True):

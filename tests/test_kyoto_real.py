@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.phantom.kyoto import LEVELS, LUMBAR, kyoto_layout, load_kyoto_params
+from sim.phantom.kyoto import LEVELS, kyoto_layout, load_kyoto_params
 from sim.phantom.kyoto_real import _frames, _min_distance, build_kyoto_real_bones, vertebra_frame
 
 pytestmark = pytest.mark.shared_data

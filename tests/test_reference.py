@@ -481,9 +481,10 @@ def test_a_reference_that_jumps_during_the_sweep_refuses_the_registration():
     assert "between frames 18 and 19" in patient_reference(last).largest_step(range(20), near, lim)
 
 
-def _speeds(moves, times, n_now=np.array([1.0, 0, 0])):
+def _speeds(moves, times, n_now=(1.0, 0.0, 0.0)):
     """``drift_speed`` at each time, the maintained estimate moved by ``moves(t)`` (mm, world)
     from the registration (made at t = 0; the first dynamic frame is ``times[0]``)."""
+    n_now = np.asarray(n_now, float)
     g = _guidance_with_reference()
     g.t_registration = 0.0
     out = []

@@ -94,7 +94,10 @@ def test_landmarks_only_and_errors(case):
     assert max(transform_error(r.world_T_mri, T)) < 1e-6
     r = register_landmarks(case["lm_us"], lm.alignment_centres)
     assert r.history["roll_weak"] and r.inlier_rmse_mm < 5.0
-    assert np.median(tre_mm(r.world_T_mri, T, case["targets"])) < 6.0
+    # the real vertebrae's four centres lie closer to one line than the procedural ones' (second
+    # singular value 1.4 against 2.3 mm) and 10-13 mm in front of the targets, so 2.5 mm capture
+    # noise rolls the targets further: median 3.7-9.3 mm over four draws (procedural 1.4-3.6 mm)
+    assert np.median(tre_mm(r.world_T_mri, T, case["targets"])) < 10.0
     with pytest.raises(LpguideError, match="L1"):
         register_landmarks({"L1": exact["L1"], "L2": exact["L2"]}, lm.alignment_centres)
     with pytest.raises(LpguideError, match="landmark"):
@@ -114,8 +117,14 @@ def test_icp_result_is_world_T_mri(case):
 
 
 def test_thesis_variant_recovers_transform(case):
-    """Thesis (landmarks + point-to-point ICP on the whole bone) is within 1 deg / 1 mm."""
-    r = register(case["us"], case["whole"], case["lm_us"], case["lm"].alignment_centres, "thesis")
+    """Thesis (landmarks + point-to-point ICP on the whole bone) is within 1 deg / 1 mm from
+    captures 1 mm off. (At the case's 2.5 mm its initial roll is often outside point-to-point ICP's
+    reach on the real vertebrae: 3 of 4 draws ended 13-24 mm off; the robust variant's roll
+    hypotheses recover them, ``test_robust_resolves_weak_roll_where_thesis_fails``.)"""
+    T, lm = case["T"], case["lm"]
+    rng = np.random.default_rng(1)
+    lm_us = {k: apply(T, v) + rng.normal(0.0, 1.0, 3) for k, v in lm.alignment_centres.items()}
+    r = register(case["us"], case["whole"], lm_us, lm.alignment_centres, "thesis")
     rot, trans = transform_error(r.world_T_mri, case["T"])
     assert rot < 1.0 and trans < 1.0
     assert tre_mm(r.world_T_mri, case["T"], case["targets"]).max() < 1.0

@@ -202,8 +202,13 @@ def test_tissue_texture_breaks_rayleigh_keeps_the_mean_and_stays_in_the_phantom(
     rows, cols = slice(int(16 / sv), int(22 / sv)), slice(20, 90)
     snr = speckle_snr(f.bmode[rows, cols], sim.params.dynamic_range_db)["snr_linear"]
     assert snr < 1.6, snr
-    lin = lambda b: np.mean(10 ** (b[rows, cols].astype(float) / 255 * sim.params.dynamic_range_db / 10))  # noqa: E731
-    assert abs(10 * np.log10(lin(f.bmode) / lin(plain.bmode))) < 2.0  # mean power kept, dB
+    # the mean power over all the tissue above the bone (6-40 mm down, 3 mm clear of the bone): a
+    # 6 x 14 mm window holds only about 30 of the texture's log-normal cells, whose mean power
+    # misses its expectation by up to 3.4 dB; over the whole tissue 0.0-0.9 dB (3 seeds, 2 views)
+    r = np.arange(f.bmode.shape[0])[:, None]
+    tissue = (r >= int(6 / sv)) & (r < int(40 / sv)) & (r < np.nan_to_num(f.bone_surface_px, nan=1e9) - int(3 / sv))
+    lin = lambda b: np.mean(10 ** (b[tissue].astype(float) / 255 * sim.params.dynamic_range_db / 10))  # noqa: E731
+    assert abs(10 * np.log10(lin(f.bmode) / lin(plain.bmode))) < 1.5  # mean power kept, dB
     assert np.array_equal(f.bone_surface_px, plain.bone_surface_px, equal_nan=True)
     far = tex.simulate(_shift(pose, 5.0))
     k = int(round(5.0 / f.pixel_spacing_mm[0]))
