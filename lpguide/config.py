@@ -91,6 +91,15 @@ class ErrorModel:
         0.5, "share of a frame's in-plane refinement step at a target counted as that target's in-plane "
              "error, per axis (one standard deviation): the step is where the filter and the frame's edges "
              "disagree, and either may be the wrong one", lo=0, hi=10)
+    sound_speed_sigma: float = setting(
+        0.01, "relative error of the scanner's 1540 m/s against the tissue's mean speed of sound along "
+              "the beam (one standard deviation): soft tissue runs from about 1450 m/s (fat) to 1580 m/s "
+              "(muscle) (Duck 1990, Physical Properties of Tissue; ICRU Report 61, 1998), so the image is "
+              "stretched or squeezed in depth by a few percent. A frame's in-plane refinement, a rigid fit "
+              "to its edges, cannot take a stretch up: each target is off by about this share of its "
+              "distance from the edges' centroid, per in-plane axis. 0.01 makes the in-plane error's "
+              "rms z-score 1.0-1.1 on 15 mm of fat at 1450 m/s over muscle at 1580 m/s (0.02: 0.7; 0: "
+              "1.3-1.4); 0: the speed is known, as on a phantom of known speed", lo=0, hi=0.2)
     marker_sigma_mm: float | None = setting(
         None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
         lo=0.001, hi=50)

@@ -406,7 +406,9 @@ class DynamicGuidance:
         if wTi is not None:
             check_problem, verified, checks = self.frame_checks(T_frame, wTi, res.rows)
             problem = problem or check_problem
-            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane, D_plane)
+            uv = np.asarray(res.points_uv, float).reshape(-1, 2)
+            centroid = uv.mean(axis=0) * np.asarray(spacing, float) if len(uv) else None
+            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane, D_plane, centroid)
             if k >= 0:
                 bound = float(level_bounds[k])
                 checks["predicted_error_mm"] = bound
@@ -439,7 +441,8 @@ class DynamicGuidance:
                               "guidance": (t3 - t2) * 1e3}, checks, level_bounds, drawn_levels)
 
     def predicted_errors(self, T_frame: np.ndarray, wTi: np.ndarray, t_s: float,
-                         in_plane: bool, D_plane: np.ndarray | None = None
+                         in_plane: bool, D_plane: np.ndarray | None = None,
+                         edge_centroid_mm: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray, int]:
         """The predicted 95 % bound (mm) on the error of each target as drawn, their (3, 3)
         image-frame covariances and the index of the frame's nearest target
@@ -449,7 +452,8 @@ class DynamicGuidance:
         without the filter, the registration's grown by the motion model since the registration),
         this frame's tracking noise, the patient reference's noise (when there is one) and the
         calibration's error (with ``D_plane``, the in-plane refinement's (4, 4) motion of the image
-        plane, its step at each target); then, out of the plane, the drift the filter has seen carried on for
+        plane, its step at each target) and the speed of sound's stretch about the frame's edges
+        (``edge_centroid_mm``, image x, y); then, out of the plane, the drift the filter has seen carried on for
         as long as no frame has seen this direction, and the drawn estimate's recent
         frame-to-frame jitter (:meth:`_jitter_variances`). Call once per frame (it keeps the
         frames' normals and drawn estimates)."""
@@ -480,7 +484,8 @@ class DynamicGuidance:
             step = np.linalg.norm((q[near] - apply(invert(D_plane), q[near]))[:, :2], axis=1)
         C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,
                                         self.config.error_model, self.marker_sigma_mm, in_plane,
-                                        extra=extra, in_plane_step_mm=step)
+                                        extra=extra, in_plane_step_mm=step,
+                                        edge_centroid_mm=edge_centroid_mm)
         C[near] += self.target_var[near, None, None] * np.eye(3)  # e.g. the deformation's own move
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
         # see lateral motion, so the drift the filter has observed (:meth:`drift_speed`) is

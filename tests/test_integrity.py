@@ -219,7 +219,7 @@ def test_predicted_bound_in_plane_refinement_keeps_only_the_out_of_plane_part():
     T = np.eye(4)
     target = apply(wTi, np.array([[26.0, 50.0, 0.0]]))[0]
     P6 = np.diag([1e-5] * 3 + [1.0, 1.0, 1.0])
-    model = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5)
+    model = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5, sound_speed_sigma=0.0)
     b_raw, C_raw = predicted_bound(P6, target, T, wTi, calib, target, face_image_mm(calib), model, 0.2, False)
     b_ref, C_ref = predicted_bound(P6, target, T, wTi, calib, target, face_image_mm(calib), model, 0.2, True)
     assert C_ref[2, 2] == pytest.approx(C_raw[2, 2])
@@ -237,7 +237,7 @@ def test_the_in_plane_step_widens_the_in_plane_error_of_each_target_by_its_own_s
     wTi = world_T_image(calib.markers_probetip, calib)
     targets = apply(wTi, np.array([[26.0, 50.0, 0.0], [10.0, 60.0, 0.0]]))
     P6 = np.diag([1e-5] * 3 + [1.0, 1.0, 1.0])
-    model = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5)
+    model = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5, sound_speed_sigma=0.0)
     args = (P6, targets[0], np.eye(4), wTi, calib, targets, face_image_mm(calib), model, 0.2, True)
     C0 = predicted_covariances(*args)
     C = predicted_covariances(*args, in_plane_step_mm=np.array([2.0, 0.0]))
@@ -249,6 +249,32 @@ def test_the_in_plane_step_widens_the_in_plane_error_of_each_target_by_its_own_s
     raw = args[:-1] + (False,)
     assert np.allclose(predicted_covariances(*raw, in_plane_step_mm=np.array([2.0, 0.0])),
                        predicted_covariances(*raw))
+
+
+def test_the_speed_of_sound_widens_the_in_plane_error_with_the_distance_from_the_edges():
+    """The image stretched in depth by an unknown speed of sound: a frame refined on edges 30 mm
+    above a target leaves it off by ``sound_speed_sigma`` x 30 mm per in-plane axis, a target
+    level with the edges' centroid is not moved, and out of the plane nothing changes; without
+    edges the stretch counts along the beam from the probe face."""
+    calib = ProbeCalibration()
+    wTi = world_T_image(calib.markers_probetip, calib)
+    targets = apply(wTi, np.array([[26.0, 50.0, 0.0], [26.0, 20.0, 0.0]]))
+    P6 = np.diag([1e-5] * 3 + [1.0, 1.0, 1.0])
+    off = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5, sound_speed_sigma=0.0)
+    on = ErrorModel(calibration_sigma_mm=0.5, calibration_sigma_deg=0.5, sound_speed_sigma=0.02)
+    edges = np.array([26.0, 20.0])
+
+    def cov(model, refined, centroid):
+        return predicted_covariances(P6, targets[0], np.eye(4), wTi, calib, targets, face_image_mm(calib),
+                                     model, 0.2, refined, edge_centroid_mm=centroid)
+
+    C0, C = cov(off, True, edges), cov(on, True, edges)
+    add = (0.02 * 30.0) ** 2
+    assert C[0, 0, 0] == pytest.approx(C0[0, 0, 0] + add) and C[0, 1, 1] == pytest.approx(C0[0, 1, 1] + add)
+    assert np.allclose(C[1], C0[1]) and np.allclose(C[:, 2, 2], C0[:, 2, 2])
+    C0, C = cov(off, False, None), cov(on, False, None)
+    assert C[0, 1, 1] == pytest.approx(C0[0, 1, 1] + (0.02 * 50.0) ** 2)
+    assert C[0, 0, 0] == pytest.approx(C0[0, 0, 0])
 
 
 def test_a_fit_that_disagrees_with_the_labelled_captures_is_withheld(scene):

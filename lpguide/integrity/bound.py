@@ -22,7 +22,15 @@ each propagated linearly to a covariance:
 
 When the frame's in-plane refinement ran, the target's in-plane position was re-estimated from
 the frame's own edges: its in-plane block becomes ``in_plane_sigma_mm`` (the edge and
-segmentation error), and only the out-of-plane part of 1-4 remains. How far the refinement moved
+segmentation error), and only the out-of-plane part of 1-4 remains. The speed of sound is not the
+scanner's 1540 m/s (``sound_speed_sigma``, relative): the image is stretched in depth, which a
+rigid fit to the edges cannot take up, so each target is off in the plane by about that share of
+its distance from the edges' centroid (per axis: the stretch moves it in depth, and the fit's
+rotation, pulled by the stretched sloping surfaces, about as much across). Measured on the
+safety matrix's sound-speed case (15 mm of fat at 1450 m/s over muscle at 1580 m/s): the targets
+lie 30 mm (median) below the edges' centroid and were 0.44 / 0.52 mm (median, across / in depth)
+off: their rms z-score per axis 1.3-1.4 without this term, 1.0-1.1 with it at 0.01 (the
+default), 0.7 at 0.02. How far the refinement moved
 the target (its step, where the filter's estimate and the frame's edges disagree) is evidence
 that one of them is wrong by about that much: ``in_plane_step_share`` of the step joins the
 in-plane error as one more standard deviation per axis. (Measured on the safety matrix's shown
@@ -142,12 +150,16 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
                           world_T_image_tracked: np.ndarray, calib, targets_mri: np.ndarray,
                           face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
                           in_plane_refined: bool, extra: np.ndarray | None = None,
-                          in_plane_step_mm: np.ndarray | None = None) -> np.ndarray:
+                          in_plane_step_mm: np.ndarray | None = None,
+                          edge_centroid_mm: np.ndarray | None = None) -> np.ndarray:
     """(K, 3, 3) image-frame covariances of the drawn targets' errors (module docstring; the
     bound of each is :func:`quantile_norm` of it). ``extra`` (K, 3, 3): further image-frame
     covariances of the same kind (e.g. :func:`reference_covariance`), added before the in-plane
     refinement takes over the in-plane part. ``in_plane_step_mm`` (K,): how far the refinement
-    moved each target in the image plane (None: not known, nothing added).
+    moved each target in the image plane (None: not known, nothing added). ``edge_centroid_mm``
+    (2,): the centroid of the frame's edges in the image (x, y mm), where the speed of sound's
+    stretch leaves the frame's fit right (None: no edges, the stretch counted from the probe face,
+    along the beam).
 
     The tracking part does not depend on where the probe is (the cuff moves rigidly with the
     image), so it is computed with the cuff's markers in the probetip frame."""
@@ -169,4 +181,12 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
             v = (model.in_plane_step_share * np.asarray(in_plane_step_mm, float).reshape(-1)) ** 2
             C[:, 0, 0] += v
             C[:, 1, 1] += v
+    sc = model.sound_speed_sigma
+    if sc > 0:  # the image stretched in depth by the speed of sound (module docstring)
+        if edge_centroid_mm is not None:
+            v = (sc * np.linalg.norm(q[:, :2] - np.asarray(edge_centroid_mm, float)[:2], axis=1)) ** 2
+            C[:, 0, 0] += v
+            C[:, 1, 1] += v
+        else:
+            C[:, 1, 1] += (sc * q[:, 1]) ** 2
     return C
