@@ -114,6 +114,12 @@ class ErrorModel:
               "direction) is measured from where the estimate stood this long after the registration, "
               "over at least this long: the first frames' step corrects the registration and is not a "
               "drift (until then: the whole move since the registration), s", lo=0, hi=3600)
+    unseen_move_share: float = setting(
+        1.0, "share of the estimate's move along a frame's normal, since a frame (or the registration's "
+             "sweep) last saw that direction, that counts as one standard deviation of the error out of "
+             "the plane: sagittal frames place the spine laterally only through its shape, so a bias in "
+             "what they see (the speed of sound, a calibration error) moves the estimate sideways unseen "
+             "(0: not counted)", lo=0, hi=10)
     erode: bool = setting(True, "draw only the paths that stay clear of bone under the predicted error")
     split_sweep: bool = setting(True, "register the sweep's halves on their own: their difference joins the "
                                       "registration's prior and sets the least motion rate the filter allows for")

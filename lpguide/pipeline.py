@@ -285,7 +285,8 @@ class DynamicGuidance:
                                             t_registration_s=t_registration_s,
                                             prior_extra=prior_extra, process_rate=process_rate)
         self._drawn_pivots: list[np.ndarray] = []  # where the last frames drew the pivot, world
-        self._normals: list[tuple[float, np.ndarray]] = []  # (time, image-plane normal) of frames seen
+        # (time, image-plane normal, maintained world_T_mri) of the frames seen
+        self._normals: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._drift_anchor: tuple[float, np.ndarray] | None = None  # (time, kept pivot) once settled
         self._t_first_frame: float | None = None  # the first dynamic frame's time
 
@@ -454,9 +455,10 @@ class DynamicGuidance:
         calibration's error (with ``D_plane``, the in-plane refinement's (4, 4) motion of the image
         plane, its step at each target) and the speed of sound's stretch about the frame's edges
         (``edge_centroid_mm``, image x, y); then, out of the plane, the drift the filter has seen carried on for
-        as long as no frame has seen this direction, and the drawn estimate's recent
+        as long as no frame has seen this direction, the estimate's own move along it since a
+        frame last saw it (``error_model.unseen_move_share``), and the drawn estimate's recent
         frame-to-frame jitter (:meth:`_jitter_variances`). Call once per frame (it keeps the
-        frames' normals and drawn estimates)."""
+        frames' normals, maintained and drawn estimates)."""
         K = len(self.targets)
         if not K:
             return np.zeros(0), np.zeros((0, 3, 3)), -1
@@ -493,10 +495,24 @@ class DynamicGuidance:
         # contained it (the registration sweep's did)
         n_now = wTi[:3, 2] / np.linalg.norm(wTi[:3, 2])
         if self.t_registration is not None and t_s > self.t_registration:
-            seen = [t for t, n in self._normals if abs(float(n @ n_now)) < 0.5]
+            seen = [t for t, n, _ in self._normals if abs(float(n @ n_now)) < 0.5]
             unseen_s = t_s - max(seen + [self.t_registration])
             C[:, 2, 2] += (self.drift_speed(t_s, n_now) * unseen_s) ** 2
-        self._normals = (self._normals + [(t_s, n_now)])[-200:]
+        # the estimate's own move along this frame's normal since a frame (or the registration's
+        # sweep) last saw that direction: the frames since inferred it from what they saw in
+        # their planes, through the anatomy's shape, and nothing has confirmed it; a bias in what
+        # they saw (the speed of sound's stretch, a calibration error) turns into just such a
+        # move, so it may be wholly wrong (``unseen_move_share`` of it is one more standard
+        # deviation along the normal)
+        share = self.config.error_model.unseen_move_share
+        if share > 0:
+            anchors = [T for _, n, T in self._normals if abs(float(n @ n_now)) < 0.5]
+            T_anchor = anchors[-1] if anchors else self.T_registration
+            along = (apply(T_frame, self.targets) - apply(T_anchor, self.targets)) @ n_now
+            C[:, 2, 2] += (share * along) ** 2
+        # (the maintained estimate, which a frame seeing that direction has placed along it; not
+        # this frame's in-plane view, whose step also takes up the frame's own tracking error)
+        self._normals = (self._normals + [(t_s, n_now, np.array(self.T, float))])[-200:]
         # what the models above do not know (breathing, a patient moving faster than the motion
         # model) shows as the drawn estimate jittering from frame to frame over the last frames
         # (:meth:`_jitter_variances`); in the plane of a frame refined in its plane, the

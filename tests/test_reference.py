@@ -523,3 +523,31 @@ def test_a_move_along_the_frames_normal_is_not_seen_drift():
     times = np.arange(60.0, 142.0, 2.0)
     v = _speeds(lambda t: [0.05 * t, 0.0, 0.0], times)
     assert np.all(v == 0.0)
+
+
+def test_an_unseen_sideways_move_of_the_estimate_joins_its_out_of_plane_error():
+    """Sagittal frames place the spine sideways only through its shape: when the drawn estimate
+    has moved 1.5 mm along the frame's normal since the registration's sweep saw that direction,
+    the move is one more standard deviation of the error along the normal; a move in the frame's
+    plane adds nothing there, and once a frame whose plane holds the normal has drawn the moved
+    estimate, nothing is unconfirmed any more."""
+    g = _guidance_with_reference()
+    g.t_registration = 0.0
+    cuff = markers_in_world(make_transform(np.eye(3), [0, 0, 60.0]), CAL)
+    wTi = world_T_image(cuff, CAL)
+    n, u = wTi[:3, 2] / np.linalg.norm(wTi[:3, 2]), wTi[:3, 0] / np.linalg.norm(wTi[:3, 0])
+    start = g.state()
+
+    def zz(T, views=()) -> float:
+        g.restore(start)
+        g._normals = list(views)
+        _, C, k = g.predicted_errors(T, wTi, 10.0, False)
+        return float(C[k, 2, 2])
+
+    T0 = g.T_registration
+    base = zz(T0)
+    sideways = make_transform(np.eye(3), 1.5 * n) @ T0
+    assert zz(sideways) == pytest.approx(base + 1.5**2, abs=0.02)
+    assert zz(make_transform(np.eye(3), 1.5 * u) @ T0) == pytest.approx(base, abs=0.02)
+    seen = [(5.0, u.copy(), sideways)]  # a transverse frame (normal along u) drew the moved estimate
+    assert zz(sideways, seen) == pytest.approx(base, abs=0.02)

@@ -36,7 +36,9 @@ that one of them is wrong by about that much: ``in_plane_step_share`` of the ste
 in-plane error as one more standard deviation per axis. (Measured on the safety matrix's shown
 frames: after a step of 1-2 mm the in-plane error was 0.83 mm rms, against 0.25 mm after steps
 under 0.25 mm.) The bound is the 95 %
-quantile of the error's length under that Gaussian (:func:`quantile_norm`, from fixed normal
+quantile of the error's length under that Gaussian (the caller adds, out of the plane, the drift
+carried on unseen, the drawn estimate's jitter and its unconfirmed move along the normal:
+:meth:`lpguide.pipeline.DynamicGuidance.predicted_errors`) (:func:`quantile_norm`, from fixed normal
 samples). Settings: :class:`lpguide.config.ErrorModel`.
 """
 
