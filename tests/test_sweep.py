@@ -78,6 +78,7 @@ def test_shipped_sweeps_expand():
     """The sweep files in sweeps/ are valid; noise_gain_depth has the 81 runs the README promises."""
     assert len(load_sweep(REPO / "sweeps" / "noise_gain_depth.yaml").runs) == 81
     assert len(load_sweep(REPO / "sweeps" / "smoke.yaml").runs) == 2
+    assert len(load_sweep(REPO / "sweeps" / "thesis-realistic.yaml").runs) == 10  # the sim-to-real check
     safety = load_sweep(REPO / "sweeps" / "safety.yaml")
     assert len(safety.runs) == 3 * len(safety.cases)
     from sim.faults import TRACKING_FAULTS  # the matrix holds every tracking fault
