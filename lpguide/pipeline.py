@@ -494,9 +494,10 @@ class DynamicGuidance:
         # assumed to go on unseen along this frame's normal for as long as no frame's plane has
         # contained it (the registration sweep's did)
         n_now = wTi[:3, 2] / np.linalg.norm(wTi[:3, 2])
+        # the earlier frames whose plane held this frame's normal (saw that direction)
+        saw = [(t, T) for t, n, T in self._normals if abs(float(n @ n_now)) < 0.5]
         if self.t_registration is not None and t_s > self.t_registration:
-            seen = [t for t, n, _ in self._normals if abs(float(n @ n_now)) < 0.5]
-            unseen_s = t_s - max(seen + [self.t_registration])
+            unseen_s = t_s - max([t for t, _ in saw] + [self.t_registration])
             C[:, 2, 2] += (self.drift_speed(t_s, n_now) * unseen_s) ** 2
         # the estimate's own move along this frame's normal since a frame (or the registration's
         # sweep) last saw that direction: the frames since inferred it from what they saw in
@@ -506,8 +507,7 @@ class DynamicGuidance:
         # deviation along the normal)
         share = self.config.error_model.unseen_move_share
         if share > 0:
-            anchors = [T for _, n, T in self._normals if abs(float(n @ n_now)) < 0.5]
-            T_anchor = anchors[-1] if anchors else self.T_registration
+            T_anchor = saw[-1][1] if saw else self.T_registration
             along = (apply(T_frame, self.targets) - apply(T_anchor, self.targets)) @ n_now
             C[:, 2, 2] += (share * along) ** 2
         # (the maintained estimate, which a frame seeing that direction has placed along it; not

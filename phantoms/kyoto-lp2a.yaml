@@ -10,7 +10,8 @@
 # the lordotic curve, rotated to follow its tangent.
 description: "Procedural L1-L5 + S1 of a Kyoto Kagaku Lumbar Puncture Simulator IIA-like phantom."
 seed: null                       # null = the nominal model exactly; an integer draws `variation`
-vertebrae: visible-human         # the vertebra shapes: visible-human = the real Visible Human L1-L5 and
+vertebrae: auto                  # the vertebra shapes: auto = visible-human when ../shared/data has them,
+                                 # else procedural (said on stderr); visible-human = the real Visible Human L1-L5 and
                                  # sacrum (../shared/data/lumbar-visible-human), scaled to the body and
                                  # spinous dimensions below (one scale per axis), bent to the lordosis,
                                  # scoliosis and discs below, joints carved 1.5 mm apart

@@ -6,7 +6,7 @@ phantom:
   seed: null  # anatomical variation seed (kyoto-lp2a); null = nominal
   skin_depth_mm: 20.0  # skin to spinous tips (15-30 normal habitus, 50-80 obese)
   scoliosis_cobb_deg: 0.0  # lateral curve of the kyoto-lp2a spine, deg
-  vertebrae: visible-human  # kyoto-lp2a's vertebra shapes: procedural (boxes, cones and extruded outlines) or visible-human (the real Visible Human L1-L5 and sacrum of ../shared/data, scaled to its dimensions and bent to its lordosis, scoliosis and discs; sim/phantom/kyoto_real.py)
+  vertebrae: auto  # kyoto-lp2a's vertebra shapes: procedural (boxes, cones and extruded outlines), visible-human (the real Visible Human L1-L5 and sacrum of ../shared/data, scaled to its dimensions and bent to its lordosis, scoliosis and discs; sim/phantom/kyoto_real.py) or auto (visible-human when the shared data folder has them, else procedural, said on stderr; the dataset's phantom/phantom.json records which)
   levels: null  # level names of a mesh file's parts, cranial first
 placement:
   translation_mm: [0.0, 0.0, 900.0]  # world position of the mri origin, mm

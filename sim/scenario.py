@@ -58,11 +58,13 @@ SPEC: dict[str, Key] = {
     "phantom.seed": Key(None, int, "anatomical variation seed (kyoto-lp2a); null = nominal", lo=0, nullable=True),
     "phantom.skin_depth_mm": Key(20.0, NUM, "skin to spinous tips (15-30 normal habitus, 50-80 obese)", lo=3, hi=120),
     "phantom.scoliosis_cobb_deg": Key(0.0, NUM, "lateral curve of the kyoto-lp2a spine, deg", lo=-40, hi=40),
-    "phantom.vertebrae": Key("visible-human", str,
-                             "kyoto-lp2a's vertebra shapes: procedural (boxes, cones and extruded outlines) or "
+    "phantom.vertebrae": Key("auto", str,
+                             "kyoto-lp2a's vertebra shapes: procedural (boxes, cones and extruded outlines), "
                              "visible-human (the real Visible Human L1-L5 and sacrum of ../shared/data, scaled to "
-                             "its dimensions and bent to its lordosis, scoliosis and discs; sim/phantom/kyoto_real.py)",
-                             choices=("procedural", "visible-human")),
+                             "its dimensions and bent to its lordosis, scoliosis and discs; sim/phantom/kyoto_real.py) "
+                             "or auto (visible-human when the shared data folder has them, else procedural, said "
+                             "on stderr; the dataset's phantom/phantom.json records which)",
+                             choices=("auto", "procedural", "visible-human")),
     "phantom.levels": Key(None, list, "level names of a mesh file's parts, cranial first", nullable=True),
     # placement: world_T_mri at t = 0
     # default: the phantom lies prone on a table, its back (mri +y) up (Vicon world +z), 900 mm up

@@ -109,3 +109,22 @@ def test_kyoto_seeded_variations_stay_valid(seed):
     p = build_phantom("kyoto-lp2a", seed=seed, overrides={"mesh": {"voxel_mm": 1.0}})
     check_phantom(p, ["L1", "L2", "L3", "L4", "L5", "S1"])
     assert len(p.landmarks.interspinous_targets) == 5
+
+
+def test_kyoto_vertebrae_auto_falls_back_to_procedural_without_the_shared_data(tmp_path, monkeypatch, capsys):
+    """``vertebrae: auto`` (the default) builds the real shapes when the shared data has them and
+    says so in one line on stderr when it builds the procedural ones instead; an unknown choice
+    is a one-line usage error."""
+    from lpguide.errors import UsageError
+    from sim.phantom.library import kyoto_vertebrae
+
+    monkeypatch.setenv("LPGUIDE_SHARED_DATA", str(tmp_path / "nowhere"))
+    assert kyoto_vertebrae("auto") == "procedural"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Visible Human vertebrae are not in" in err[0] and "procedural" in err[0]
+    assert kyoto_vertebrae("procedural") == "procedural" and kyoto_vertebrae("visible-human") == "visible-human"
+    (tmp_path / "data" / "lumbar-visible-human").mkdir(parents=True)
+    monkeypatch.setenv("LPGUIDE_SHARED_DATA", str(tmp_path / "data"))
+    assert kyoto_vertebrae("auto") == "visible-human" and capsys.readouterr().err == ""
+    with pytest.raises(UsageError, match="vertebrae 'boxes' is not one of auto, procedural, visible-human"):
+        kyoto_vertebrae("boxes")

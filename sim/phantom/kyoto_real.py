@@ -28,6 +28,7 @@ import trimesh
 
 from lpguide.anatomy import estimate_canal, spinous_tip
 from lpguide.geometry.raycast import MeshScene
+from lpguide.geometry.transforms import make_transform
 from sim.phantom.kyoto import LEVELS, LUMBAR, _resolve
 
 __all__ = ["build_kyoto_real_bones", "vertebra_frame"]
@@ -126,8 +127,7 @@ def _frames(bones: dict[str, trimesh.Trimesh]) -> list[dict]:
 
 
 def _rotate_about(parts: list[trimesh.Trimesh], idx: range, R: np.ndarray, about: np.ndarray) -> None:
-    M = np.eye(4)
-    M[:3, :3], M[:3, 3] = R, about - R @ about
+    M = make_transform(R, about - R @ about)
     for j in idx:
         parts[j].apply_transform(M)
 

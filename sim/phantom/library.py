@@ -5,7 +5,8 @@ Names (each with a parameter file ``phantoms/NAME.yaml``):
 - ``kyoto-lp2a``: a Kyoto Kagaku Lumbar Puncture Simulator IIA-like phantom: its layout and
   dimensions from ``phantoms/kyoto-lp2a.yaml``, its vertebrae either procedural
   (:mod:`sim.phantom.kyoto`) or the real Visible Human shapes fitted to it
-  (``vertebrae: visible-human``, :mod:`sim.phantom.kyoto_real`).
+  (``vertebrae: visible-human``, :mod:`sim.phantom.kyoto_real`; ``auto``, the default: those when
+  the shared data folder has them, else the procedural ones).
 - ``visible-human``: real L1-L5 + sacrum meshes (Visible Human male, ../shared/data).
 - ``ssm-mean``: real mean L2-L5 shape of a statistical shape model from 87 patients' CT.
 - ``totalseg-ct``: L1-L5 + S1 of a real patient CT, from its automatic vertebra label map.
@@ -18,6 +19,7 @@ All of them get the same soft-tissue block, skin, dural sac and landmarks (:mod:
 from __future__ import annotations
 
 import copy
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +152,26 @@ def _deep_update(base: dict, over: dict) -> dict:
     return out
 
 
+#: kyoto-lp2a's vertebra shapes (``vertebrae`` in its parameter file, ``phantom.vertebrae``).
+KYOTO_VERTEBRAE = ("auto", "procedural", "visible-human")
+
+
+def kyoto_vertebrae(choice: str) -> str:
+    """The vertebra shapes kyoto-lp2a is built with: ``auto`` is the real Visible Human meshes
+    when they are in the shared data folder, else the procedural ones (said on stderr; the
+    phantom's ``phantom.json`` records which); ``visible-human`` insists on the real meshes."""
+    if choice not in KYOTO_VERTEBRAE:
+        raise UsageError(f"phantom kyoto-lp2a: vertebrae '{choice}' is not one of {', '.join(KYOTO_VERTEBRAE)}")
+    if choice != "auto":
+        return choice
+    folder = shared_data_dir() / load_params("visible-human").get("source", "lumbar-visible-human")
+    if folder.is_dir():
+        return "visible-human"
+    print(f"kyoto-lp2a: the Visible Human vertebrae are not in {folder} (set LPGUIDE_SHARED_DATA to "
+          "the shared data folder): building the procedural vertebrae", file=sys.stderr, flush=True)
+    return "procedural"
+
+
 def build_phantom(name: str, seed: int | None = None, overrides: dict | None = None,
                   levels: list[str] | None = None) -> Phantom:
     """Build a phantom by name or mesh path; ``overrides`` deep-update its parameter file.
@@ -166,14 +188,14 @@ def build_phantom(name: str, seed: int | None = None, overrides: dict | None = N
         tissue = TissueParams.from_dict(params.get("tissue"))
     except (TypeError, ValueError) as err:
         raise UsageError(f"phantom '{name}': {err}") from None
-    if name == "kyoto-lp2a" and params.get("vertebrae", "visible-human") == "visible-human":
+    if name == "kyoto-lp2a":
+        params = dict(params, vertebrae=kyoto_vertebrae(params.get("vertebrae", "auto")))
+    if name == "kyoto-lp2a" and params["vertebrae"] == "visible-human":
         from sim.phantom.kyoto_real import build_kyoto_real_bones
 
         bones, fit = build_kyoto_real_bones(params, seed=seed)
         params = dict(params, vertebrae_fit=fit)
     elif name == "kyoto-lp2a":
-        if params.get("vertebrae") != "procedural":
-            raise UsageError(f"phantom kyoto-lp2a: vertebrae '{params['vertebrae']}' is not one of procedural, visible-human")
         from sim.phantom.kyoto import build_kyoto_bones
 
         bones = build_kyoto_bones(params, seed=seed)
