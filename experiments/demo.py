@@ -12,8 +12,6 @@ import resource
 import time
 from pathlib import Path
 
-import trimesh
-
 from lpguide.paths import SCENARIOS_DIR
 
 
@@ -43,8 +41,8 @@ ROWS = [
     ("edge_error_mm_mean", "bone edge error vs true surface, mean", "mm"),
     ("edge_recall", "bone edge recall", ""),
     ("edge_precision", "bone edge precision", ""),
-    ("surface_assd_mm", "segmented MRI bone vs true bone, mean surface distance", "mm"),
-    ("surface_p95_mm", "segmented MRI bone vs true bone, 95th percentile", "mm"),
+    ("mri_surface_assd_mm", "segmented MRI bone vs true bone, mean surface distance", "mm"),
+    ("mri_surface_p95_mm", "segmented MRI bone vs true bone, 95th percentile", "mm"),
     ("frame_ms_p50", "time per dynamic frame, median", "ms"),
     ("frame_ms_p95", "time per dynamic frame, 95th percentile", "ms"),
     ("total_s", "demo wall time", "s"),
@@ -54,24 +52,19 @@ ROWS = [
 
 def run_demo(out: Path, scenario: Path | None = None) -> dict:
     """Run the demo into ``out`` (one unit, :func:`experiments.run.run_scenario`); returns the
-    metrics, with the segmented MRI bone's surface error, the wall time and the peak memory."""
+    metrics (the segmented MRI bone's surface error among them), with the wall time and the peak
+    memory."""
     from experiments.run import run_scenario
-    from lpguide.evaluation.truth import read_truth
-    from lpguide.geometry.surface_distance import surface_distances
 
     t0 = time.perf_counter()
     scenario = scenario or SCENARIOS_DIR / "default.yaml"
 
-    def surface_and_cost(run: Path) -> dict:
-        """The segmented MRI bone against the phantom's true bone; wall time and memory so far."""
-        est = trimesh.load(run / "results" / "mri_bone.stl", force="mesh")
-        truth = trimesh.load(read_truth(run / "dataset").mri_bone_mesh_path, force="mesh")
-        d = surface_distances(est, truth)
-        return {"surface_assd_mm": round(d["assd_mm"], 4), "surface_p95_mm": round(d["p95_mm"], 4),
-                "total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)}
+    def cost(run: Path) -> dict:
+        """Wall time and memory so far."""
+        return {"total_s": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1)}
 
     # one unit: out/ holds this demo's dataset, results, metrics and report, or the previous ones
-    return run_scenario(scenario, out, extra_metrics=surface_and_cost)
+    return run_scenario(scenario, out, extra_metrics=cost)
 
 
 def format_summary(metrics: dict, scenario_name: str, out: Path) -> str:

@@ -150,9 +150,11 @@ def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Lan
     t0 = time.perf_counter()
     vol = read_dicom_series(series)
     thr = bone_threshold_auto(vol)
-    mesh = bone_surface_mesh(vol, threshold=thr)
+    stats: dict = {}
+    mesh = bone_surface_mesh(vol, threshold=thr, stats=stats)  # its contrast measured
     skin = skin_surface_mesh(vol)
-    info = {"threshold": thr, "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
+    info = {"threshold": thr, "contrast": stats["contrast"],
+            "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
     return mesh, skin, landmarks, info
 
 

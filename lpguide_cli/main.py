@@ -78,10 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
     mris = mri.add_subparsers(dest="mri_command", metavar="SUBCOMMAND", required=True)
     s = mris.add_parser("segment", help="segment bone in a DICOM series into bone.stl and bone.pcd",
                         description="Load a DICOM series, threshold bone (automatic unless --threshold), remove "
-                                    "islands, marching cubes -> bone.stl (LPS mm), point cloud with normals -> bone.pcd.")
+                                    "islands, marching cubes -> bone.stl (LPS mm), point cloud with normals -> bone.pcd. "
+                                    "The bone's contrast is measured (--contrast auto): bright to its surface (CT, "
+                                    "an ideal MRI) or bright marrow in a dark cortical shell (a T1-weighted MRI), "
+                                    "whose outer boundary is then the surface.")
     s.add_argument("dicom_dir", type=Path, help="folder holding one DICOM series")
     s.add_argument("--out", required=True, type=Path, help="output folder (replaced only on success)")
     s.add_argument("--threshold", type=_positive_float, default=None, help="bone intensity threshold (default: automatic)")
+    s.add_argument("--contrast", choices=("auto", "bright", "cortex"), default="auto",
+                   help="where the bone surface is: auto (measured, the default), bright (the iso-surface at "
+                        "the threshold) or cortex (the outer boundary of the dark shell around the marrow)")
 
     sm = sub.add_parser("simulate", help="simulate a scenario into a dataset (the twin through the real recorder)",
                         description="Simulate SCENARIO (YAML; see scenarios/ and 'lpguide scenario defaults') into "
@@ -220,9 +226,11 @@ def cmd_phantom_build(args: argparse.Namespace) -> int:
 def cmd_mri_segment(args: argparse.Namespace) -> int:
     from lpguide.mri.segment import segment_dicom_to_files
 
-    info = segment_dicom_to_files(args.dicom_dir, args.out, threshold=args.threshold, progress=True)
+    info = segment_dicom_to_files(args.dicom_dir, args.out, threshold=args.threshold, progress=True,
+                                  contrast=args.contrast)
     print(f"bone surface written to {args.out}/bone.stl and {args.out}/bone.pcd "
-          f"(threshold {info['threshold']:.1f}, {info.get('threshold_source', '')})")
+          f"(threshold {info['threshold']:.1f}, {info.get('threshold_source', '')}; "
+          f"contrast {info['contrast']})")
     return 0
 
 

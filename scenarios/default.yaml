@@ -15,8 +15,10 @@ placement:
   random_rotation_deg: 0.0  # extra seeded random rotation up to this, deg
 mri:
   voxel_mm: [0.293, 0.293, 1.0]  # MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)
-  noise_sigma: 20.0  # Rician noise sigma (soft tissue reads 600, bone 1200)
+  noise_sigma: 20.0  # Rician noise sigma (soft tissue reads 600; bone 1200, or marrow 1250 with appearance t1)
   bias_field: 0.1  # bias field amplitude (fraction, +-)
+  appearance: ideal  # ideal (bone bright up to its surface) or t1 (as a patient's T1-weighted spin echo: bright fatty marrow in a dark cortical shell, CSF below muscle, each voxel's own partial volume; sim/mri.py)
+  cortex_mm: 1.0  # thickness of the dark cortical shell with appearance t1, mm (lumbar laminae and spinous processes about 1, the vertebral body's shell 0.2-0.5)
   landmark_error_mm: 0.0  # error of each planning landmark the clinician marks on the MRI (spinous tips, alignment centres, interspinous targets): RMS over the three axes of a seeded Gaussian draw, mm; the truth keeps the true ones (manual landmarks on MR: about 2 mm)
 ultrasound:
   depth_in: 5  # console depth setting, inches (thesis: 5)

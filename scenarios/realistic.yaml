@@ -6,8 +6,10 @@
 #   at 1580 m/s (Duck 1990), every echo shown at the depth its travel time gives;
 # - the planning landmarks (spinous tips, alignment centres, interspinous targets) marked on the
 #   MRI with 2 mm RMS error; the truth keeps the true ones;
-# - each landmark capture taken with the probe 4 mm off its landmark, in its own direction.
-# Not in it yet: a realistic MRI appearance (cortical bone dark, partial volume), probe pressure,
+# - each landmark capture taken with the probe 4 mm off its landmark, in its own direction;
+# - a T1-weighted MRI (mri.appearance t1): bright fatty marrow in a dark 1 mm cortical shell, each
+#   voxel's own partial volume, so that the segmentation must find the cortex's outer boundary.
+# Not in it yet: probe pressure,
 # and a B-mode appearance fitted to real ultrasound (the fitted one, plus-fit, hides the bone:
 # README, "Edge detectors on real frames"). The posture change between the MRI and the puncture
 # is scenarios/posture-flexion.yaml.
@@ -20,5 +22,6 @@ ultrasound:
   tissue_sound_speed_m_s: 1580.0
 mri:
   landmark_error_mm: 2.0
+  appearance: t1
 protocol:
   landmark_capture_offset_mm: 4.0

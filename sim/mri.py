@@ -59,7 +59,7 @@ import trimesh
 from lpguide.errors import InputError, UsageError
 from lpguide.io_utils import atomic_output_dir, to_jsonable
 from lpguide.mri.dicom_io import write_dicom_series
-from sim.mri_params import MRIParams
+from sim.mri_params import APPEARANCES, DEFAULT_CORTEX_MM, MRIParams
 from sim.phantom.model import Phantom
 
 __all__ = [
@@ -81,6 +81,18 @@ DEFAULT_INTENSITIES: dict[str, float] = {
     "csf": 200.0,
     "soft_tissue": 600.0,
     "bone": 1200.0,
+}
+
+#: ``appearance: t1``: a T1-weighted spin echo's typical relative signal, scaled so that muscle
+#: (the soft tissue) reads the ideal model's 600. Fatty marrow about twice muscle (adult lumbar
+#: marrow is about half fat), CSF well below muscle, cortical bone a signal void (its T2* is well
+#: under a millisecond, so it returns nothing at a clinical echo time); air 0.
+T1_INTENSITIES: dict[str, float] = {
+    "air": 0.0,
+    "csf": 250.0,
+    "soft_tissue": 600.0,
+    "cortex": 40.0,
+    "marrow": 1250.0,
 }
 
 _ORIENTATIONS = {
@@ -335,8 +347,12 @@ def _normalise_params(
     ramp_mm: float = 2.0,
     intensities: dict | None = None,
     exact_skin: bool = True,
+    appearance: str = "ideal",
+    cortex_mm: float = DEFAULT_CORTEX_MM,
 ) -> dict:
-    ints = dict(DEFAULT_INTENSITIES)
+    if appearance not in APPEARANCES:
+        raise UsageError(f"mri appearance {appearance!r}: choose one of {list(APPEARANCES)}")
+    ints = dict(DEFAULT_INTENSITIES if appearance == "ideal" else T1_INTENSITIES)
     ints.update(intensities or {})
     if isinstance(orientation, str) or orientation is None:
         orient = orientation
@@ -353,6 +369,8 @@ def _normalise_params(
         "ramp_mm": float(ramp_mm),
         "intensities": {k: float(v) for k, v in sorted(ints.items())},
         "exact_skin": bool(exact_skin),
+        # (only when not the ideal model, so that the ideal series' cache keys stay as they were)
+        **({"appearance": appearance, "cortex_mm": float(cortex_mm)} if appearance != "ideal" else {}),
     }
 
 
@@ -370,6 +388,8 @@ def synthesize_mri(
     ramp_mm: float = 2.0,
     intensities: dict | None = None,
     exact_skin: bool = True,
+    appearance: str = "ideal",
+    cortex_mm: float = DEFAULT_CORTEX_MM,
     progress: bool = True,
 ) -> Path:
     """Write a synthetic T1-weighted MRI of ``phantom`` as a DICOM series (see the module doc).
@@ -388,8 +408,14 @@ def synthesize_mri(
         ``"coronal"``, ``"sagittal"``, or a right-handed orthonormal 3x3 matrix whose columns are
         the LPS directions of i, j, k (oblique).
     fov_box : optional (2, 3) LPS box (mm) to image instead of the whole tissue block.
-    ramp_mm : width w of the partial-volume ramp (mm); keep >= 2 x the largest voxel size.
-    intensities : overrides of :data:`DEFAULT_INTENSITIES` (keys air, csf, soft_tissue, bone).
+    ramp_mm : width w of the partial-volume ramp (mm); keep >= 2 x the largest voxel size. With
+        ``appearance: t1`` it is the skin's and the dural sac's only; the bone's partial volume
+        is the voxel's own (see the module doc).
+    intensities : overrides of :data:`DEFAULT_INTENSITIES` (keys air, csf, soft_tissue, bone), or
+        with ``appearance: t1`` of :data:`T1_INTENSITIES` (air, csf, soft_tissue, cortex, marrow).
+    appearance : ``"ideal"`` (bright bone, the module doc's first model) or ``"t1"`` (a dark
+        cortical shell over bright marrow, the voxel's own partial volume).
+    cortex_mm : the cortical shell's thickness with ``appearance: t1``, mm.
     exact_skin : if False, the tissue/air (skin) distances are exact only on the ~1.2 mm in-plane
         lattice and bilinearly interpolated to the voxels: about 1/3 faster on large phantoms,
         error ~0.01 mm mean, up to ~0.4 mm at sharp edges of the block. Bones and the dural sac
@@ -401,13 +427,15 @@ def synthesize_mri(
     Path of the DICOM series folder (``out_dir / "dicom"``); ``mri.json`` is its sibling.
     """
     params = _normalise_params(spacing, noise_sigma, bias_field, seed, margin_mm, orientation,
-                               fov_box, ramp_mm, intensities, exact_skin)
+                               fov_box, ramp_mm, intensities, exact_skin, appearance, cortex_mm)
     ints = params["intensities"]
     w = params["ramp_mm"]
     if w <= 0:
         raise UsageError(f"ramp_mm must be positive, got {ramp_mm}")
     if noise_sigma < 0:
         raise UsageError(f"noise_sigma must be >= 0, got {noise_sigma}")
+    if not cortex_mm > 0:
+        raise UsageError(f"cortex_mm must be positive, got {cortex_mm}")
     _check_watertight(phantom.name, "tissue", phantom.tissue)
     _check_watertight(phantom.name, "dural_sac", phantom.dural_sac)
     if not phantom.bones:
@@ -419,13 +447,14 @@ def synthesize_mri(
     mri_T_voxel, shape = mri_geometry(phantom, spacing=spacing, margin_mm=margin_mm,
                                       orientation=orientation, fov_box=fov_box)
     coef = _bias_coefficients(seed)
+    t1 = appearance == "t1"
     slices = _Slices(phantom, mri_T_voxel, shape, spacing, ints, w, bias_field, coef, noise_sigma,
-                     seed, exact_skin)
-    window_lo, window_hi = ints["air"], ints["bone"] * (1 + abs(bias_field))
+                     seed, exact_skin, cortex_mm if t1 else None)
+    window_lo, window_hi = ints["air"], max(v for v in ints.values()) * (1 + abs(bias_field))
     with atomic_output_dir(Path(out_dir), "mri-cache") as tmp:
         files = write_dicom_series(
             tmp / "dicom", iter(slices), mri_T_voxel,
-            series_description=f"T1 synthetic MRI ({phantom.name})",
+            series_description=f"T1 synthetic MRI ({phantom.name}{', t1 appearance' if t1 else ''})",
             n_slices=shape[2], uid_seed=f"lpguide-mri:{phantom.name}:{seed}:{_key(phantom, params)}",
             window=((window_lo + window_hi) / 2.0, window_hi - window_lo),
             patient_name=f"Twin^{phantom.name}", patient_id=f"TWIN-{phantom.name}"[:64],
@@ -445,8 +474,10 @@ class _Slices:
 
     def __init__(self, phantom: Phantom, mri_T_voxel: np.ndarray, shape: tuple[int, int, int],
                  spacing, ints: dict, w: float, bias_field: float, coef: np.ndarray,
-                 noise_sigma: float, seed: int, exact_skin: bool):
+                 noise_sigma: float, seed: int, exact_skin: bool, cortex_mm: float | None = None):
         self.shape = shape
+        self.h = tuple(float(x) for x in spacing)
+        self.cortex = None if cortex_mm is None else np.float32(cortex_mm)
         ni, nj, _ = shape
         self.strides = _strides(float(min(spacing[0], spacing[1])))
         self.tissue = _NarrowBandSDF(phantom.tissue, mri_T_voxel)
@@ -454,8 +485,11 @@ class _Slices:
         self.bones = [_NarrowBandSDF(phantom.bones[lab], mri_T_voxel) for lab in phantom.levels]
         self.coef32 = coef.astype(np.float32)
         self.rng = np.random.default_rng([seed, 2])
-        self.air, self.csf, self.soft, self.bone = (np.float32(ints[k]) for k in
-                                                    ("air", "csf", "soft_tissue", "bone"))
+        self.air, self.csf, self.soft = (np.float32(ints[k]) for k in ("air", "csf", "soft_tissue"))
+        if self.cortex is None:
+            self.bone = np.float32(ints["bone"])
+        else:
+            self.cortex_level, self.marrow = np.float32(ints["cortex"]), np.float32(ints["marrow"])
         self.sigma = np.float32(noise_sigma)
         self.w, self.half, self.bias_field, self.exact_skin = w, w / 2.0, bias_field, exact_skin
         self.uu = (2.0 * np.arange(ni) / max(ni - 1, 1) - 1.0).astype(np.float32)[None, :]
@@ -490,6 +524,8 @@ class _Slices:
         fc = _ramp(vc, w)
         # bones: exact out to w (not w/2) where CSF is present, for the soft-tissue sleeve
         band_b = np.where(fc > 0, np.float32(w), np.float32(half))
+        if self.cortex is not None:  # and inside, through the cortex and the voxel's partial volume
+            band_b = np.maximum(band_b, self.cortex + np.float32(0.5 * sum(self.h)) + np.float32(0.1))
         vb = np.full((nj, ni), big, np.float32)
         for b in self.bones:
             self._paste(vb, b.slice_values(k, (nj, ni), band_b, self.strides), True)
@@ -500,10 +536,16 @@ class _Slices:
         ni, nj, nk = self.shape
         w, half = self.w, self.half
         ft = _ramp(vt, w)
-        fb = _ramp(vb, w)
         g = np.clip((vb - np.float32(half)) / np.float32(half), 0.0, 1.0)
         sig = self.soft + g * fc * (self.csf - self.soft)
-        sig += fb * (self.bone - sig)
+        if self.cortex is None:
+            fb = _ramp(vb, w)
+            sig += fb * (self.bone - sig)
+        else:  # the cortical shell over the marrow, each with the voxel's own partial volume
+            wv = self._voxel_ramp(vb)
+            f_out = _ramp(vb, wv)
+            f_in = _ramp(vb + self.cortex, wv)
+            sig = sig * (1 - f_out) + self.cortex_level * (f_out - f_in) + self.marrow * f_in
         sig = self.air + ft * (sig - self.air)
         if self.bias_field:
             wk = np.float32(2.0 * k / max(nk - 1, 1) - 1.0)
@@ -513,6 +555,22 @@ class _Slices:
             n2 = self.rng.standard_normal((nj, ni), dtype=np.float32)
             sig = np.sqrt((sig + self.sigma * n1) ** 2 + (self.sigma * n2) ** 2)
         return sig
+
+    def _voxel_ramp(self, vb: np.ndarray) -> np.ndarray:
+        """Per voxel, the width (mm) over which a plane surface with the bone's local normal
+        crosses the voxel: ``hi |n_i| + hj |n_j| + hk |n_k|``, ``n`` the distance's gradient (its
+        in-plane part by finite differences on the slice; ``|n_k| = sqrt(1 - n_i^2 - n_j^2)``). A
+        ramp of that width is the voxel's partial volume of the plane (exact when one axis
+        dominates): 1 mm wide across a surface facing the slices, 0.3 mm across one along them.
+        Where the distance is not exact (beyond the narrow band) the width is not used."""
+        hi_, hj, hk = self.h
+        near = np.abs(vb) < 50.0  # outside the band the stored values are far away: a flat field
+        v = np.where(near, vb, np.float32(50.0))
+        gj, gi = np.gradient(v, np.float32(hj), np.float32(hi_))
+        gi, gj = np.clip(np.abs(gi), 0, 1), np.clip(np.abs(gj), 0, 1)
+        gk = np.sqrt(np.clip(1.0 - gi * gi - gj * gj, 0.0, 1.0))
+        return (np.float32(hi_) * gi + np.float32(hj) * gj + np.float32(hk) * gk
+                ).astype(np.float32) + np.float32(1e-3)
 
     def __iter__(self) -> Iterator[np.ndarray]:
         for k in range(self.shape[2]):
@@ -524,6 +582,27 @@ class _Slices:
             self.timing["distance_s"] += tb - ta
             self.timing["compose_s"] += tc - tb
             yield sig
+
+
+def _intensity_model(params: dict, ints: dict, w: float) -> dict:
+    """``mri.json``'s description of the intensity model in use."""
+    common = {"classes": ints, "soft_tissue_sleeve_mm": w / 2.0}
+    if params.get("appearance", "ideal") == "ideal":
+        return {**common, "appearance": "ideal",
+                "bone_surface_level": (ints["soft_tissue"] + ints["bone"]) / 2.0,
+                "partial_volume": "linear ramp of exact signed distance, f = clip(1/2 - d/w, 0, 1)",
+                "ramp_mm": w,
+                "composition": "I = air + f_tissue*(I_in - air); I_in = soft + g*f_csf*(csf - soft); "
+                               "I_in += f_bone*(bone - I_in); g = clip((d_bone - w/2)/(w/2), 0, 1)"}
+    return {**common, "appearance": "t1", "cortex_mm": params["cortex_mm"],
+            "bone_surface_level": (ints["soft_tissue"] + ints["cortex"]) / 2.0,
+            "partial_volume": "bone: linear ramp of exact signed distance over the voxel's own width "
+                              "along the surface normal, w_v = hi|n_i| + hj|n_j| + hk|n_k|; skin and "
+                              "dural sac: ramp of width ramp_mm",
+            "ramp_mm": w,
+            "composition": "I_in = soft + g*f_csf*(csf - soft); I_in = I_in*(1 - f_out) + "
+                           "cortex*(f_out - f_in) + marrow*f_in, f_out = ramp(d_bone, w_v), "
+                           "f_in = ramp(d_bone + cortex_mm, w_v); I = air + f_tissue*(I_in - air)"}
 
 
 def _mri_info(phantom: Phantom, params: dict, ints: dict, w: float, mri_T_voxel: np.ndarray,
@@ -541,15 +620,7 @@ def _mri_info(phantom: Phantom, params: dict, ints: dict, w: float, mri_T_voxel:
         "n_files": n_files,
         "mri_T_voxel": mri_T_voxel.tolist(),
         "shape_ijk": list(shape),
-        "intensity_model": {
-            "classes": ints,
-            "bone_surface_level": (ints["soft_tissue"] + ints["bone"]) / 2.0,
-            "partial_volume": "linear ramp of exact signed distance, f = clip(1/2 - d/w, 0, 1)",
-            "ramp_mm": w,
-            "soft_tissue_sleeve_mm": w / 2.0,
-            "composition": "I = air + f_tissue*(I_in - air); I_in = soft + g*f_csf*(csf - soft); "
-                           "I_in += f_bone*(bone - I_in); g = clip((d_bone - w/2)/(w/2), 0, 1)",
-        },
+        "intensity_model": _intensity_model(params, ints, w),
         "bias_field": {
             "model": "1 + amplitude * p(u, v, w), p quadratic in normalised grid coords "
                      "u = 2i/(ni-1)-1, v = 2j/(nj-1)-1, w = 2k/(nk-1)-1; max |p| = 1 on the cube",

@@ -5,10 +5,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["MRIParams", "THESIS_VOXEL_MM"]
+__all__ = ["APPEARANCES", "DEFAULT_CORTEX_MM", "MRIParams", "THESIS_VOXEL_MM"]
 
 #: The seed thesis' MRI voxel size (i, j in-plane, k slice), mm.
 THESIS_VOXEL_MM = (0.293, 0.293, 1.0)
+
+
+#: The MRI appearances (``mri.appearance``): ``ideal``, bone bright to its surface (a ramp 2 mm
+#: wide: it segments to 0.05 mm); ``t1``, a T1-weighted image as of a patient, bright marrow in a
+#: dark cortical shell with the voxel's own partial volume (:mod:`sim.mri`).
+APPEARANCES = ("ideal", "t1")
+
+#: ``appearance: t1``: thickness of the cortical shell, mm. The laminae and spinous processes of a
+#: lumbar vertebra have a cortex of about 1 mm (the vertebral body's shell is thinner, 0.2-0.5 mm);
+#: a part thinner than twice this is cortex through and through.
+DEFAULT_CORTEX_MM = 1.0
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import yaml
 from lpguide.errors import InputError, UsageError
 from sim.faults import TRACKING_FAULTS
 from sim.motion import MotionParams
-from sim.mri_params import MRIParams
+from sim.mri_params import APPEARANCES, DEFAULT_CORTEX_MM, MRIParams
 from sim.tracking import TrackingParams
 from sim.ultrasound.appearance import appearance_names
 from sim.ultrasound.params import UltrasoundParams
@@ -77,8 +77,14 @@ SPEC: dict[str, Key] = {
     # mri
     "mri.voxel_mm": Key(list(_MRI.voxel_mm), list, "MRI voxel size i, j, k in mm (thesis: 0.293 x 0.293 x 1.0)", length=3,
                         item_lo=0.05, item_hi=10.0),
-    "mri.noise_sigma": Key(_MRI.noise_sigma, NUM, "Rician noise sigma (soft tissue reads 600, bone 1200)", lo=0, hi=400),
+    "mri.noise_sigma": Key(_MRI.noise_sigma, NUM, "Rician noise sigma (soft tissue reads 600; bone 1200, or marrow 1250 with appearance t1)", lo=0, hi=400),
     "mri.bias_field": Key(_MRI.bias_field, NUM, "bias field amplitude (fraction, +-)", lo=0, hi=0.5),
+    "mri.appearance": Key("ideal", str, "ideal (bone bright up to its surface) or t1 (as a patient's "
+                          "T1-weighted spin echo: bright fatty marrow in a dark cortical shell, CSF below "
+                          "muscle, each voxel's own partial volume; sim/mri.py)", choices=APPEARANCES),
+    "mri.cortex_mm": Key(DEFAULT_CORTEX_MM, NUM, "thickness of the dark cortical shell with appearance t1, mm "
+                         "(lumbar laminae and spinous processes about 1, the vertebral body's shell 0.2-0.5)",
+                         lo=0.1, hi=5.0),
     "mri.landmark_error_mm": Key(0.0, NUM, "error of each planning landmark the clinician marks on the MRI "
                                  "(spinous tips, alignment centres, interspinous targets): RMS over the three "
                                  "axes of a seeded Gaussian draw, mm; the truth keeps the true ones (manual "

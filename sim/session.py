@@ -303,7 +303,8 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
         timings = export_phantom(run.phantom, tmp / "phantom", voxel=scenario["mri"]["voxel_mm"],
                                  mri_seed=scenario["seed"],
                                  mri_params={"noise_sigma": scenario["mri"]["noise_sigma"],
-                                             "bias_field": scenario["mri"]["bias_field"]},
+                                             "bias_field": scenario["mri"]["bias_field"],
+                                             **_mri_appearance(scenario["mri"])},
                                  with_mri=with_mri)
         write_truth(tmp / "truth", run)
         move_truth_out_of_planning(tmp / "phantom", tmp / "truth")
@@ -318,6 +319,14 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
                    **timings, "total_s": round(time.perf_counter() - t0, 2)}
         (tmp / "truth" / "summary.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
     return summary
+
+
+def _mri_appearance(mri: dict) -> dict:
+    """The synthetic MRI's appearance parameters (none for the ideal one, whose cached series keep
+    their keys)."""
+    if mri["appearance"] == "ideal":
+        return {}
+    return {"appearance": mri["appearance"], "cortex_mm": float(mri["cortex_mm"])}
 
 
 #: What export_phantom writes that a clinician would not have: the true meshes, the phantom's

@@ -20,9 +20,10 @@ def test_metrics_keys(metrics):
               "tre_mm_median_after_local", "rotation_error_deg", "translation_error_mm", "edge_error_mm_mean",
               "edge_recall", "edge_precision", "frame_ms_p50", "frame_ms_p95", "registration_s",
               "n_frames_dynamic", "n_frames_registration", "overlay_dice_mean", "needle_target_error_mm",
-              "needle_bone_hits", "n_frames_withheld"]:
+              "needle_bone_hits", "n_frames_withheld", "mri_surface_assd_mm", "mri_surface_p95_mm"]:
         assert metrics[k] is not None, k
     assert metrics["n_frames_dynamic"] == 8
+    assert metrics["mri_surface_assd_mm"] < 0.3  # the ideal MRI segments to sub-voxel accuracy
 
 
 def test_registration_lands_near_truth(metrics):

@@ -10,6 +10,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from lpguide.errors import UsageError
 from lpguide.geometry.surface_distance import surface_distances
 from lpguide.landmarks import Landmarks
 from lpguide.mri.dicom_io import read_dicom_series
@@ -200,3 +201,77 @@ def test_surface_distances_of_concentric_spheres():
     assert d["assd_mm"] == pytest.approx(1.0, abs=0.02)
     assert d["hausdorff_mm"] == pytest.approx(1.0, abs=0.05) and d["p95_mm"] <= d["hausdorff_mm"]
     assert set(d) >= {"assd_mm", "p95_mm", "hausdorff_mm", "a_to_b_mean_mm", "b_to_a_mean_mm"}
+
+
+# -----------------------------------------------------------------------------------------------
+# the T1 appearance: bright marrow in a dark cortical shell
+
+
+@pytest.fixture(scope="module")
+def mri_t1(phantom, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mri") / "small-t1"
+    series = synthesize_mri(phantom, out, appearance="t1", progress=False)
+    return series, read_dicom_series(series), json.loads((out / "mri.json").read_text())
+
+
+def test_t1_mri_has_a_dark_cortex_over_bright_marrow(phantom, mri_t1):
+    """Inside the large bone: marrow about twice the soft tissue in its core, the cortex (0.5 mm
+    under the surface, facing along the slices' plane) darker than CSF; mri.json says so."""
+    _, vol, info = mri_t1
+    a = vol.array
+
+    def at(p, dj=3):
+        i, j, k = np.rint(vol.mri_to_voxel(p)).astype(int)
+        return float(np.median(a[k, j - dj:j + dj + 1, i - 1:i + 2]))
+
+    # L3: an ellipsoid at (0, -14, 0), radii (14, 9, 10): its surface along -y at y = -23
+    soft, marrow, cortex, csf = at([-25, -10, 10]), at([0, -14, 0]), at([0, -22.5, 0], dj=0), at([0, 2, 0])
+    assert marrow > 1.7 * soft and cortex < csf < 0.5 * soft, (soft, marrow, cortex, csf)
+    model = info["intensity_model"]
+    assert model["appearance"] == "t1" and model["cortex_mm"] == 1.0
+    assert model["classes"]["marrow"] > model["classes"]["soft_tissue"] > model["classes"]["cortex"]
+    assert info["params"]["appearance"] == "t1"
+
+
+def test_the_bone_contrast_is_measured(mri, mri_t1):
+    """The ideal MRI's bone is bright to its surface, the T1 one's marrow sits in a dark shell."""
+    found = {}
+    for name, (_, vol, _) in (("ideal", mri), ("t1", mri_t1)):
+        stats = {}
+        bone_surface_mesh(vol, stats=stats)
+        found[name] = (stats["contrast"], stats["contrast_measure"])
+    assert found["ideal"][0] == "bright" and found["ideal"][1] > 0.0, found
+    assert found["t1"][0] == "cortex" and found["t1"][1] < -0.5, found
+
+
+def test_t1_mri_segments_to_the_cortex_outer_surface(phantom, mri_t1):
+    """On the T1 MRI the cortex method finds the true surface (measured: ASSD 0.09 mm, p95 0.20 mm;
+    0.11 / 0.25 mm on kyoto-lp2a); the bright-bone iso-surface finds the marrow, a cortex inside,
+    and loses the small bones whose marrow is under the island size (measured: ASSD 2.3 mm)."""
+    _, vol, _ = mri_t1
+    truth = phantom.bone_mesh()
+    mesh = bone_surface_mesh(vol)
+    assert mesh.is_watertight and mesh.volume > 0
+    d = surface_distances(mesh, truth, n_samples=100_000)
+    assert d["assd_mm"] <= 0.2 and d["p95_mm"] <= 0.5, d
+    assert abs(mesh.volume - truth.volume) < 0.05 * truth.volume
+    naive = surface_distances(bone_surface_mesh(vol, contrast="bright"), truth, n_samples=100_000)
+    assert naive["assd_mm"] > 0.8, naive
+
+
+def test_segment_dicom_to_files_records_the_contrast(mri_t1, tmp_path):
+    """segment.json says which contrast was used and whether it was measured or asked for."""
+    series, _, _ = mri_t1
+    info = segment_dicom_to_files(series, tmp_path / "seg", progress=False)
+    assert info["contrast"] == "cortex" and info["contrast_source"] == "measured"
+    assert info["cortex_level"] < info["cortex_threshold"] < 600.0
+    forced = segment_dicom_to_files(series, tmp_path / "seg2", progress=False, contrast="bright")
+    assert forced["contrast"] == "bright" and forced["contrast_source"] == "override"
+    with pytest.raises(UsageError, match="bone contrast 'dark'"):
+        bone_surface_mesh(read_dicom_series(series), contrast="dark")
+
+
+def test_unknown_mri_appearance_is_refused(phantom, tmp_path):
+    with pytest.raises(UsageError, match="mri appearance 'pd'"):
+        synthesize_mri(phantom, tmp_path / "x", appearance="pd", progress=False)
+    assert not (tmp_path / "x").exists()

@@ -22,6 +22,7 @@ from lpguide.evaluation.safety import score_safety
 from lpguide.evaluation.truth import read_truth
 from lpguide.geometry.mesh_io import load_mesh
 from lpguide.geometry.raycast import MeshScene
+from lpguide.geometry.surface_distance import surface_distances
 from lpguide.geometry.transforms import apply, invert, transform_error
 from lpguide.imaging.scoring import edge_scores
 from lpguide.integrity.reference import probe_only
@@ -43,6 +44,10 @@ class Scores:
 
     metrics: dict
     per_frame: dict = field(default_factory=dict)
+
+
+#: Points drawn on each surface for the MRI segmentation's surface distances.
+SURFACE_SAMPLES = 100_000
 
 
 def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> Scores:
@@ -110,6 +115,9 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         edge_est.append(est["edge_rows"][j])
         edge_true.append(truth.rows_on_image(i, spacing, w))
     ious = iou_arrays(ds, est, T_regs, bone, calib, truth)
+    # the MRI segmentation the run planned on, against the bone as it was in the MRI
+    seg = surface_distances(load_mesh(results / "mri_bone.stl"), load_mesh(truth.mri_bone_mesh_path),
+                            n_samples=SURFACE_SAMPLES)
     true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
     guidance = score_guidance(ds, est, truth, regions, calib, true_bone)
     gate = (reg.get("config") or {}).get("gate") or {}
@@ -143,6 +151,8 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         "tre_mm_median_after_local": r(np.median(after)),
         "tre_mm_p95_after_local": r(np.percentile(after, 95)),
         **_image_tre(tre_img_before, tre_img_after, r),
+        "mri_surface_assd_mm": r(seg["assd_mm"]),
+        "mri_surface_p95_mm": r(seg["p95_mm"]),
         "rotation_error_deg": r(rot_deg),
         "translation_error_mm": r(trans_mm),
         "registration_fitness": r(reg["fitness"]),

@@ -1,9 +1,19 @@
 """Bone segmentation of a T1-weighted MRI: threshold, island removal, sub-voxel surface, point cloud.
 
 On T1 the vertebrae's fatty marrow is brighter than the surrounding soft tissue, CSF is dark and
-air is ~0. The bone surface is taken as the iso-surface of the intensity (optionally lightly
-Gaussian-smoothed) at a threshold between the soft-tissue and the bone intensity; marching cubes
-interpolates it to sub-voxel accuracy. All outputs are in the ``mri`` frame (DICOM LPS, mm).
+air is ~0. The bright class is found by a threshold between the soft-tissue and the bright
+intensity (multi-Otsu and the histogram's modes). Where its surface is depends on the image
+(:func:`bone_contrast` measures which, from the voxels just outside the bright class):
+
+- ``bright``: the bone is bright up to its surface (a CT, the twin's ideal MRI): the surface is the
+  iso-surface of the intensity (optionally lightly Gaussian-smoothed) at the threshold;
+- ``cortex``: the bright class is the marrow, and the cortical bone around it is a signal void
+  (a real T1-weighted MRI, the twin's ``mri.appearance: t1``): the surface is the outer boundary
+  of that dark shell, where the intensity rises back to the soft tissue's. The iso-surface of the
+  marrow would put it a cortex (about 1 mm) inside the bone.
+
+Marching cubes interpolates the surface to sub-voxel accuracy. All outputs are in the ``mri``
+frame (DICOM LPS, mm).
 """
 
 from __future__ import annotations
@@ -13,6 +23,7 @@ import math
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -78,24 +89,7 @@ def bone_threshold_auto(volume: Volume, *, classes: int = 4, max_samples: int = 
     -------
     The threshold, in the volume's intensity units.
     """
-    if classes < 3:
-        raise UsageError("bone_threshold_auto: classes must be >= 3")
-    x = _subsample(volume.array, max_samples)
-    x = x[np.isfinite(x)]
-    if x.size < 100 or np.ptp(x) <= 0:
-        raise InputError(volume.meta.get("folder", "volume"), "cannot threshold a constant image")
-    hi = float(np.percentile(x, 99.99))
-    x = np.minimum(x, hi)
-    t = threshold_multiotsu(x, classes=classes, nbins=256)
-    t1, top = float(t[0]), float(t[-1])
-    n_bone = np.count_nonzero(x > top)
-    if n_bone < 5e-4 * x.size:
-        return top
-    soft = _smoothed_mode(x, t1, top)
-    bone = _smoothed_mode(x, top, hi)
-    if not (np.isfinite(soft) and np.isfinite(bone)) or bone <= soft:
-        return top
-    return float((soft + bone) / 2.0)
+    return bone_levels(volume, classes=classes, max_samples=max_samples)["threshold"]
 
 
 def _field(volume: Volume, smooth_sigma_mm: float) -> np.ndarray:
@@ -150,6 +144,175 @@ def segment_bone(
     return mask, float(threshold)
 
 
+#: Marrow pieces smaller than this (mm^3) are not taken as seeds of a bone (``contrast="cortex"``).
+MARROW_SPECK_MM3 = 5.0
+
+#: The bone contrasts :func:`bone_surface_mesh` knows (``contrast``).
+CONTRASTS = ("auto", "bright", "cortex")
+
+
+def bone_levels(volume: Volume, *, classes: int = 4, max_samples: int = 2_000_000) -> dict:
+    """The soft tissue's and the bright class's intensity levels and the threshold between them
+    (the method of :func:`bone_threshold_auto`): ``{"soft", "bright", "threshold"}`` (``soft`` and
+    ``bright`` NaN when the histogram has no clear mode there)."""
+    if classes < 3:
+        raise UsageError("bone_threshold_auto: classes must be >= 3")
+    x = _subsample(volume.array, max_samples)
+    x = x[np.isfinite(x)]
+    if x.size < 100 or np.ptp(x) <= 0:
+        raise InputError(volume.meta.get("folder", "volume"), "cannot threshold a constant image")
+    hi = float(np.percentile(x, 99.99))
+    x = np.minimum(x, hi)
+    t = threshold_multiotsu(x, classes=classes, nbins=256)
+    t1, top = float(t[0]), float(t[-1])
+    soft = _smoothed_mode(x, t1, top)
+    bright = _smoothed_mode(x, top, hi)
+    if np.count_nonzero(x > top) < 5e-4 * x.size:
+        threshold = top
+    elif not (np.isfinite(soft) and np.isfinite(bright)) or bright <= soft:
+        threshold = top
+    else:
+        threshold = float((soft + bright) / 2.0)
+    return {"soft": soft, "bright": bright, "threshold": threshold}
+
+
+def _crop_box(mask: np.ndarray, margin: tuple[int, int, int]) -> tuple[slice, ...]:
+    nz = [np.flatnonzero(mask.any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1))]
+    return tuple(slice(max(0, int(z[0]) - m), min(n, int(z[-1]) + m + 1))
+                 for z, n, m in zip(nz, mask.shape, margin, strict=True))
+
+
+def _dilate_mm(mask: np.ndarray, spacing_kji, r_mm: float) -> np.ndarray:
+    """``mask`` grown by a ball of ``r_mm`` (an ellipsoid in voxels), slice by slice: each slice
+    ORs its neighbours within ``r_mm`` along k, each dilated by the ball's section there (OpenCV,
+    much faster than a 3D distance transform over a whole spine)."""
+    hk, hj, hi = (float(x) for x in spacing_kji)
+    m8 = mask.astype(np.uint8)
+    out = np.zeros(mask.shape, bool)
+    nk = mask.shape[0]
+    for dk in range(-int(r_mm // hk), int(r_mm // hk) + 1):
+        rr = math.sqrt(max(r_mm * r_mm - (dk * hk) ** 2, 0.0))
+        ri, rj = int(rr // hi), int(rr // hj)
+        yy, xx = np.mgrid[-rj:rj + 1, -ri:ri + 1]
+        kernel = (((yy * hj) ** 2 + (xx * hi) ** 2) <= rr * rr + 1e-9).astype(np.uint8)
+        src = slice(max(0, dk), nk + min(0, dk))
+        dst = slice(max(0, -dk), nk + min(0, -dk))
+        for a, b in zip(range(src.start, src.stop), range(dst.start, dst.stop), strict=True):
+            if m8[a].any():
+                out[b] |= cv2.dilate(m8[a], kernel).astype(bool)
+    return out
+
+
+def _dilate26(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by one voxel in all 26 directions."""
+    k3 = np.ones((3, 3), np.uint8)
+    d = np.stack([cv2.dilate(sl.astype(np.uint8), k3).astype(bool) if sl.any() else sl
+                  for sl in mask])
+    out = d.copy()
+    out[1:] |= d[:-1]
+    out[:-1] |= d[1:]
+    return out
+
+
+def _fill_small_holes_2d(mask: np.ndarray, spacing_kji, max_mm2: float) -> np.ndarray:
+    """Each slice of ``mask`` with its cavities (4-connected background not reaching the slice's
+    border) smaller than ``max_mm2`` filled."""
+    if max_mm2 <= 0:
+        return mask
+    px = max(1, int(max_mm2 / (float(spacing_kji[1]) * float(spacing_kji[2]))))
+    out = mask.copy()
+    for k in range(mask.shape[0]):
+        if not mask[k].any():
+            continue
+        n, lab, st, _ = cv2.connectedComponentsWithStats((~mask[k]).astype(np.uint8), connectivity=4)
+        h, w = mask[k].shape
+        x, y, bw, bh, area = st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4]
+        inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area <= px)
+        inner[0] = False  # label 0: the mask itself
+        if inner.any():
+            out[k] |= inner[lab]
+    return out
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with every enclosed cavity (background not 6-connected to the array's border)
+    filled."""
+    labels, n = ndimage.label(~mask)
+    border = np.unique(np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(),
+                                       labels[:, :, [0, -1]].ravel()]))
+    outside = np.zeros(n + 1, bool)
+    outside[border] = True
+    return mask | ~outside[labels]
+
+
+def bone_contrast(field: np.ndarray, kept: np.ndarray, spacing_kji, soft: float,
+                  bright: float) -> tuple[str, float]:
+    """How the bone meets the soft tissue: ``"bright"`` (bone brighter than soft tissue up to
+    its surface: CT, or an MRI whose bone is bright throughout) or ``"cortex"`` (the bright class
+    is marrow inside a dark shell, the cortical bone of a real T1-weighted MRI).
+
+    Measured, not assumed: the median intensity of the voxels 0.3-1.2 mm outside the bright class,
+    as a fraction of the way from the soft tissue's level to the bright one. Past a bright surface
+    it is positive (the partial volume of the bright class: +0.2 on the twin's ideal MRI); past
+    marrow it is the cortex, darker than the soft tissue (-0.8 on its T1 MRI with a 1 mm cortex).
+    ``"cortex"`` below -0.2. Returns the contrast and that fraction."""
+    if not kept.any() or not (np.isfinite(soft) and np.isfinite(bright)) or bright <= soft:
+        return "bright", float("nan")
+    crop = _crop_box(kept, (3, 6, 6))
+    m = kept[crop]
+    ring = _dilate_mm(m, spacing_kji, 1.2) & ~_dilate_mm(m, spacing_kji, 0.3)
+    if not ring.any():
+        return "bright", float("nan")
+    frac = (float(np.median(field[crop][ring])) - soft) / (bright - soft)
+    return ("cortex" if frac < -0.2 else "bright"), frac
+
+
+def _cortex_field(field: np.ndarray, kept: np.ndarray, spacing_kji, soft: float,
+                  max_mm: float, stats: dict, hole_mm2: float = 30.0) -> tuple[np.ndarray, np.ndarray, tuple[slice, ...]]:
+    """The bone of a T1 MRI whose marrow (``kept``) sits in a dark cortical shell, as a field
+    whose 0.5 level is the bone's outer surface.
+
+    The shell: the voxels within ``max_mm`` of the marrow darker than ``t_c``, halfway between
+    the soft tissue's level and the cortex's (the median of the voxels 0.3-1.2 mm outside the marrow
+    that are darker than soft tissue), joined to the marrow, holes filled (the partial-volume
+    voxels between marrow and cortex). The field is the cortex-ness ``clip((t_c - I) /
+    (soft - cortex) + 1/2, 0, 1)`` at the bone's edge (so the level falls where the intensity
+    crosses ``t_c``, interpolated between voxels), at least just above 1/2 inside the bone and
+    just below it outside. A dark structure within ``max_mm`` of the marrow (CSF, a ligament) that
+    touches the cortex is taken for bone, as a threshold-and-grow segmentation in an editor would.
+
+    Returns the field and the bone mask on a crop, and the crop.
+    """
+    margin = tuple(int(math.ceil(max_mm / s)) + 2 for s in spacing_kji)
+    crop = _crop_box(kept, margin)
+    f, m = field[crop], kept[crop]
+    ring = _dilate_mm(m, spacing_kji, max_mm) & ~m
+    near = _dilate_mm(m, spacing_kji, 1.2) & ~_dilate_mm(m, spacing_kji, 0.3) & (f < soft)
+    cortex = float(np.median(f[near])) if near.any() else float(np.percentile(f[ring], 5))
+    t_c = 0.5 * (soft + cortex)
+    shell = ring & (f < t_c)
+    # a voxel next to both the marrow and the shell is their partial volume (a mixture of marrow
+    # and cortex can read like soft tissue); soft tissue outside the bone never touches the
+    # marrow as long as the cortex is at least a voxel thick
+    shell |= ring & _dilate26(m) & _dilate26(shell)
+    labels, _ = ndimage.label(m | shell, structure=np.ones((3, 3, 3), bool))
+    joined = np.zeros(labels.max() + 1, bool)
+    joined[np.unique(labels[m])] = True
+    joined[0] = False
+    bone = _fill_holes(joined[labels])
+    # the partial-volume voxels between the marrow and its cortex look like soft tissue: in a
+    # slice, a cavity of the mask smaller than ``hole_mm2`` is one of them (the spinal canal,
+    # which a vertebra's ring also encloses in a slice, is ten times larger)
+    bone = _fill_small_holes_2d(bone, spacing_kji, hole_mm2)
+    c = np.clip((t_c - f) / max(soft - cortex, 1e-6) + 0.5, 0.0, 1.0).astype(np.float32)
+    eps = np.float32(1e-3)
+    out = np.where(bone, np.maximum(c, 0.5 + eps), np.where(ring, np.minimum(c, 0.5 - eps), 0.0))
+    out[m] = 1.0
+    stats.update({"cortex_level": cortex, "cortex_threshold": t_c,
+                  "cortex_voxels": int(np.count_nonzero(bone & ~m))})
+    return out.astype(np.float32), bone, crop
+
+
 def bone_surface_mesh(
     volume: Volume,
     threshold: float | None = None,
@@ -157,8 +320,18 @@ def bone_surface_mesh(
     smooth_sigma_mm: float = 0.0,
     min_island_mm3: float = 100.0,
     stats: dict | None = None,
+    contrast: str = "auto",
+    cortex_max_mm: float = 2.0,
 ) -> trimesh.Trimesh:
-    """Bone surface (LPS mm) by marching cubes on the intensity at the threshold level.
+    """Bone surface (LPS mm) by marching cubes.
+
+    ``contrast`` says where the surface is (``"auto"``: measured, :func:`bone_contrast`):
+
+    - ``"bright"``: the iso-surface of the intensity at the threshold (the bone brighter than the
+      soft tissue up to its surface: the ideal twin's MRI, a CT);
+    - ``"cortex"``: the bright class is the marrow, wrapped in a dark cortical shell (a real
+      T1-weighted MRI): the surface is the shell's outer boundary (:func:`_cortex_field`, at most
+      ``cortex_max_mm`` outside the marrow).
 
     Components of the above-threshold region smaller than ``min_island_mm3`` are removed before
     meshing, the volume is padded so surfaces at the field-of-view border close, vertices (found
@@ -172,33 +345,66 @@ def bone_surface_mesh(
     threshold : intensity level; None -> :func:`bone_threshold_auto`.
     smooth_sigma_mm : Gaussian smoothing (mm) of the intensity before meshing (0 = none).
     min_island_mm3 : smallest kept bone piece (mm^3).
-    stats : if a dict is given, it receives counts (islands removed, components) and the threshold.
+    stats : if a dict is given, it receives counts (islands removed, components), the threshold
+        and the contrast used (with ``"cortex"``, the cortex's level and threshold).
+    contrast : ``"auto"``, ``"bright"`` or ``"cortex"``.
+    cortex_max_mm : how far outside the marrow the cortex may reach (``"cortex"``), mm.
 
     Returns
     -------
     Triangle mesh in the ``mri`` frame (mm), outward normals.
     """
+    if contrast not in CONTRASTS:
+        raise UsageError(f"bone contrast {contrast!r}: choose one of {list(CONTRASTS)}")
+    info: dict = {}
+    levels = None
     if threshold is None:
-        threshold = bone_threshold_auto(volume)
+        levels = bone_levels(volume)
+        threshold = levels["threshold"]
     threshold = float(threshold)
     field = _field(volume, smooth_sigma_mm)
     kept, n_removed = _kept_mask(field, threshold, min_island_mm3, volume.voxel_volume_mm3)
     if not kept.any():
         raise InputError(volume.meta.get("folder", "volume"),
                          f"no bone found above threshold {threshold:.4g}")
-    nz = [np.flatnonzero(kept.any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1))]
-    lo = [max(0, int(z[0]) - 2) for z in nz]
-    hi = [min(n, int(z[-1]) + 3) for z, n in zip(nz, field.shape, strict=True)]
-    crop = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
-    src = field[crop]
-    low = np.float32(min(float(src.min()), threshold - 1.0))
+    sp = tuple(float(x) for x in volume.spacing[::-1])  # (k, j, i)
+    if contrast != "bright":
+        levels = levels or bone_levels(volume)
+        found, frac = bone_contrast(field, kept, sp, levels["soft"], levels["bright"])
+        info["contrast_measure"] = frac
+        if contrast == "auto":
+            contrast = found
+    info["contrast"] = contrast
+    if contrast == "cortex":
+        # a small bone's marrow is smaller than the bone: seed from every marrow piece bigger than
+        # a speck, and leave the size limit to the bone with its cortex (the mesh's components)
+        seeds, _ = _kept_mask(field, threshold, min(min_island_mm3, MARROW_SPECK_MM3),
+                              volume.voxel_volume_mm3)
+        src, kept_c, crop = _cortex_field(field, seeds, sp, levels["soft"], cortex_max_mm, info)
+        del seeds
+        level = 0.5
+    else:
+        crop = _crop_box(kept, (2, 2, 2))
+        src, kept_c, level = field[crop], kept[crop], threshold
+    del field, kept
+    mesh, mstats = _mesh_at_level(src, kept_c, level, [c.start for c in crop], volume, min_island_mm3)
+    if stats is not None:
+        stats.update({"threshold": threshold, "islands_removed": n_removed, **mstats, **info})
+    return mesh
+
+
+def _mesh_at_level(src: np.ndarray, kept: np.ndarray, level: float, lo, volume: Volume,
+                   min_island_mm3: float) -> tuple[trimesh.Trimesh, dict]:
+    """Marching cubes of ``src`` (a crop of the volume starting at voxel ``lo`` (k, j, i)) at
+    ``level``, the voxels above it outside ``kept`` left out, into the ``mri`` frame."""
+    low = np.float32(min(float(src.min()), level - 1.0))
     # padded copy (surfaces close at the field-of-view border); removed islands get no surface
     sub = np.full(tuple(n + 2 for n in src.shape), low, np.float32)
     inner = sub[1:-1, 1:-1, 1:-1]
     inner[...] = src
-    inner[(inner > threshold) & ~kept[crop]] = low
-    del kept, src, inner
-    verts, faces, _, _ = marching_cubes(sub, level=threshold, allow_degenerate=False)
+    inner[(inner > level) & ~kept] = low
+    del inner
+    verts, faces, _, _ = marching_cubes(sub, level=level, allow_degenerate=False)
     del sub
     kji = verts.astype(np.float64) - 1.0 + np.asarray(lo, float)
     xyz = kji[:, ::-1] @ volume.mri_T_voxel[:3, :3].T + volume.mri_T_voxel[:3, 3]
@@ -217,11 +423,7 @@ def bone_surface_mesh(
         remap = np.cumsum(used) - 1
         xyz, faces = xyz[used], remap[faces]
     mesh = trimesh.Trimesh(vertices=xyz, faces=faces, process=False)
-    if stats is not None:
-        stats.update({"threshold": threshold, "islands_removed": n_removed,
-                      "mesh_components": int(keep.sum()),
-                      "mesh_components_dropped": int((~keep).sum())})
-    return mesh
+    return mesh, {"mesh_components": int(keep.sum()), "mesh_components_dropped": int((~keep).sum())}
 
 
 def _components(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -305,6 +507,7 @@ def segment_dicom_to_files(
     smooth_sigma_mm: float = 0.0,
     min_island_mm3: float = 100.0,
     point_spacing_mm: float = 1.0,
+    contrast: str = "auto",
 ) -> dict:
     """Segment the bone of a DICOM MRI series into ``bone.stl``, ``bone.pcd`` and ``segment.json``.
 
@@ -317,7 +520,7 @@ def segment_dicom_to_files(
     out_dir : output folder.
     threshold : intensity threshold override; None -> :func:`bone_threshold_auto`.
     progress : show progress while reading.
-    smooth_sigma_mm, min_island_mm3 : see :func:`bone_surface_mesh`.
+    smooth_sigma_mm, min_island_mm3, contrast : see :func:`bone_surface_mesh`.
     point_spacing_mm : mean spacing of the point cloud (mm).
 
     Returns
@@ -343,7 +546,7 @@ def segment_dicom_to_files(
     t_thr = time.perf_counter()
     stats: dict = {}
     mesh = bone_surface_mesh(volume, threshold, smooth_sigma_mm=smooth_sigma_mm,
-                             min_island_mm3=min_island_mm3, stats=stats)
+                             min_island_mm3=min_island_mm3, stats=stats, contrast=contrast)
     t_mesh = time.perf_counter()
     pcd = mesh_to_point_cloud(mesh, point_spacing_mm)
     t_pcd = time.perf_counter()
@@ -358,6 +561,10 @@ def segment_dicom_to_files(
         "threshold_source": source,
         "threshold_method": ("multi-Otsu (4 classes) on a subsample, midpoint of the soft-tissue "
                              "and bone histogram modes") if source == "auto" else "user override",
+        "contrast": stats["contrast"],
+        "contrast_source": "override" if contrast != "auto" else "measured",
+        "contrast_measure": stats.get("contrast_measure"),
+        **({k: float(stats[k]) for k in ("cortex_level", "cortex_threshold")} if stats["contrast"] == "cortex" else {}),
         "smooth_sigma_mm": float(smooth_sigma_mm),
         "min_island_mm3": float(min_island_mm3),
         "voxel_size_mm": [float(x) for x in volume.spacing],
