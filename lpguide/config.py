@@ -299,6 +299,11 @@ class PipelineConfig:
     local_optimisation: str = setting("6dof", "per-frame refinement (in-plane: the thesis' Algorithm 1, "
                                               "carried; 6dof: a filter over a window of frames in 6 DoF, "
                                               "plus each frame's in-plane view)", choices=LOCAL_MODES)
+    mri_contrast: str = setting("auto", "where the MRI's bone surface is: auto (measured: "
+                                        "lpguide.mri.segment.bone_contrast), bright (the iso-surface at the "
+                                        "threshold: bone bright to its surface) or cortex (the outer boundary "
+                                        "of the dark shell around bright marrow, a T1-weighted MRI)",
+                                choices=("auto", "bright", "cortex"))
     icp: IcpSettings = field(default_factory=IcpSettings)
     sweep: SweepChecks = field(default_factory=SweepChecks)
     tracking: TrackingLimits = field(default_factory=TrackingLimits)

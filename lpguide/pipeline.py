@@ -139,9 +139,10 @@ def planning_paths(mri_dir: str | Path) -> tuple[Path, Path]:
     return series, lm_path
 
 
-def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
+def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
     """Bone and skin surfaces and landmarks from a folder with ``mri/`` (DICOM) + ``landmarks.json``
-    (see :func:`planning_paths`)."""
+    (see :func:`planning_paths`); ``contrast``: where the bone surface is
+    (:func:`lpguide.mri.segment.bone_surface_mesh`, ``pipeline.mri_contrast``)."""
     from lpguide.mri.dicom_io import read_dicom_series
     from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto
 
@@ -151,7 +152,7 @@ def load_mri(mri_dir: str | Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, Lan
     vol = read_dicom_series(series)
     thr = bone_threshold_auto(vol)
     stats: dict = {}
-    mesh = bone_surface_mesh(vol, threshold=thr, stats=stats)  # its contrast measured
+    mesh = bone_surface_mesh(vol, threshold=thr, stats=stats, contrast=contrast)
     skin = skin_surface_mesh(vol)
     info = {"threshold": thr, "contrast": stats["contrast"],
             "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
@@ -857,7 +858,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
                         f"unusable ({', '.join(f'{v} {k}' for k, v in lost.items())})")
 
     with atomic_output_dir(out, "results", inputs=[dataset, mri_dir]) as tmp:
-        mesh, skin, landmarks, mri_info = load_mri(mri_dir)
+        mesh, skin, landmarks, mri_info = load_mri(mri_dir, config.mri_contrast)
 
         def detector(img, sp):
             return detect_edges(img, sp, method=config.edge_method).points_uv

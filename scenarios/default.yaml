@@ -53,11 +53,14 @@ protocol:
   landmark_capture_offset_mm: 0.0  # how far from each landmark the operator holds the probe for its capture, mm, in a seeded direction along the skin (placed by eye over a spinous process: 3-5 mm)
   dynamic_frames: 44  # frames of the vertical dynamic sweep (thesis: 44)
   dynamic_transverse_every: 0  # every N-th dynamic frame transverse (probe across the spine, re-observing lateral motion; experimental, see the README's safety matrix); 0 = all sagittal
+  probe_press_mm: 0.0  # how far the operator presses the probe face into the skin, mm (sim/pressure.py: the tissue under it compressed, the patient pushed by motion.probe_push_share of it; a few mm in practice: the ultrasound depth of the epidural space reads a few mm shorter than the needle's)
+  probe_press_variation_mm: 0.0  # RMS of the press's slow variation with the operator's force (periods 4-15 s), mm
   pairing: latest  # pose for each frame: the thesis' latest sample, or interpolated
 motion:
   drift_mm_per_min: 0.0  # slow patient drift, mm/min
   drift_deg_per_min: 0.0  # slow patient rotation, deg/min
   breathing_amplitude_mm: 0.0  # breathing motion amplitude, mm
+  probe_push_share: 0.3  # share of the probe's press that moves the whole patient along the beam (a prone patient on a soft support); the rest compresses the tissue under the probe. Only with protocol.probe_press_mm or _variation_mm
   breathing_period_s: 4.0  # breathing period, s
 posture:
   flexion_deg_per_level: 0.0  # flexion added at each intervertebral joint between the MRI (neutral) and the procedure, deg; 0 = rigid
@@ -67,6 +70,7 @@ pipeline:
   edge_method: auto  # bone edge method (auto = dp)
   registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)
   local_optimisation: 6dof  # per-frame refinement (in-plane: the thesis' Algorithm 1, carried; 6dof: a filter over a window of frames in 6 DoF, plus each frame's in-plane view)
+  mri_contrast: auto  # where the MRI's bone surface is: auto (measured: lpguide.mri.segment.bone_contrast), bright (the iso-surface at the threshold: bone bright to its surface) or cortex (the outer boundary of the dark shell around bright marrow, a T1-weighted MRI)
   icp:
     max_corr_mm: 3.0  # final ICP correspondence distance, mm
     min_fitness: 0.75  # robust variant: below this fitness the landmark-free initialisation is tried too

@@ -8,9 +8,10 @@
 #   MRI with 2 mm RMS error; the truth keeps the true ones;
 # - each landmark capture taken with the probe 4 mm off its landmark, in its own direction;
 # - a T1-weighted MRI (mri.appearance t1): bright fatty marrow in a dark 1 mm cortical shell, each
-#   voxel's own partial volume, so that the segmentation must find the cortex's outer boundary.
-# Not in it yet: probe pressure,
-# and a B-mode appearance fitted to real ultrasound (the fitted one, plus-fit, hides the bone:
+#   voxel's own partial volume, so that the segmentation must find the cortex's outer boundary;
+# - the probe pressed 3 mm (+- 1 mm, slowly, with the operator's force) into the back: the patient
+#   pushed along the beam by 30 % of it (motion.probe_push_share), the tissue under it compressed.
+# Not in it yet: a B-mode appearance fitted to real ultrasound (the fitted one, plus-fit, hides the bone:
 # README, "Edge detectors on real frames"). The posture change between the MRI and the puncture
 # is scenarios/posture-flexion.yaml.
 tracking:
@@ -25,3 +26,5 @@ mri:
   appearance: t1
 protocol:
   landmark_capture_offset_mm: 4.0
+  probe_press_mm: 3.0
+  probe_press_variation_mm: 1.0

@@ -144,11 +144,21 @@ SPEC: dict[str, Key] = {
                                              "spine, re-observing lateral motion; experimental, see the README's safety "
                                              "matrix); 0 = all sagittal",
                                              lo=0, hi=10000),
+    "protocol.probe_press_mm": Key(0.0, NUM, "how far the operator presses the probe face into the skin, "
+                                   "mm (sim/pressure.py: the tissue under it compressed, the patient pushed by "
+                                   "motion.probe_push_share of it; a few mm in practice: the ultrasound depth of the "
+                                   "epidural space reads a few mm shorter than the needle's)", lo=0, hi=20),
+    "protocol.probe_press_variation_mm": Key(0.0, NUM, "RMS of the press's slow variation with the operator's "
+                                             "force (periods 4-15 s), mm", lo=0, hi=10),
     "protocol.pairing": Key("latest", str, "pose for each frame: the thesis' latest sample, or interpolated", choices=("latest", "interpolate")),
     # motion: the true world_T_mri(t)
     "motion.drift_mm_per_min": Key(float(_MO.drift_mm_per_min), NUM, "slow patient drift, mm/min", lo=0, hi=100),
     "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
     "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
+    "motion.probe_push_share": Key(0.3, NUM, "share of the probe's press that moves the whole patient along "
+                                   "the beam (a prone patient on a soft support); the rest compresses the tissue "
+                                   "under the probe. Only with protocol.probe_press_mm or _variation_mm",
+                                   lo=0, hi=1),
     "motion.breathing_period_s": Key(_MO.breathing_period_s, NUM, "breathing period, s", lo=0.5, hi=30),
     # posture: the spine at the puncture against the MRI's (sim/posture.py)
     "posture.flexion_deg_per_level": Key(0.0, NUM, "flexion added at each intervertebral joint between the "

@@ -33,6 +33,7 @@ from sim.faults import inject
 from sim.motion import PatientMotion, motion_params_from_scenario
 from sim.phantom.library import build_phantom
 from sim.phantom.model import Phantom
+from sim.pressure import ProbePressure, PushedMotion, pressure_params_from_scenario
 from sim.reference import PatientReferenceModel, ReferenceParams, reference_markers_mri
 from sim.tracking import SimPoseSource, tracking_params_from_scenario
 from sim.trajectory import Trajectory, dynamic_sweep, registration_sweep, world_pose_fn
@@ -40,7 +41,7 @@ from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
 from sim.ultrasound.screen import compose_screen
 
 SEED_PURPOSES = ("ultrasound", "tracking", "motion", "registration_sweep", "dynamic_sweep", "calibration",
-                 "reference", "planning")
+                 "reference", "planning", "pressure")
 SWEEP_GAP_S = 10.0  # between the registration sweep and the dynamic sweep
 DATASET_KIND = "simulated-dataset"  # the output kind of ``lpguide simulate`` (io_utils markers)
 
@@ -201,7 +202,7 @@ class SimRun:
     scenario: dict
     seeds: dict[str, int]
     phantom: Phantom
-    motion: PatientMotion
+    motion: PatientMotion | PushedMotion
     trajectory: Trajectory
     simulator: UltrasoundSimulator
     frames: SimFrameSource
@@ -231,6 +232,10 @@ def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
     t_phantom = time.perf_counter() - t0
     motion = PatientMotion(motion_params_from_scenario(scenario, seed=seeds["motion"]))
     traj = protocol_trajectory(anatomy, scenario, seeds)
+    pressure = ProbePressure(pressure_params_from_scenario(scenario, seeds["pressure"]))
+    if not pressure.params.is_off:  # the probe pressed in: the patient pushed, the tissue compressed
+        motion = PushedMotion(motion, pressure, traj)
+        traj = pressure.pressed(traj)
     sim = UltrasoundSimulator(anatomy, ultrasound_params_from_scenario(scenario, seeds["ultrasound"]))
     calib_true = _crop_calibration(sim)
     calib_error = calibration_error(scenario, seeds["calibration"])

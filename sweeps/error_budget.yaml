@@ -1,12 +1,13 @@
 # lpguide sweep: the real rig's error budget (issue 12, part 4): each source alone, then all
 # together (scenarios/realistic.yaml), five seeds each, against the default twin.
-# Run: lpguide sweep sweeps/error_budget.yaml --out out/sweeps/error_budget --workers 2  (36 runs, ~20 min on 2 cores)
+# Run: lpguide sweep sweeps/error_budget.yaml --out out/sweeps/error_budget --workers 2  (41 runs, ~25 min on 2 cores)
 description: >-
   What each error source of a real rig adds to the registration's target error, the target's
   error in the image and the frames shown while wrong: the probe calibration (0.5 mm / 0.5 deg
   per axis), the speed of sound (15 mm of fat at 1450 m/s over muscle at 1580 m/s), the planning
   landmarks marked on the MRI with 2 mm error, the landmark captures 4 mm off, a T1-weighted MRI
-  (bright marrow in a dark cortical shell) to segment, and all of them.
+  (bright marrow in a dark cortical shell) to segment, the probe pressed 3 +- 1 mm into the back
+  (the patient pushed by 30 % of it), and all of them.
 base: ../scenarios/default.yaml
 mode: cases
 cases:
@@ -24,6 +25,9 @@ cases:
     protocol.landmark_capture_offset_mm: 4.0
   mri-appearance:
     mri.appearance: t1
+  probe-pressure:
+    protocol.probe_press_mm: 3.0
+    protocol.probe_press_variation_mm: 1.0
   all:  # scenarios/realistic.yaml
     tracking.calibration_error_mm: 0.5
     tracking.calibration_error_deg: 0.5
@@ -33,4 +37,6 @@ cases:
     mri.landmark_error_mm: 2.0
     mri.appearance: t1
     protocol.landmark_capture_offset_mm: 4.0
+    protocol.probe_press_mm: 3.0
+    protocol.probe_press_variation_mm: 1.0
 seeds: [0, 1, 2, 3, 4]

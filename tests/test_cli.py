@@ -79,6 +79,8 @@ def test_build_then_segment(tmp_path):
     seg = tmp_path / "seg"
     res = run_cli("mri", "segment", str(ph / "mri"), "--out", str(seg))
     assert res.returncode == 0, res.stderr
+    assert "contrast bright" in res.stdout  # measured: the twin's ideal MRI is bright to the surface
+    assert json.loads((seg / "segment.json").read_text())["contrast_source"] == "measured"
     assert (seg / "bone.stl").stat().st_size > 1000 and (seg / "bone.pcd").stat().st_size > 1000
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folders left
 
