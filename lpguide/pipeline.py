@@ -71,6 +71,7 @@ from lpguide.integrity.anatomy import (
 from lpguide.integrity.bound import predicted_covariances, quantile_norm, reference_covariance
 from lpguide.integrity.consistency import edge_consistency
 from lpguide.integrity.reference import REFERENCE, ReferenceGuard, patient_reference, reference_step
+from lpguide.integrity.surface import surface_offset_mm
 from lpguide.integrity.tracking import (
     TrackingGuard,
     check_dataset_tracking,
@@ -155,6 +156,7 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
     mesh = bone_surface_mesh(vol, threshold=thr, stats=stats, contrast=contrast)
     skin = skin_surface_mesh(vol)
     info = {"threshold": thr, "contrast": stats["contrast"],
+            "contrast_source": "measured" if contrast == "auto" else "setting",
             "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
     return mesh, skin, landmarks, info
 
@@ -720,6 +722,12 @@ def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, re
     anatomy = check_registration(world_T_mri, reg_poses, plaus, landmarks_us=us_landmarks,
                                  landmarks_mri=landmarks.alignment_centres, sweep=sweep)
     problems, warnings = list(anatomy.problems), list(anatomy.warnings)
+    offset, _ = surface_offset_mm(cloud, visible[0], visible[1], world_T_mri, config.icp.max_corr_mm)
+    anatomy.details["surface_offset_mm"] = offset
+    if np.isfinite(offset) and abs(offset) > lim.max_surface_offset_mm:
+        problems.append(f"the ultrasound's bone lies {offset:+.2f} mm {'outside' if offset > 0 else 'inside'} "
+                        f"the MRI's on average (limit {lim.max_surface_offset_mm:g} mm): the MRI "
+                        f"segmentation and the ultrasound disagree on the bone's size")
     alt = None
     targets = np.array(list(landmarks.interspinous_targets.values()))
     if lim.alternatives and len(targets):

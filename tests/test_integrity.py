@@ -288,3 +288,23 @@ def test_a_fit_that_disagrees_with_the_labelled_captures_is_withheld(scene):
                                   landmarks_us=wrong, landmarks_mri=lm.alignment_centres)
     assert "disagrees with the landmark captures" in r.problem and "shift" in r.problem, r.to_dict()
     assert r.better is None  # nothing fits better: it is not corrected, only withheld
+
+
+def test_the_surface_offset_measures_how_far_outside_the_mri_bone_the_ultrasound_lies():
+    """Points 0.5 mm above a plane facing +z lie +0.5 mm outside; 0.3 mm under it, -0.3 mm; points
+    beyond the distance limit do not count; the registration's transform is applied first."""
+    import numpy as np
+
+    from lpguide.geometry.transforms import make_transform
+    from lpguide.integrity.surface import surface_offset_mm
+
+    g = np.stack(np.meshgrid(np.arange(-10.0, 10.5, 1.0), np.arange(-10.0, 10.5, 1.0)), -1).reshape(-1, 2)
+    surface = np.column_stack([g, np.zeros(len(g))])
+    normals = np.tile([0.0, 0.0, 1.0], (len(g), 1))
+    T = make_transform(np.eye(3), [100.0, 0.0, 0.0])  # mri -> world: 100 mm along x
+    for dz in (0.5, -0.3):
+        cloud = np.column_stack([g * 0.9 + [100.0, 0.0], np.full(len(g), dz)])
+        off, n = surface_offset_mm(cloud, surface, normals, T)
+        assert off == pytest.approx(dz, abs=1e-9) and n == len(g)
+    far = np.array([[100.0, 0.0, 5.0]])
+    assert surface_offset_mm(far, surface, normals, T, max_mm=3.0)[1] == 0
