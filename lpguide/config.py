@@ -166,8 +166,9 @@ class IntegrityLimits:
     max_surface_offset_mm: float = setting(0.08, "largest mean signed distance of the registered ultrasound "
                                                  "points to the MRI's bone surface, mm: past it the two "
                                                  "disagree on the bone's size (lpguide.integrity.surface; "
-                                                 "measured on the twin: 0.01-0.03 mm when the MRI's bone is "
-                                                 "right, 0.16 mm when the segmentation is 1.2 mm small)",
+                                                 "measured on the twin: -0.004 to +0.02 mm when the MRI's "
+                                                 "bone is right, +0.14 to +0.15 mm when the segmentation is "
+                                                 "1.2 mm small)",
                                            lo=0.01, hi=10)
 
     def __post_init__(self) -> None:

@@ -6,11 +6,12 @@ inside the bone; a threshold set too high or too low; a mesh from elsewhere), th
 up what it can, the offset along the beam, and leaves the rest: on the flanks, facing the probe at
 an angle or each other, the ultrasound's bone lies outside (or inside) the MRI's on both sides at
 once. That shows as the mean signed distance of the registered ultrasound points to the MRI's
-visible surface, positive outside, over the points within ``max_mm`` of it. Measured on the twin
-(kyoto-lp2a, the registration sweep): +0.01 to +0.03 mm under every condition of the error budget
-(the ideal and the T1 MRI, calibration and sound-speed error, the probe's pressure, all of them)
-and +0.16 mm with the T1 MRI's marrow taken for its bone (the bone 1.2 mm small all round; the
-targets then 1.5 mm off, 12 % of the shown frames outside their predicted bound).
+visible surface (the registration's own, 1 mm apart), positive outside, over the points within
+``max_mm`` of it. Measured on the twin (kyoto-lp2a, the registration sweep, recomputed from the
+error budget's runs): -0.004 to +0.022 mm with the MRI's bone right (the ideal MRI, calibration and
+sound-speed error, the probe's pressure, the realistic scenario) and +0.135 to +0.154 mm with the
+T1 MRI's marrow taken for its bone (the bone 1.2 mm small all round; the targets then 1.5 mm off,
+up to 12 % of the shown frames outside their predicted bound, the worst 1.98 mm off).
 ``pipeline.integrity.max_surface_offset_mm`` is the limit past which the registration is not
 trusted. A uniform shift of the echoes along the beam (echoes placed deeper than the surface) is
 taken up by the fit and does not show here.
