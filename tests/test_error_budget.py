@@ -73,3 +73,22 @@ def test_the_error_budget_keys_are_validated():
     for bad in ({"mri": {"landmark_error_mm": -1}}, {"protocol": {"landmark_capture_offset_mm": "far"}}):
         with pytest.raises(UsageError):
             validate(bad)
+
+
+def test_realistic_is_the_same_in_its_three_places():
+    """scenarios/realistic.yaml, the error budget's `all` case and the safety matrix's `realistic`
+    case name the same error sources with the same values (they are kept by hand in three files)."""
+    import yaml
+
+    from lpguide.paths import REPO_ROOT
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    realistic = flat(yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text()))
+    budget = yaml.safe_load((REPO_ROOT / "sweeps" / "error_budget.yaml").read_text())["cases"]["all"]
+    safety = yaml.safe_load((REPO_ROOT / "sweeps" / "safety.yaml").read_text())["cases"]["realistic"]
+    assert realistic == budget == safety
