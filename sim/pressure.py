@@ -110,13 +110,5 @@ class PushedMotion:
         T[..., :3, 3] += np.einsum("...ij,...j->...i", T[..., :3, :3], beam * np.asarray(push)[..., None])
         return T
 
-    @property
-    def world_T_mri0(self) -> np.ndarray:
-        return self.motion.world_T_mri0
-
-    @property
-    def is_static(self) -> bool:
-        return False
-
     def draw_params(self) -> dict[str, Any]:
         return {**self.motion.draw_params(), "probe_pressure": self.pressure.draw_params()}

@@ -51,7 +51,7 @@ def test_the_tracked_probe_went_the_whole_press_into_the_undisturbed_patient():
     # the probe in the phantom: 0.7 d deeper along its beam
     np.testing.assert_allclose(pressed.poses[:, :3, 3] - traj.poses[:, :3, 3], beam * (0.7 * d)[:, None],
                                atol=1e-9)
-    assert pushed.draw_params()["probe_pressure"]["push_share"] == 0.3 and not pushed.is_static
+    assert pushed.draw_params()["probe_pressure"]["push_share"] == 0.3
 
 
 def test_a_scenario_without_pressure_is_untouched():

@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lpguide.geometry.transforms import apply, invert
+
 __all__ = ["surface_offset_mm"]
 
 
@@ -30,8 +32,7 @@ def surface_offset_mm(cloud_world: np.ndarray, surface_mri: np.ndarray, normals_
     """Mean signed distance (mm, + = outside the bone) of the ultrasound points to the MRI's
     visible surface under ``world_T_mri``, over the points within ``max_mm`` of it (point to the
     nearest surface point's tangent plane); and how many points that is (NaN, 0 when none)."""
-    T = np.asarray(world_T_mri, float)
-    p = (np.asarray(cloud_world, float) - T[:3, 3]) @ T[:3, :3]  # world -> mri
+    p = apply(invert(np.asarray(world_T_mri, float)), np.asarray(cloud_world, float))  # world -> mri
     if not len(p) or not len(surface_mri):
         return float("nan"), 0
     d, i = cKDTree(surface_mri).query(p, distance_upper_bound=max_mm)

@@ -224,7 +224,7 @@ def _fill_small_holes_2d(mask: np.ndarray, spacing_kji, max_mm2: float) -> np.nd
     for k in range(mask.shape[0]):
         if not mask[k].any():
             continue
-        n, lab, st, _ = cv2.connectedComponentsWithStats((~mask[k]).astype(np.uint8), connectivity=4)
+        _, lab, st, _ = cv2.connectedComponentsWithStats((~mask[k]).astype(np.uint8), connectivity=4)
         h, w = mask[k].shape
         x, y, bw, bh, area = st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4]
         inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area <= px)
