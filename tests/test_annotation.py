@@ -165,3 +165,34 @@ def test_the_annotation_pictures_are_drawn_and_never_overwrite(tmp_path):
     assert r.returncode == 0 and (tmp_path / "c-0.png").is_file() and not (tmp_path / "c-1.png").exists()
     r = _annotate("grid", tmp_path / "none.mha", 0, tmp_path / "y.png")
     assert r.returncode == 1 and "Traceback" not in r.stderr and not (tmp_path / "y.png").exists()
+
+
+@pytest.mark.shared_data
+def test_the_default_detector_on_the_real_annotated_frames():
+    """The default ``dp`` on both annotated real recordings, with and without the two terms the
+    real frames asked for (the onset over the tissue in front of an echo, no bone in the first
+    6 mm). Measured: phantom 1.82 mm mean error, precision 0.55, recall 0.69 (5.84 / 0.18 / 0.63
+    without them); tissue 0.95 mm, 0.96, 0.77 (8.59 / 0.60 / 0.82). The terms were chosen on these
+    frames (held-out halves agree: even / odd frames 2.20 / 1.45 mm on the phantom), so this
+    guards the improvement, it does not prove it; the 0.5 mm / 0.9 targets are not met."""
+    from experiments.bench.edges_real import ANNOTATIONS, annotated_frames, scores
+    from lpguide.imaging.edges import edges_dp
+
+    got = {}
+    for name, path in ANNOTATIONS.items():
+        ann = load_annotation(path)
+        imgs, sp = annotated_frames(ann)
+        ref = np.stack([ann.rows(i) for i in ann.frame_indices])
+        for variant, kw in (("new", {}), ("old", {"onset_lo": 0.0, "skin_mm": 0.0, "min_run_mm": 1.2})):
+            est = np.stack([edges_dp(np.ascontiguousarray(imgs[i]), sp, **kw).rows
+                            for i in ann.frame_indices])
+            got[name, variant] = scores(est, ref, sp)
+    spine, spine_old = got["SpinePhantomFreehand", "new"], got["SpinePhantomFreehand", "old"]
+    tissue, tissue_old = got["BoneUltrasound_L14", "new"], got["BoneUltrasound_L14", "old"]
+    assert spine["edge_error_mm_mean"] <= 2.5 and spine["edge_precision"] >= 0.45, spine
+    assert spine["edge_recall"] >= 0.6, spine
+    assert tissue["edge_error_mm_mean"] <= 1.5 and tissue["edge_precision"] >= 0.9, tissue
+    assert tissue["edge_recall"] >= 0.7, tissue
+    for new, old in ((spine, spine_old), (tissue, tissue_old)):
+        assert new["edge_error_mm_mean"] < 0.5 * old["edge_error_mm_mean"], (new, old)
+        assert new["edge_precision"] > old["edge_precision"], (new, old)

@@ -72,12 +72,14 @@ def test_edge_scores_hand_made():
 
 def test_default_method_meets_target_on_twin(frames):
     """The default (dp) method on two canonical frames of the demo's twin: in-plane error <= 0.5 mm
-    (the target; measured 0.05 mm), precision 1.0, recall 0.896, which narrowly misses the 0.9
-    target as the demo does (0.894 over 5 seeds: the misses are walls steeper than 60 deg)."""
+    (the target; measured 0.07 mm), precision 1.0, recall 0.830, short of the 0.9 target: the
+    misses are the weak echoes of walls steeper than 60 deg, fewer since the onset term (the
+    real frames' fix, ``bone_score``) asks an echo to stand above the tissue in front of it
+    (0.896 without it)."""
     assert DEFAULT_METHOD == "dp"
     s = _pooled(DEFAULT_METHOD, frames)
     assert s["error"] <= 0.5, s
-    assert s["recall"] >= 0.88, s
+    assert s["recall"] >= 0.8, s
     assert s["precision"] >= 0.9, s
 
 
@@ -170,6 +172,18 @@ def test_shadow_compiled_equals_numpy(frames):
         for g, nb, na, nd in ((6, 63, 24, 94), (1, 2, 2, 0), (3, 40, 10, 5)):
             np.testing.assert_allclose(shadow_compiled(Is, g, nb, na, nd),
                                        shadow_numpy(Is, g, nb, na, nd), atol=2e-6)
+
+
+def test_onset_compiled_equals_numpy(frames):
+    """The compiled onset map equals the numpy reference (also where the window meets the top)."""
+    from lpguide.imaging.edges.common import smooth
+    from lpguide.imaging.edges.kernels import onset_compiled, onset_numpy
+
+    for f in frames:
+        Is = smooth(f.bmode, *f.pixel_spacing_mm, 0.4, 0.3)
+        for g, na in ((6, 24), (1, 2), (3, 10), (400, 700)):
+            np.testing.assert_allclose(onset_compiled(Is, g, na, 1.2, 2.0),
+                                       onset_numpy(Is, g, na, 1.2, 2.0), atol=2e-5)
 
 
 def test_recall_facing_excludes_steep_walls():

@@ -35,7 +35,10 @@ Methods (:data:`METHODS`, picked by :func:`detect_edges`):
     Dynamic programming of a bone path across the columns (after Foroughi et al. 2007): a
     per-pixel bone score from the smoothed echo intensity, the darkness of the shadow below
     (mean intensity below relative to above, by cumulative sums) and the "last bright before
-    dark" cue (the pixel is brighter than anything in the few mm below it); a Viterbi pass over
+    dark" cue (the pixel is brighter than anything in the few mm below it), the onset (an echo
+    brighter than the tissue just in front of it: real tissue is textured and the bottom of any
+    bright layer is "bright, then darker") and no bone in the first ``skin_mm`` (6 mm) below the
+    probe face (the skin and the fascia under it); a Viterbi pass over
     the columns (vectorised over rows) with a penalty per mm of row jump between neighbouring
     columns (capped: a larger jump costs ``jump_cost``) and a "no bone" state per column, so
     that the path may leave the bone over the interspinous space. The path's rows are refined

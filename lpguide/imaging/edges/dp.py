@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from lpguide.imaging.edges.common import EdgeResult, check_image, make_result, smooth
-from lpguide.imaging.edges.kernels import combine_compiled, shadow_compiled, viterbi
+from lpguide.imaging.edges.kernels import combine_compiled, onset_compiled, shadow_compiled, viterbi
 
 # -----------------------------------------------------------------------------------------------
 # dynamic programming
@@ -17,8 +17,10 @@ from lpguide.imaging.edges.kernels import combine_compiled, shadow_compiled, vit
 def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm: float = 0.4,
                sigma_v_mm: float = 0.3, gap_mm: float = 0.8, shadow_mm: float = 8.0,
                above_mm: float = 3.0, bright_ref: float = 160.0,
-               shadow_pow: float = 1.0, deep_mm: float = 20.0, contrast_lo: float = 0.0,
-               contrast_hi: float = 3.0, contrast_pct: float = 50.0) -> dict[str, np.ndarray]:
+               shadow_pow: float = 1.0, deep_mm: float = 20.0, onset_lo: float = 1.2,
+               onset_hi: float = 2.0, onset_mm: float = 3.0, skin_mm: float = 6.0,
+               contrast_lo: float = 0.0, contrast_hi: float = 3.0,
+               contrast_pct: float = 50.0) -> dict[str, np.ndarray]:
     """Per-pixel bone score of the ``dp`` method, in [0, 1].
 
     ``score = intensity * shadow * last_bright``, with ``intensity = min(I / bright_ref, 1)``
@@ -27,7 +29,21 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     above it; via column cumulative sums) times the same for the mean over the next
     ``deep_mm - shadow_mm`` below (see :func:`_shadow_numpy`) and ``last_bright = clip(I / max_below - 1, 0, 1)``
     (``max_below`` the largest I in the ``shadow_mm`` below: the pixel is the last bright echo
-    before the dark).
+    before the dark), times two terms the real frames asked for (``lpguide bench --only
+    edges-real``):
+
+    - ``onset = clip((I / above - onset_lo) / (onset_hi - onset_lo), 0, 1)``, ``above`` the mean
+      of I over ``onset_mm`` ending ``gap_mm`` above the pixel: a bone surface is a jump in
+      echo over the tissue in front of it (its reflection is tens of dB above tissue
+      backscatter). Real tissue is echogenic and textured and darkens with depth, so the lower
+      boundary of any bright layer is "bright, then darker below", and the terms above alone
+      found bone in nearly every column of a real frame; inside a bright layer the echo is no
+      brighter than what lies above it and the onset is 0. Rows without a full window above
+      (the top ``gap_mm + onset_mm``) get 1.
+    - no bone in the first ``skin_mm`` below the probe face: the skin and the fascia under it,
+      where the real tissue recording showed its brightest false line. Skin and fat cover every
+      lumbar spinous process (about 10 mm in the real spine phantom, 20 mm in kyoto-lp2a);
+      0 turns it off.
 
     Parameters
     ----------
@@ -35,6 +51,8 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     sigma_u_mm, sigma_v_mm : smoothing, mm (lateral, axial).
     gap_mm, shadow_mm, above_mm : window geometry, mm.
     bright_ref : gray level counted as a fully bright echo.
+    onset_lo, onset_hi, onset_mm : the onset term (above); ``onset_lo <= 0`` turns it off.
+    skin_mm : depth below the probe face without bone, mm.
     contrast_lo, contrast_hi, contrast_pct : off unless ``contrast_lo > 0``. The score is then
         multiplied by ``contrast = clip((c - contrast_lo) / (contrast_hi - contrast_lo), 0, 1)``,
         ``c = I / ref(v)`` with ``ref(v)`` the ``contrast_pct`` percentile of I over the image's
@@ -67,6 +85,13 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
                                            float(bright_ref), float(shadow_pow))
     out = {"smooth": Is, "intensity": inten, "shadow": shadow, "last_bright": last,
            "score": score}
+    if onset_lo > 0:
+        onset = onset_compiled(np.ascontiguousarray(Is, np.float32), g,
+                               max(2, int(round(onset_mm / sv))), float(onset_lo), float(onset_hi))
+        out["onset"] = onset
+        out["score"] = (out["score"] * onset).astype(np.float32)
+    if skin_mm > 0:
+        out["score"][: min(H, int(round(skin_mm / sv)))] = 0.0
     if contrast_lo > 0:
         region = img.max(axis=0) > 0
         cols = np.flatnonzero(region) if region.any() else np.arange(W)
@@ -165,7 +190,7 @@ def _clean_runs(rows: np.ndarray, min_len: int, max_jump_px: float, trim: int = 
 def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float = 0.06,
              smooth_cost_per_mm: float = 0.15, max_step_mm: float = 1.0,
              jump_cost: float = 0.6, switch_cost: float = 0.4, refine_mm: float = 2.0,
-             min_run_mm: float = 1.2, trim_mm: float = 0.2, thick_correct: bool = False,
+             min_run_mm: float = 2.0, trim_mm: float = 0.2, thick_correct: bool = False,
              thick_level: float = 0.5, dp_row_mm: float = 0.25,
              **score_params: Any) -> EdgeResult:
     """Bone edge by dynamic programming across columns (Foroughi et al. 2007 style).
@@ -179,7 +204,8 @@ def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float =
         costs ``jump_cost`` whatever its size.
     switch_cost : cost of entering or leaving the "no bone" state.
     refine_mm : the path's rows snap to the echo peak within this distance, mm.
-    min_run_mm : detected runs narrower than this (lateral mm) are dropped.
+    min_run_mm : detected runs narrower than this (lateral mm) are dropped (2 mm: on the real
+        frames the shorter runs were speckle of the textured tissue, not bone).
     trim_mm : lateral mm cut off both interior ends of each detected run: the lateral beam
         width spreads a bone's echo beyond its end, where the surface really drops away.
     dp_row_mm : the path is searched on rows pooled to about this axial spacing (at most the
@@ -189,7 +215,8 @@ def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float =
         their top (see ``_refine_echo``; width measured at ``thick_level`` of the peak). Off by
         default: on the twin benchmark it lowered recall (0.82 -> 0.73-0.80).
     **score_params : passed to :func:`bone_score` (``sigma_u_mm``, ``sigma_v_mm``, ``gap_mm``,
-        ``shadow_mm``, ``above_mm``, ``bright_ref``, ``shadow_pow``).
+        ``shadow_mm``, ``above_mm``, ``bright_ref``, ``shadow_pow``, ``onset_lo``, ``onset_hi``,
+        ``onset_mm``, ``skin_mm``, ``contrast_*``).
 
     Returns
     -------

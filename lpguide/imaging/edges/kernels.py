@@ -1,8 +1,10 @@
 """The ``dp`` method's compiled kernels (numba), each beside its numpy reference (tests check they
-agree): the per-pixel score combination, the persistent-shadow map, the Viterbi pass."""
+agree): the per-pixel score combination, the persistent-shadow map, the onset map, the Viterbi
+pass."""
 
 from __future__ import annotations
 
+import cv2
 import numba
 import numpy as np
 
@@ -26,6 +28,43 @@ def combine_compiled(Is: np.ndarray, max_below: np.ndarray, shadow: np.ndarray, 
             sh = shadow[v, u] if shadow_pow == 1.0 else shadow[v, u] ** shadow_pow
             inten[v, u], last[v, u], score[v, u] = a, b, a * sh * b
     return inten, last, score
+
+
+def onset_numpy(Is: np.ndarray, g: int, na: int, lo: float, hi: float) -> np.ndarray:
+    """The onset term of :func:`bone_score` per pixel (numpy reference):
+    ``clip((I / max(above, 1) - lo) / (hi - lo), 0, 1)``, ``above`` the mean of ``Is`` over the
+    ``na`` rows ending ``g`` rows above the pixel (rows ``v - g - na .. v - g - 1``); 1 in the top
+    ``g + na`` rows, where that window does not fit."""
+    H = Is.shape[0]
+    # a box mean anchored at its bottom row covers rows r - na + 1 .. r; read it at r = v - g - 1
+    box = cv2.boxFilter(Is, cv2.CV_32F, (1, na), anchor=(0, na - 1), normalize=True,
+                        borderType=cv2.BORDER_REPLICATE)
+    on = np.ones(Is.shape, np.float32)
+    top = g + na
+    if top < H:
+        above = np.maximum(box[na - 1 : H - g - 1], 1.0)
+        on[top:] = np.clip((Is[top:] / above - lo) / (hi - lo), 0.0, 1.0)
+    return on
+
+
+@numba.njit(cache=True)
+def onset_compiled(Is: np.ndarray, g: int, na: int, lo: float,
+                   hi: float):  # pragma: no cover - compiled
+    """:func:`onset_numpy` with a running sum down each column, in one pass."""
+    H, W = Is.shape
+    on = np.ones((H, W), np.float32)
+    top = g + na
+    inv = 1.0 / (hi - lo)
+    s = np.zeros(W, np.float64)  # per column: the sum over rows v - g - na .. v - g - 1
+    for v in range(min(na, H)):
+        for u in range(W):
+            s[u] += Is[v, u]
+    for v in range(top, H):
+        for u in range(W):
+            x = (Is[v, u] / max(s[u] / na, 1.0) - lo) * inv
+            on[v, u] = min(max(x, 0.0), 1.0)
+            s[u] += Is[v - g, u] - Is[v - g - na, u]
+    return on
 
 
 def shadow_numpy(Is: np.ndarray, g: int, nb: int, na: int, nd: int) -> np.ndarray:
