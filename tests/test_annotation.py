@@ -175,7 +175,7 @@ def test_the_default_detector_on_the_real_annotated_frames():
     without them); tissue 0.95 mm, 0.96, 0.77 (8.59 / 0.60 / 0.82). The terms were chosen on these
     frames (held-out halves agree: even / odd frames 2.20 / 1.45 mm on the phantom), so this
     guards the improvement, it does not prove it; the 0.5 mm / 0.9 targets are not met."""
-    from experiments.bench.edges_real import ANNOTATIONS, annotated_frames, scores
+    from experiments.bench.edges_real import ANNOTATIONS, NO_ONSET, annotated_frames, scores
     from lpguide.imaging.edges import edges_dp
 
     got = {}
@@ -183,7 +183,7 @@ def test_the_default_detector_on_the_real_annotated_frames():
         ann = load_annotation(path)
         imgs, sp = annotated_frames(ann)
         ref = np.stack([ann.rows(i) for i in ann.frame_indices])
-        for variant, kw in (("new", {}), ("old", {"onset_lo": 0.0, "skin_mm": 0.0, "min_run_mm": 1.2})):
+        for variant, kw in (("new", {}), ("old", NO_ONSET)):
             est = np.stack([edges_dp(np.ascontiguousarray(imgs[i]), sp, **kw).rows
                             for i in ann.frame_indices])
             got[name, variant] = scores(est, ref, sp)

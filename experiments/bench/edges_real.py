@@ -14,8 +14,9 @@ Per method: error (mean and 95th percentile), recall and precision against every
 polyline; the recall against the clear echoes only; and the median signed axial offset (detected
 minus annotated row, mm; positive = deeper) over the columns where both exist, which shows how
 much of the error is where on a thick echo a method puts the surface (the annotation marks the
-echo's proximal boundary). ``dp+contrast`` is ``dp`` with its depth-relative contrast term on
-(:func:`lpguide.imaging.edges.dp.bone_score`, ``contrast_lo``). The annotation's repeatability:
+echo's proximal boundary). ``dp, no onset`` is ``dp`` without the onset term and the skin band
+that these frames asked for (:func:`lpguide.imaging.edges.dp.bone_score`), as it was before them;
+``dp+contrast`` is ``dp`` with its depth-relative contrast term on (``contrast_lo``). The annotation's repeatability:
 a second pass over five frames (``SpinePhantomFreehand.bone.pass2.json``) scored against the
 first, as if it were a detector. With ``--pictures`` it writes ``docs/edges_real.json`` and
 ``docs/edges_real_annotated.jpg`` (real frames: annotation green, detector yellow; twin frames:
@@ -50,9 +51,12 @@ ANNOTATIONS = {
 }
 ANNOTATION = ANNOTATIONS["SpinePhantomFreehand"]
 REPEAT = ROOT / "annotations" / "SpinePhantomFreehand.bone.pass2.json"
+#: ``dp`` as it was before the real frames' two terms (4f01ef0): no onset, no skin band, 1.2 mm runs
+NO_ONSET = {"onset_lo": 0.0, "skin_mm": 0.0, "min_run_mm": 1.2}
 #: name -> (method of lpguide.imaging.edges.METHODS, keyword arguments)
 VARIANTS: dict[str, tuple[str, dict]] = {
     "thesis": ("thesis", {}),
+    "dp, no onset": ("dp", NO_ONSET),
     "dp": ("dp", {}),
     "dp+contrast": ("dp", {"contrast_lo": 1.4, "contrast_hi": 2.2}),
     "canny": ("canny", {}),
@@ -236,8 +240,8 @@ def _tile(gray: np.ndarray, spacing, width: int, curves, label: str) -> np.ndarr
 
 def _picture(anns, frames, found, twin_frames, path: Path) -> None:
     """Per recording, four annotated frames (cropped to the B-mode region) with the annotation
-    and dp (the spine phantom also with dp+contrast); then the twin's first frames of each
-    appearance with truth and dp."""
+    and dp, and dp without its onset term above them (``dp, no onset``); then the twin's first
+    frames of each appearance with truth and dp."""
     green, yellow, magenta = (0, 255, 0), (0, 255, 255), (255, 0, 255)
     rows_out = []
     for name, ann in anns.items():
@@ -247,8 +251,7 @@ def _picture(anns, frames, found, twin_frames, path: Path) -> None:
         c0, c1 = (int(x) for x in np.flatnonzero(nz.any(axis=0))[[0, -1]])
         idx = ann.frame_indices
         show = [idx[k] for k in np.linspace(0, len(idx) - 1, 4).round().astype(int)]
-        variants = (("dp", yellow), ("dp+contrast", magenta)) if name == "SpinePhantomFreehand" \
-            else (("dp", yellow),)
+        variants = (("dp, no onset", magenta), ("dp", yellow))
         for v, color in variants:
             tiles = []
             for i in show:
