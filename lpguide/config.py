@@ -163,12 +163,12 @@ class IntegrityLimits:
                                              "detected edges explain", lo=0, hi=1)
     min_consistency_columns: int = setting(20, "fewer edge (or MRI bone) columns leave a frame unverified",
                                            lo=1, hi=10000)
-    max_surface_offset_mm: float = setting(0.08, "largest mean signed distance of the registered ultrasound "
+    max_surface_offset_mm: float = setting(0.06, "largest mean signed distance of the registered ultrasound "
                                                  "points to the MRI's bone surface, mm: past it the two "
                                                  "disagree on the bone's size (lpguide.integrity.surface; "
-                                                 "measured on the twin: -0.004 to +0.02 mm when the MRI's "
-                                                 "bone is right, +0.14 to +0.15 mm when the segmentation is "
-                                                 "1.2 mm small)",
+                                                 "measured on the twin: within 0.036 mm of zero when the "
+                                                 "MRI's bone is right and guidance is shown, +0.084 to "
+                                                 "+0.095 mm when the segmentation is 1.2 mm small)",
                                            lo=0.01, hi=10)
 
     def __post_init__(self) -> None:

@@ -157,6 +157,7 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
     skin = skin_surface_mesh(vol)
     info = {"threshold": thr, "contrast": stats["contrast"],
             "contrast_source": "measured" if contrast == "auto" else "setting",
+            "contrast_measure": stats.get("contrast_measure"),
             "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
     return mesh, skin, landmarks, info
 
@@ -893,6 +894,14 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         warnings += integrity["warnings"]
         if sweep_jump and not integrity["problem"]:
             integrity = {**integrity, "problem": sweep_jump}
+        from lpguide.mri.segment import contrast_contradiction
+
+        seg_problem = contrast_contradiction(mri_info["contrast"], mri_info.get("contrast_measure"),
+                                             mri_info["contrast_source"])
+        if seg_problem:  # the MRI's own intensities refuse its segmentation, whatever the fit
+            integrity = {**integrity, "ok": False, "problem": "; ".join(
+                p for p in (integrity["problem"], seg_problem) if p)}
+            warnings.append(f"registration not trusted, guidance withheld on every frame: {seg_problem}")
         t_verify = time.perf_counter() - t0 - t_reg
         # the spine's shape at the puncture: each vertebra refined on its own; when that moves a
         # target beyond per_vertebra_apply_mm the guidance draws with the MRI deformed into it

@@ -123,7 +123,7 @@ pipeline:
     min_explained_edges: 0.5  # smallest fraction of the frame's detected edge columns the MRI's bone explains
     min_explained_bone: 0.4  # smallest fraction of the MRI's bone columns in the image the detected edges explain
     min_consistency_columns: 20  # fewer edge (or MRI bone) columns leave a frame unverified
-    max_surface_offset_mm: 0.08  # largest mean signed distance of the registered ultrasound points to the MRI's bone surface, mm: past it the two disagree on the bone's size (lpguide.integrity.surface; measured on the twin: -0.004 to +0.02 mm when the MRI's bone is right, +0.14 to +0.15 mm when the segmentation is 1.2 mm small)
+    max_surface_offset_mm: 0.06  # largest mean signed distance of the registered ultrasound points to the MRI's bone surface, mm: past it the two disagree on the bone's size (lpguide.integrity.surface; measured on the twin: within 0.036 mm of zero when the MRI's bone is right and guidance is shown, +0.084 to +0.095 mm when the segmentation is 1.2 mm small)
   error_model:
     calibration_sigma_mm: null  # probe calibration error, translation per axis, mm (null: as the session's calibration states it, else 0.5)
     calibration_sigma_deg: null  # probe calibration error, rotation per axis about the probe face, deg (null: as the session's calibration states it, else 0.5)

@@ -267,8 +267,31 @@ def test_segment_dicom_to_files_records_the_contrast(mri_t1, tmp_path):
     assert info["cortex_level"] < info["cortex_threshold"] < 600.0
     forced = segment_dicom_to_files(series, tmp_path / "seg2", progress=False, contrast="bright")
     assert forced["contrast"] == "bright" and forced["contrast_source"] == "override"
+    assert forced["contrast_measure"] < -0.5  # measured even when set: the image contradicts it
     with pytest.raises(UsageError, match="bone contrast 'dark'"):
         bone_surface_mesh(read_dicom_series(series), contrast="dark")
+
+
+def test_a_contrast_set_against_the_image_is_named(mri, mri_t1):
+    """The marrow of a T1 MRI segmented as bright bone (pipeline.mri_contrast bright), and the
+    ideal MRI segmented as a cortex, are problems; a measured contrast, a setting the measure
+    agrees with, and a measure within the margin of the boundary are not."""
+    from lpguide.mri.segment import CORTEX_BELOW, contrast_contradiction
+
+    measures = {}
+    for name, (_, vol, _) in (("ideal", mri), ("t1", mri_t1)):
+        stats = {}
+        bone_surface_mesh(vol, stats=stats, contrast="bright")
+        measures[name] = stats["contrast_measure"]
+    t1, ideal = measures["t1"], measures["ideal"]
+    problem = contrast_contradiction("bright", t1, "setting")
+    assert "segmented as bright bone" in problem and "marrow" in problem and "\n" not in problem
+    assert "segmented as a cortex" in contrast_contradiction("cortex", ideal, "setting")
+    assert contrast_contradiction("bright", t1, "measured") == ""
+    assert contrast_contradiction("cortex", t1, "setting") == ""
+    assert contrast_contradiction("bright", ideal, "setting") == ""
+    assert contrast_contradiction("bright", CORTEX_BELOW - 0.1, "setting") == ""
+    assert contrast_contradiction("bright", float("nan"), "setting") == ""
 
 
 def test_unknown_mri_appearance_is_refused(phantom, tmp_path):

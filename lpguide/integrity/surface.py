@@ -7,13 +7,17 @@ up what it can, the offset along the beam, and leaves the rest: on the flanks, f
 an angle or each other, the ultrasound's bone lies outside (or inside) the MRI's on both sides at
 once. That shows as the mean signed distance of the registered ultrasound points to the MRI's
 visible surface (the registration's own, 1 mm apart), positive outside, over the points within
-``max_mm`` of it. Measured on the twin (kyoto-lp2a, the registration sweep, recomputed from the
-error budget's runs): -0.004 to +0.022 mm with the MRI's bone right (the ideal MRI, calibration and
-sound-speed error, the probe's pressure, the realistic scenario) and +0.135 to +0.154 mm with the
-T1 MRI's marrow taken for its bone (the bone 1.2 mm small all round; the targets then 1.5 mm off,
-up to 12 % of the shown frames outside their predicted bound, the worst 1.98 mm off).
-``pipeline.integrity.max_surface_offset_mm`` is the limit past which the registration is not
-trusted. A uniform shift of the echoes along the beam (echoes placed deeper than the surface) is
+``max_mm`` of it. The measure sees a too-small bone on the surfaces that face the probe at an
+angle, so it depends on how many of those the edge detector keeps. Measured on the twin
+(kyoto-lp2a, the registration sweep; the 27-case safety matrix, seeds 0-2, and the error budget
+at 4f01ef0, whose ``dp`` keeps fewer steep flanks than before): within 0.036 mm of zero with the
+MRI's bone right wherever guidance was shown (-0.11 to +0.10 mm under patient motion, bad tracking
+or posture change, which were withheld anyway), and +0.084 to +0.095 mm over seven seeds with the T1
+MRI's marrow taken for its bone (the bone 1.2 mm small all round; before this check the targets
+were then 1.5 mm off, up to 12 % of the shown frames outside their predicted bound, the worst
+1.98 mm off; with the earlier ``dp`` the measure was +0.135 to +0.154 mm).
+``pipeline.integrity.max_surface_offset_mm`` (0.06 mm) is the limit past which the registration
+is not trusted. A uniform shift of the echoes along the beam (echoes placed deeper than the surface) is
 taken up by the fit and does not show here.
 """
 

@@ -149,6 +149,10 @@ MARROW_SPECK_MM3 = 5.0
 
 #: The bone contrasts :func:`bone_surface_mesh` knows (``contrast``).
 CONTRASTS = ("auto", "bright", "cortex")
+#: :func:`bone_contrast` below this: a cortex (-0.67 on the twin's T1 MRI, +0.2 on its ideal one)
+CORTEX_BELOW = -0.2
+#: how far past CORTEX_BELOW a measure must lie to contradict a contrast set by hand
+CONTRAST_MARGIN = 0.2
 
 
 def bone_levels(volume: Volume, *, classes: int = 4, max_samples: int = 2_000_000) -> dict:
@@ -255,7 +259,7 @@ def bone_contrast(field: np.ndarray, kept: np.ndarray, spacing_kji, soft: float,
     as a fraction of the way from the soft tissue's level to the bright one. Past a bright surface
     it is positive (the partial volume of the bright class: +0.2 on the twin's ideal MRI); past
     marrow it is the cortex, darker than the soft tissue (-0.8 on its T1 MRI with a 1 mm cortex).
-    ``"cortex"`` below -0.2. Returns the contrast and that fraction."""
+    ``"cortex"`` below :data:`CORTEX_BELOW`. Returns the contrast and that fraction."""
     if not kept.any() or not (np.isfinite(soft) and np.isfinite(bright)) or bright <= soft:
         return "bright", float("nan")
     crop = _crop_box(kept, (3, 6, 6))
@@ -264,7 +268,29 @@ def bone_contrast(field: np.ndarray, kept: np.ndarray, spacing_kji, soft: float,
     if not ring.any():
         return "bright", float("nan")
     frac = (float(np.median(field[crop][ring])) - soft) / (bright - soft)
-    return ("cortex" if frac < -0.2 else "bright"), frac
+    return ("cortex" if frac < CORTEX_BELOW else "bright"), frac
+
+
+def contrast_contradiction(contrast: str, measure: float | None, source: str,
+                           margin: float = CONTRAST_MARGIN) -> str:
+    """A one-line problem when the bone was segmented with a contrast set by hand (``source`` not
+    ``"measured"``) that its own measure (:func:`bone_contrast`) clearly contradicts: ``bright``
+    on a bone measured more than ``margin`` below :data:`CORTEX_BELOW` (a dark cortex around
+    bright marrow: the surface found is the marrow's, inside the bone) or ``cortex`` on one
+    measured more than ``margin`` above it; else ``""``. Within the margin the measure does not
+    decide, and a setting is taken as the user's knowledge."""
+    if source == "measured" or measure is None or not np.isfinite(measure):
+        return ""
+    if contrast == "bright" and measure < CORTEX_BELOW - margin:
+        return (f"the MRI was segmented as bright bone (pipeline.mri_contrast bright), but its bone "
+                f"measures as a dark cortex around bright marrow ({measure:+.2f}; a cortex below "
+                f"{CORTEX_BELOW:+.1f}): the surface found is the marrow's, inside the bone; segment "
+                "with mri_contrast auto or cortex")
+    if contrast == "cortex" and measure > CORTEX_BELOW + margin:
+        return (f"the MRI was segmented as a cortex (pipeline.mri_contrast cortex), but its bone "
+                f"measures as bright up to its surface ({measure:+.2f}; a cortex below "
+                f"{CORTEX_BELOW:+.1f}); segment with mri_contrast auto or bright")
+    return ""
 
 
 def _cortex_field(field: np.ndarray, kept: np.ndarray, spacing_kji, soft: float,
@@ -368,12 +394,13 @@ def bone_surface_mesh(
         raise InputError(volume.meta.get("folder", "volume"),
                          f"no bone found above threshold {threshold:.4g}")
     sp = tuple(float(x) for x in volume.spacing[::-1])  # (k, j, i)
-    if contrast != "bright":
-        levels = levels or bone_levels(volume)
-        found, frac = bone_contrast(field, kept, sp, levels["soft"], levels["bright"])
-        info["contrast_measure"] = frac
-        if contrast == "auto":
-            contrast = found
+    # measured even when the contrast is set, so that a setting the image contradicts is seen
+    # (:func:`contrast_contradiction`)
+    levels = levels or bone_levels(volume)
+    found, frac = bone_contrast(field, kept, sp, levels["soft"], levels["bright"])
+    info["contrast_measure"] = frac
+    if contrast == "auto":
+        contrast = found
     info["contrast"] = contrast
     if contrast == "cortex":
         # a small bone's marrow is smaller than the bone: seed from every marrow piece bigger than
