@@ -172,9 +172,9 @@ def test_the_default_detector_on_the_real_annotated_frames():
     """The default ``dp`` on both annotated real recordings, with and without the two terms the
     real frames asked for (the onset over the tissue in front of an echo, no bone in the first
     6 mm). Measured: phantom 1.82 mm mean error, precision 0.55, recall 0.69 (5.84 / 0.18 / 0.63
-    without them); tissue 0.95 mm, 0.96, 0.77 (8.59 / 0.60 / 0.82). The terms were chosen on these
-    frames (held-out halves agree: even / odd frames 2.20 / 1.45 mm on the phantom), so this
-    guards the improvement, it does not prove it; the 0.5 mm / 0.9 targets are not met."""
+    without them); tissue 0.95 mm, 0.96, 0.77 (8.59 / 0.60 / 0.82). The terms were chosen
+    looking at these frames (each half of them apart, even / odd: 2.20 / 1.45 mm on the phantom),
+    so this guards the improvement, it does not prove it; the 0.5 mm / 0.9 targets are not met."""
     from experiments.bench.edges_real import ANNOTATIONS, NO_ONSET, annotated_frames, scores
     from lpguide.imaging.edges import edges_dp
 
