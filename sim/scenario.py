@@ -110,7 +110,9 @@ SPEC: dict[str, Key] = {
                                        "scan line at fat_sound_speed_m_s, mm (0: none)", lo=0, hi=200),
     "ultrasound.appearance": Key("ideal", str, "display, attenuation, aperture and bone-echo settings: ideal (the "
                                  "twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: "
-                                 "plus-fit, to the two PLUS recordings; python -m experiments.fit_appearance)",
+                                 "plus-fit, to the two PLUS recordings; spine-phantom-fit, to the spine phantom's "
+                                 "alone, on tips 10 mm deep: set phantom.skin_depth_mm 10 with it; "
+                                 "python -m experiments.fit_appearance)",
                                  choices=appearance_names()),
     # tracking (Vicon, three markers on the probe cuff)
     "tracking.marker_noise_mm": Key(_TR.marker_noise_mm, NUM, "Gaussian noise per marker per axis, mm (Vicon static accuracy)", lo=0, hi=20),

@@ -10,9 +10,11 @@ from scipy.ndimage import gaussian_filter
 from sim.ultrasound.realism import (
     GRID_MM,
     STATISTICS,
+    SURFACE_STATISTICS,
     autocorrelation_half_width_mm,
     echo_fwhm_mm,
     frame_statistics,
+    surface_to_grid,
     target_range,
     to_grid,
 )
@@ -67,6 +69,57 @@ def test_frame_statistics_of_a_bone_echo_over_a_shadow():
     assert np.isnan(flat["bone_echo_fwhm_mm"]) and flat["bone_columns_fraction"] == 0.0
 
 
+def test_the_surface_statistics_read_the_echo_at_the_known_surface_not_a_found_one():
+    """The same echo at 20 mm: given its rows, its gray level and its height over the tissue in
+    front of it are measured there, a surface put 5 mm too deep reads the shadow, none gives NaN."""
+    depth_mm = np.arange(300) * GRID_MM
+    img = np.repeat((120.0 - depth_mm)[:, None], 200, axis=1)
+    r = int(round(20.0 / GRID_MM))
+    img[r : r + 5] = 240.0
+    img[r + 5 :] = 5.0
+    at = frame_statistics(img, 60.0, surface=np.full(200, float(r)))
+    assert at["surface_gray_p50"] == pytest.approx(240.0)
+    tissue = np.mean(10.0 ** (((120.0 - depth_mm[r - 33 : r - 13]) / 255.0 - 1.0) * 3.0))  # 2-5 mm above
+    expect = 20.0 * np.log10(10.0 ** ((240.0 / 255.0 - 1.0) * 3.0) / tissue)
+    assert at["surface_to_tissue_db"] == pytest.approx(expect, rel=1e-6)
+    deep = frame_statistics(img, 60.0, surface=np.full(200, r + 5.0 / GRID_MM))
+    assert deep["surface_gray_p50"] == pytest.approx(5.0) and deep["surface_to_tissue_db"] < -20.0
+    none = frame_statistics(img, 60.0)
+    assert np.isnan(none["surface_gray_p50"]) and np.isnan(none["surface_to_tissue_db"])
+    # half the columns annotated: the median is over those
+    half = np.full(200, np.nan)
+    half[:100] = r
+    assert frame_statistics(img, 60.0, surface=half)["surface_gray_p50"] == pytest.approx(240.0)
+
+
+def test_the_tissue_texture_is_the_spread_of_block_levels_in_front_of_the_bone():
+    """Blocks of 1.5 mm whose levels are drawn with a 4 dB spread, over a depth trend (each
+    depth's median is removed) and above a surface under which everything is black (the shadow:
+    left out): the texture reads 4 dB."""
+    from sim.ultrasound.realism import tissue_texture_db
+
+    rng = np.random.default_rng(0)
+    b = 10  # 1.5 mm in 0.15 mm pixels
+    db = rng.normal(0.0, 4.0, (30, 40)) - np.arange(30)[:, None] * 1.5  # 30 x 40 blocks, 1.5 dB per block row
+    env = np.kron(10.0 ** (db / 20.0), np.ones((b, b)))
+    surface = np.full(env.shape[1], np.nan)
+    surface[:200] = 200.0  # bone at 30 mm under the left half: the blocks ending at 28.5 mm and above count
+    env[200:, :200] = 1e-6
+    assert tissue_texture_db(env, surface) == pytest.approx(4.0, rel=0.1)
+    assert tissue_texture_db(env, np.full(env.shape[1], np.nan)) > 10.0  # the shadow counted
+    assert np.isnan(tissue_texture_db(env, np.full(env.shape[1], 5.0)))  # no tissue in front of it
+
+
+def test_a_surface_moves_to_the_grid_with_its_image():
+    """Rows at 0.1 mm lateral x 0.075 mm axial -> 0.15 mm grid pixels: a surface at 30 mm under
+    the left half of a 40 mm wide image stays at 30 mm under the left half of the grid."""
+    rows = np.full(400, np.nan)
+    rows[:200] = 400.0  # 30 mm
+    g = surface_to_grid(rows, (0.1, 0.075), 267)
+    assert np.allclose(g[np.isfinite(g)], 200.0)  # 30 mm / 0.15
+    assert np.isfinite(g[:133]).all() and np.isnan(g[134:]).all()
+
+
 def test_target_range_moves_each_end_out_by_15_percent():
     assert target_range([2.0, 10.0]) == pytest.approx((1.7, 11.5))
     assert target_range([-23.0, -7.0]) == pytest.approx((-26.45, -5.95))
@@ -83,7 +136,12 @@ def test_the_real_recordings_are_read_with_their_calibrated_spacing():
         assert len(rec.frames) == 21 and np.allclose(rec.spacing_mm, spacing[name], atol=5e-4)
         assert rec.frames[0].min() >= 0 and (rec.frames[0] > 0).mean() > 0.9  # the B-mode region only
         stats = recording_statistics(rec.grid()[::5], rec.dynamic_range_db)
+        assert all(np.isfinite(v) for k, v in stats.items() if k not in SURFACE_STATISTICS), stats
+        # the annotation comes with it, moved into the cropped frame: bright where it says bone
+        assert sum(sf is not None for sf in rec.surfaces) == (21 if name == "SpinePhantomFreehand" else 7)
+        stats = rec.statistics()
         assert all(np.isfinite(v) for v in stats.values()), stats
+        assert stats["surface_gray_p50"] > 120 and stats["surface_to_tissue_db"] > 15
 
 
 def test_the_realism_table_says_where_each_twin_lies():
@@ -128,13 +186,41 @@ def test_the_fitted_appearance_is_valid_and_says_where_it_came_from():
     # fell five-fold (which ones stay out is in the README)
     def inside(stats: dict) -> int:
         return sum(target_range([r[k] for r in doc["statistics_real"].values()])[0] <= stats[k]
-                   <= target_range([r[k] for r in doc["statistics_real"].values()])[1] for k in STATISTICS)
+                   <= target_range([r[k] for r in doc["statistics_real"].values()])[1] for k in stats)
 
-    assert set(doc["statistics_after"]) == set(STATISTICS)
+    assert set(doc["statistics_after"]) <= set(STATISTICS)  # a file may predate a statistic
     assert inside(doc["statistics_after"]) > inside(doc["statistics_before"])
     assert doc["loss_after"] < 0.2 * doc["loss_before"]
     with pytest.raises(ValueError, match="unknown ultrasound appearance 'nope'"):
         appearance_overrides("nope")
+
+
+def test_the_phantom_matched_appearance_says_what_it_was_fitted_on():
+    """spine-phantom-fit: fitted to the real spine phantom alone, on kyoto-lp2a with its tips as
+    shallow as the phantom's (10 mm), transverse frames like the recording; the fascia lines
+    set off by hand (a gel phantom has none) and not fitted; every statistic of today measured."""
+    import json
+
+    from sim.ultrasound import UltrasoundParams
+    from sim.ultrasound.appearance import (
+        APPEARANCE_DIR,
+        BOUNDS,
+        appearance_anatomy,
+        appearance_overrides,
+    )
+
+    doc = json.loads((APPEARANCE_DIR / "spine-phantom-fit.json").read_text())
+    assert set(doc["fitted_to"]) == {"SpinePhantomFreehand"}
+    assert appearance_anatomy("spine-phantom-fit") == {"tissue": {"skin_depth_mm": 10.0}}
+    assert appearance_anatomy("plus-fit") == {} and appearance_anatomy("ideal") == {}
+    assert "transverse" in doc["twin_frames"] and "sagittal" not in doc["twin_frames"]
+    assert doc["start_values"]["layer_reflection"] == 0.0 and "layer_reflection" not in doc["fitted"]
+    assert appearance_overrides("spine-phantom-fit")["layer_reflection"] == 0.0
+    assert set(doc["statistics_after"]) == set(STATISTICS)
+    assert doc["loss_after"] < 0.6 * doc["loss_before"]  # 11.5 -> 5.9
+    over = appearance_overrides("spine-phantom-fit")
+    assert all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
+    UltrasoundParams(**over)
 
 
 def test_an_appearance_file_may_only_set_appearance_settings(tmp_path, monkeypatch):
@@ -181,3 +267,66 @@ def test_a_scenario_picks_an_appearance():
     assert ultrasound_params_from_scenario(validate({}, "s.yaml"), seed=0).white_level_db == 34.0
     with pytest.raises(UsageError, match="ultrasound.appearance = 'x'"):
         validate({"ultrasound": {"appearance": "x"}}, "s.yaml")
+
+
+def test_a_fit_of_some_settings_leaves_the_others_where_they_started():
+    from sim.ultrasound import UltrasoundParams
+    from sim.ultrasound.appearance import FITTED, fit_appearance
+
+    real = {"A": dict.fromkeys(STATISTICS, 10.0), "B": dict.fromkeys(STATISTICS, 20.0)}
+    lo, hi = target_range([10.0, 20.0])
+    mid, width = 0.5 * (lo + hi), hi - lo
+
+    def statistics_of(p: UltrasoundParams) -> dict:  # the middle at 50 dB white, 0.5 attenuation
+        return dict.fromkeys(STATISTICS, mid + ((p.white_level_db - 50.0) / 10.0
+                                                + (p.attenuation_db_cm_mhz - 0.5)) * width)
+
+    base = UltrasoundParams(attenuation_db_cm_mhz=0.9)
+    fit = fit_appearance(statistics_of, base, real, max_evaluations=300, keys=("white_level_db",))
+    assert set(fit.params) == set(FITTED)
+    assert fit.params["attenuation_db_cm_mhz"] == 0.9  # not fitted: as it started
+    assert fit.params["white_level_db"] == pytest.approx(46.0, abs=0.1)  # what makes up for it
+    assert all(fit.params[k] == pytest.approx(float(getattr(base, k))) for k in FITTED if k != "white_level_db")
+    # random starts find the optimum Nelder-Mead alone may miss; they count in the evaluations
+    many = fit_appearance(statistics_of, base, real, max_evaluations=300, starts=40)
+    assert many.loss_after <= fit.loss_after + 1e-6 and many.evaluations <= 301
+    with pytest.raises(ValueError, match="not appearance settings"):
+        fit_appearance(statistics_of, base, real, keys=("depth_in",))
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--fit", "depth_in"], "--fit 'depth_in': not appearance settings"),
+    (["--set", "white_level_db=bright"], "--set 'white_level_db=bright': use KEY=NUMBER"),
+    (["--set", "gain=3"], "--set 'gain=3': use KEY=NUMBER"),
+    (["--orientations", "oblique"], "--orientations 'oblique': use horizontal and/or vertical"),
+    (["--skin-depth", "500"], "--skin-depth 500.0: out of range 3-120 mm"),
+    (["--start", "nope"], "--start 'nope': unknown"),
+])
+def test_the_fit_command_refuses_bad_arguments_in_one_line_and_writes_nothing(args, says, capsys,
+                                                                             tmp_path, monkeypatch):
+    import experiments.fit_appearance as F
+    import sim.ultrasound.appearance as A
+
+    monkeypatch.setattr(A, "APPEARANCE_DIR", tmp_path)
+    monkeypatch.setattr(F, "time", None)  # nothing may start before the arguments are checked
+    assert F.main(["--name", "x", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and "\n" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_twin_frames_are_made_like_a_recording_on_its_appearances_anatomy():
+    """The edges benches' frames at one gain and orientation (as a real recording was made), on
+    the anatomy the appearance was fitted on: spine-phantom-fit's tips 10 mm under the skin, the
+    ideal twin's 20 mm."""
+    from experiments.bench.edges import make_frames
+
+    how = {"gains": (60,), "orientations": ("horizontal",)}
+    frames, info = make_frames(4, 1, False, "spine-phantom-fit", **how)
+    assert {i["gain"] for i in info} == {60} and {i["orientation"] for i in info} == {"horizontal"}
+    default, _ = make_frames(4, 1, False, "ideal", **how)
+
+    def shallowest_mm(fr):
+        return min(float(np.nanmin(f.bone_surface_px)) * f.pixel_spacing_mm[1] for f in fr)
+
+    assert shallowest_mm(default) - shallowest_mm(frames) == pytest.approx(10.0, abs=1.5)

@@ -32,22 +32,28 @@ COLORS = {"thesis": (0, 0, 255), "dp": (0, 255, 255), "canny": (255, 0, 255),
 LEVELS = ["L1", "L2", "L3", "L4", "L5", "L1/L2", "L2/L3", "L3/L4", "L4/L5"]
 
 
-def make_frames(n: int, seed: int, fine: bool, appearance: str = "ideal") -> tuple[list, list[dict]]:
+def make_frames(n: int, seed: int, fine: bool, appearance: str = "ideal", gains=(40, 60, 80),
+                orientations=("horizontal", "vertical")) -> tuple[list, list[dict]]:
     """Simulate ``n`` seeded twin frames with the named ``appearance``
-    (:mod:`sim.ultrasound.appearance`); returns the SimFrames and their pose descriptions."""
+    (:mod:`sim.ultrasound.appearance`), on the anatomy it was fitted on
+    (:func:`~sim.ultrasound.appearance.appearance_anatomy`); returns the SimFrames and their pose
+    descriptions. The frames cycle through ``orientations``, the levels and ``gains``."""
     from sim.phantom.library import build_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
-    from sim.ultrasound.appearance import appearance_overrides
+    from sim.ultrasound.appearance import appearance_anatomy, appearance_overrides
 
-    ph = build_phantom("kyoto-lp2a", overrides=None if fine else {"mesh": {"voxel_mm": 1.0}})
+    overrides = {k: dict(v) for k, v in appearance_anatomy(appearance).items()}
+    if not fine:
+        overrides.setdefault("mesh", {})["voxel_mm"] = 1.0
+    ph = build_phantom("kyoto-lp2a", overrides=overrides or None)
     base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **appearance_overrides(appearance)))
-    sims = {g: base.replace(gain=float(g)) for g in (40, 60, 80)}
+    sims = {g: base.replace(gain=float(g)) for g in gains}
     rng = np.random.default_rng(seed)
     frames, info = [], []
     for i in range(n):
-        orient = ("horizontal", "vertical")[i % 2]
-        level = LEVELS[(i // 2) % len(LEVELS)]
-        gain = (40, 60, 80)[i % 3]
+        orient = orientations[i % len(orientations)]
+        level = LEVELS[(i // len(orientations)) % len(LEVELS)]
+        gain = gains[i % len(gains)]
         lat = float(rng.uniform(-12.0, 12.0)) if orient == "vertical" else float(rng.uniform(-6, 6))
         f = sims[gain].simulate(probe_pose_over(ph, level, orient, lateral_offset_mm=lat),
                                 frame_index=i)

@@ -7,7 +7,9 @@ calibration (the pixel spacing): ``SpinePhantomFreehand`` (a spine phantom, all 
 0.085 x 0.079 mm/px) and ``BoneUltrasound_L14`` (real tissue over a rounded bone, every third
 frame, 0.085 mm/px). Twin frames:
 the seeded poses of the ``edges`` benchmark (:func:`experiments.bench.edges.make_frames`) at each
-named appearance (:mod:`sim.ultrasound.appearance`), scored against the twin's truth. Both by
+named appearance (:mod:`sim.ultrasound.appearance`; each on the anatomy it was fitted on), and
+the twin made like a real recording (:data:`MATCHED`: its fitted appearance at its own gain and
+probe orientation), scored against the twin's truth. Both by
 :func:`lpguide.imaging.scoring.edge_scores` (in-plane distance to the other curve, tolerance 1 mm).
 
 Per method: error (mean and 95th percentile), recall and precision against every annotated
@@ -62,7 +64,12 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "canny": ("canny", {}),
     "threshold": ("threshold", {}),
 }
-APPEARANCES = ("ideal", "plus-fit")
+APPEARANCES = ("ideal", "plus-fit", "spine-phantom-fit")
+#: twin frames made like a real recording: column name -> (the recording, its fitted appearance,
+#: the gains and probe orientations of the recording and the fit; the anatomy is the appearance's)
+MATCHED = {
+    "matched to SpinePhantomFreehand": ("SpinePhantomFreehand", "spine-phantom-fit", (60,), ("horizontal",)),
+}
 
 
 def sha256(path: Path) -> str:
@@ -140,11 +147,12 @@ def repeatability(ann: BoneAnnotation, again: BoneAnnotation, spacing) -> dict:
     return {"frames": idx, **scores(second, first, spacing)}
 
 
-def twin_scores(n: int, seed: int, appearance: str) -> tuple[dict, list]:
-    """Every variant on ``n`` seeded twin frames of ``appearance`` against the truth."""
+def twin_scores(n: int, seed: int, appearance: str, **how) -> tuple[dict, list]:
+    """Every variant on ``n`` seeded twin frames of ``appearance`` against the truth (``how``:
+    :func:`~experiments.bench.edges.make_frames`' gains and orientations)."""
     from experiments.bench.edges import make_frames
 
-    frames, _ = make_frames(n, seed, False, appearance)
+    frames, _ = make_frames(n, seed, False, appearance, **how)
     true = np.stack([f.bone_surface_px for f in frames])
     spacing = frames[0].pixel_spacing_mm
     out = {v: scores(detect([f.bmode for f in frames], spacing, v), true, spacing) for v in VARIANTS}
@@ -165,6 +173,8 @@ def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
     twin, twin_frames = {}, {}
     for a in APPEARANCES:
         twin[a], twin_frames[a] = twin_scores(n, ctx.seed + 1, a)
+    for col, (_, a, gains, orientations) in MATCHED.items():
+        twin[col], twin_frames[col] = twin_scores(n, ctx.seed + 1, a, gains=gains, orientations=orientations)
     rows = []
     for name, r_all in real.items():
         for v in VARIANTS:
@@ -175,6 +185,12 @@ def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
                          "twin (ideal)", t["edge_recall"], higher_is_better=True, ratio=False),
                      Row("edges-real", f"{name} {v}: precision", r["edge_precision"], "",
                          "twin (ideal)", t["edge_precision"], higher_is_better=True, ratio=False)]
+    for col, (rec, *_rest) in MATCHED.items():
+        t, r = twin[col]["dp"], real[rec]["dp"]
+        rows += [Row("edges-real", f"twin {col} dp: error, mean", t["edge_error_mm_mean"], "mm",
+                     f"real {rec}", r["edge_error_mm_mean"], n=n, ratio=False),
+                 Row("edges-real", f"twin {col} dp: recall", t["edge_recall"], "",
+                     f"real {rec}", r["edge_recall"], higher_is_better=True, ratio=False)]
     if rep:
         rows.append(Row("edges-real", "annotation second pass vs first, mean distance",
                         rep["edge_error_mm_mean"], "mm", n=len(rep["frames"]), ratio=False))
@@ -187,6 +203,12 @@ def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
         "variants": VARIANTS, "real": real, "twin": twin, "annotation_repeatability": rep,
         "dp_twin_over_real_error": {k: dp_twin / r["dp"]["edge_error_mm_mean"]
                                     for k, r in real.items() if r["dp"]["edge_error_mm_mean"]},
+        # the issue's sim-to-real target: a twin made like the recording, against that recording
+        "dp_matched_twin_over_real_error": {
+            col: twin[col]["dp"]["edge_error_mm_mean"] / real[rec]["dp"]["edge_error_mm_mean"]
+            for col, (rec, *_rest) in MATCHED.items() if real[rec]["dp"]["edge_error_mm_mean"]},
+        "matched": {col: {"recording": rec, "appearance": a, "gains": list(g), "orientations": list(o)}
+                    for col, (rec, a, g, o) in MATCHED.items()},
         "targets": {"real_error_mm_mean_max": 0.5, "real_recall_min": 0.9,
                     "twin_error_within_of_real": 0.3},
         "markdown": markdown_table(real, twin),
@@ -262,8 +284,8 @@ def _picture(anns, frames, found, twin_frames, path: Path) -> None:
                                    f"{name[:12]} {i}: {v}"))
             rows_out.append(np.hstack(tiles))
     twin_tiles = []
-    for a, tf in twin_frames.items():
-        for f in tf[:2]:
+    for a, tf in twin_frames.items():  # the first frame of each twin
+        for f in tf[:1]:
             d = METHODS["dp"](f.bmode, f.pixel_spacing_mm).rows
             twin_tiles.append(_tile(f.bmode, f.pixel_spacing_mm, 300,
                                     [(f.bone_surface_px, green), (d, yellow)], f"twin {a}: dp"))

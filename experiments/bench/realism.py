@@ -55,11 +55,30 @@ class Recording:
     frames: list[np.ndarray]
     spacing_mm: tuple[float, float]  # (lateral, axial) mm per pixel
     dynamic_range_db: float
+    #: per frame the known bone surface (a row per column, pixels, NaN where none: the
+    #: annotation's on a real frame, the truth's on the twin's), or None where not known
+    surfaces: list | None = None
 
     def grid(self) -> list[np.ndarray]:
         from sim.ultrasound.realism import to_grid
 
         return [to_grid(f, self.spacing_mm) for f in self.frames]
+
+    def grid_surfaces(self) -> list:
+        """:attr:`surfaces` on the grid (:func:`sim.ultrasound.realism.surface_to_grid`)."""
+        from sim.ultrasound.realism import GRID_MM, surface_to_grid
+
+        if self.surfaces is None:
+            return [None] * len(self.frames)
+        return [None if s is None else
+                surface_to_grid(s, self.spacing_mm, int(round(f.shape[1] * self.spacing_mm[0] / GRID_MM)))
+                for f, s in zip(self.frames, self.surfaces)]
+
+    def statistics(self) -> dict:
+        """:func:`sim.ultrasound.realism.recording_statistics` of the frames and surfaces."""
+        from sim.ultrasound.realism import recording_statistics
+
+        return recording_statistics(self.grid(), self.dynamic_range_db, surfaces=self.grid_surfaces())
 
 
 def real_recording(name: str, directory: Path | None = None) -> Recording:
@@ -76,18 +95,40 @@ def real_recording(name: str, directory: Path | None = None) -> Recording:
     a = seq.images.reshape(seq.images.shape[0], seq.images.shape[1], seq.images.shape[2], -1)[..., 0]
     nz = (a > 0).any(axis=0)
     rr, cc = np.flatnonzero(nz.any(axis=1)), np.flatnonzero(nz.any(axis=0))
-    frames = [np.ascontiguousarray(f[rr[0] + 2 : rr[-1] - 1, cc[0] + 2 : cc[-1] - 1]) for f in a]
-    return Recording(name, frames, (float(spacing[0]), float(spacing[1])), REAL_DR_DB)
+    r0, c0 = int(rr[0]) + 2, int(cc[0]) + 2
+    frames = [np.ascontiguousarray(f[r0 : rr[-1] - 1, c0 : cc[-1] - 1]) for f in a]
+    return Recording(name, frames, (float(spacing[0]), float(spacing[1])), REAL_DR_DB,
+                     annotated_surfaces(name, len(frames), (r0, c0), frames[0].shape[1]))
 
 
-def twin_poses(phantom, levels=("L1", "L2", "L3", "L4")) -> list[np.ndarray]:
-    """Probe poses over each level: transverse and sagittal, three offsets each (transverse:
-    along the spine, other slices of the vertebra; sagittal: to the side)."""
+def annotated_surfaces(name: str, n_frames: int, offset: tuple[int, int], width: int) -> list | None:
+    """Per frame of recording ``name`` the project's annotation of its bone surface
+    (:data:`experiments.bench.edges_real.ANNOTATIONS`), in the cropped frame's pixels (``offset``:
+    the crop's top-left row and column); None for a frame the annotation skips, and None
+    altogether when the recording has no annotation."""
+    from experiments.bench.edges_real import ANNOTATIONS
+    from lpguide.imaging.annotation import load_annotation
+
+    if name not in ANNOTATIONS or not ANNOTATIONS[name].is_file():
+        return None
+    ann = load_annotation(ANNOTATIONS[name])
+    out: list = [None] * n_frames
+    for i in ann.frame_indices:
+        if i < n_frames:
+            out[i] = ann.rows(i)[offset[1] : offset[1] + width] - offset[0]
+    return out
+
+
+def twin_poses(phantom, levels=("L1", "L2", "L3", "L4"),
+               orientations=("horizontal", "vertical")) -> list[np.ndarray]:
+    """Probe poses over each level: transverse (``horizontal``) and sagittal (``vertical``),
+    three offsets each (transverse: along the spine, other slices of the vertebra; sagittal: to
+    the side)."""
     from sim.ultrasound import probe_pose_over
 
     poses = []
     for k in levels:
-        for o in ("horizontal", "vertical"):
+        for o in orientations:
             for dx in (-4.0, 0.0, 4.0):
                 T = probe_pose_over(phantom, k, o, lateral_offset_mm=dx if o == "vertical" else 0.0)
                 if o == "horizontal":
@@ -96,11 +137,16 @@ def twin_poses(phantom, levels=("L1", "L2", "L3", "L4")) -> list[np.ndarray]:
     return poses
 
 
-def twin_phantom(quick: bool = False):
-    """The kyoto-lp2a phantom the twin's frames are made over (``quick``: a 1 mm mesh)."""
+def twin_phantom(quick: bool = False, anatomy: dict | None = None):
+    """The kyoto-lp2a phantom the twin's frames are made over (``quick``: a 1 mm mesh;
+    ``anatomy``: more phantom overrides, e.g. an appearance's
+    :func:`~sim.ultrasound.appearance.appearance_anatomy`)."""
     from sim.phantom.library import build_phantom
 
-    return build_phantom("kyoto-lp2a", overrides={"mesh": {"voxel_mm": 1.0}} if quick else None)
+    overrides = {k: dict(v) for k, v in (anatomy or {}).items()}
+    if quick:
+        overrides.setdefault("mesh", {})["voxel_mm"] = 1.0
+    return build_phantom("kyoto-lp2a", overrides=overrides or None)
 
 
 def twin_recording(phantom, appearance: str = "ideal") -> tuple[Recording, object]:
@@ -111,8 +157,9 @@ def twin_recording(phantom, appearance: str = "ideal") -> tuple[Recording, objec
 
     params = UltrasoundParams(seed=0, **appearance_overrides(appearance))
     sim = UltrasoundSimulator(phantom, params)
-    frames = [sim.simulate(T).bmode for T in twin_poses(phantom)]
-    return Recording(f"twin ({appearance})", frames, params.pixel_spacing_mm, params.dynamic_range_db), sim
+    sims = [sim.simulate(T) for T in twin_poses(phantom)]
+    return Recording(f"twin ({appearance})", [f.bmode for f in sims], params.pixel_spacing_mm,
+                     params.dynamic_range_db, [f.bone_surface_px for f in sims]), sim
 
 
 def realism_table(twins: dict[str, dict], real: dict[str, dict]) -> list[dict]:
@@ -150,24 +197,22 @@ def markdown_table(rows: list[dict]) -> str:
 
 def real_statistics() -> tuple[dict[str, Recording], dict[str, dict]]:
     """Both real recordings and their statistics on the grid."""
-    from sim.ultrasound.realism import recording_statistics
-
     real = {n: real_recording(n) for n in REAL_RECORDINGS}
-    return real, {n: recording_statistics(r.grid(), r.dynamic_range_db) for n, r in real.items()}
+    return real, {n: r.statistics() for n, r in real.items()}
 
 
 def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
     """The twin's default frames (each appearance) beside both real PLUS recordings, statistic
     by statistic."""
-    from sim.ultrasound.appearance import appearance_names
-    from sim.ultrasound.realism import recording_statistics
+    from sim.ultrasound.appearance import appearance_anatomy, appearance_names
 
     real, real_stats = real_statistics()
     phantom = twin_phantom(ctx.quick)
     twins, sims = {}, {}
-    for a in appearance_names():
-        twins[a], sims[a] = twin_recording(phantom, a)
-    twin_stats = {a: recording_statistics(t.grid(), t.dynamic_range_db) for a, t in twins.items()}
+    for a in appearance_names():  # each on the anatomy it was fitted on
+        anatomy = appearance_anatomy(a)
+        twins[a], sims[a] = twin_recording(twin_phantom(ctx.quick, anatomy) if anatomy else phantom, a)
+    twin_stats = {a: t.statistics() for a, t in twins.items()}
     table = realism_table(twin_stats, real_stats)
     rows = [Row("realism", f"twin {a} {r['statistic']}", r["twin"][a], r["unit"],
                 f"real range +-15 % {r['target'][0]:.2f}..{r['target'][1]:.2f}", None,
@@ -190,7 +235,7 @@ def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
 def draw_hist(hists: list[np.ndarray], labels: list[str], size=(600, 220)) -> np.ndarray:
     w, h = size
     img = np.full((h, w, 3), 24, np.uint8)
-    colors = [(80, 200, 255), (120, 255, 120), (255, 160, 60)]
+    colors = [(80, 200, 255), (120, 255, 120), (255, 160, 60), (255, 90, 255), (90, 90, 255)]
     top = max(float(hh[1:255].max()) for hh in hists) * 1.1
     for hh, col, lab, k in zip(hists, colors, labels, range(len(hists))):
         pts = np.stack([np.arange(256) * (w - 20) / 255 + 10,

@@ -26,6 +26,7 @@ from scipy.ndimage import gaussian_filter1d, uniform_filter
 __all__ = [
     "GRID_MM",
     "STATISTICS",
+    "SURFACE_STATISTICS",
     "TOP_MM",
     "autocorrelation_half_width_mm",
     "echo_fwhm_mm",
@@ -36,6 +37,8 @@ __all__ = [
     "linearize",
     "find_speckle_patch",
     "speckle_snr",
+    "surface_to_grid",
+    "tissue_texture_db",
     "detect_bone_rows",
     "histogram",
 ]
@@ -141,7 +144,18 @@ STATISTICS: dict[str, tuple[str, str]] = {
     "echo_to_tissue_db": ("bone echo over the tissue 2-5 mm above it (envelope)", "dB"),
     "shadow_to_tissue_db": ("the shadow 2-10 mm below the bone echo over that tissue (envelope)", "dB"),
     "depth_slope_db_per_cm": ("slope of the mean log intensity against depth, 3-45 mm", "dB/cm"),
+    # at the bone surface itself (a real frame's annotation, the twin's truth), not where a
+    # heuristic finds bone: what decides whether an edge detector can see it
+    "surface_gray_p50": ("median over the surface's columns of the brightest gray from 0.3 mm above "
+                         "to 2 mm below the known surface (annotated / true)", "0-255"),
+    "surface_to_tissue_db": ("median of that echo over the tissue 2-5 mm above it (envelope)", "dB"),
+    "tissue_texture_db": ("the tissue's structure in front of the bone: the spread (std) of its "
+                          "1.5 x 1.5 mm block levels (envelope, dB) about each depth's median", "dB"),
 }
+#: The statistics that need the bone surface's rows (:func:`frame_statistics`' ``surface``).
+SURFACE_STATISTICS = ("surface_gray_p50", "surface_to_tissue_db", "tissue_texture_db")
+#: :func:`tissue_texture_db`'s block size, mm
+TEXTURE_BLOCK_MM = 1.5
 
 
 def to_grid(gray: np.ndarray, spacing_mm: tuple[float, float], grid_mm: float = GRID_MM,
@@ -195,10 +209,52 @@ def echo_fwhm_mm(profile: np.ndarray, row: int, grid_mm: float = GRID_MM, window
     return float((right - left) * grid_mm)
 
 
-def frame_statistics(gray_grid: np.ndarray, dynamic_range_db: float, grid_mm: float = GRID_MM) -> dict:
+def surface_to_grid(rows_px: np.ndarray, spacing_mm: tuple[float, float], width: int,
+                    grid_mm: float = GRID_MM) -> np.ndarray:
+    """A surface given as a row per image column (pixels, NaN where none) as a row per column of
+    the image on the grid (:func:`to_grid`, ``width`` columns), in grid pixels."""
+    su, sv = (float(x) for x in spacing_mm)
+    rows_px = np.asarray(rows_px, float)
+    u = np.clip(np.round((np.arange(width) + 0.5) * grid_mm / su - 0.5).astype(int), 0, len(rows_px) - 1)
+    return rows_px[u] * sv / grid_mm
+
+
+def tissue_texture_db(env: np.ndarray, surface: np.ndarray, grid_mm: float = GRID_MM,
+                      block_mm: float = TEXTURE_BLOCK_MM) -> float:
+    """The tissue's structure in front of the bone: ``env`` (an envelope image on the grid)
+    averaged in ``block_mm`` square blocks, in dB; only blocks that end at least 1 mm above the
+    known surface in every one of their columns (tissue the beam crosses before the bone, never
+    its shadow; no surface in a column: the whole column); each block row's median removed (the
+    depth's own level: gain, attenuation, a brighter layer), and the standard deviation of what
+    is left over the blocks of the rows with at least four of them. Speckle alone gives about
+    5.6 dB / sqrt(speckle cells per block); tissue with fat, fascia and fibres more. NaN: too few
+    blocks."""
+    b = max(1, int(round(block_mm / grid_mm)))
+    gap = int(round(1.0 / grid_mm))
+    H, W = env.shape[0] // b * b, env.shape[1] // b * b
+    if H == 0 or W == 0:
+        return float("nan")
+    level = 10.0 * np.log10(np.maximum(env[:H, :W].reshape(H // b, b, W // b, b).mean(axis=(1, 3)) ** 2, 1e-24))
+    surf = np.where(np.isfinite(surface[:W]), surface[:W], np.inf).reshape(W // b, b).min(axis=1)
+    bottom = (np.arange(H // b) + 1) * b  # each block row's bottom, grid rows
+    ok = bottom[:, None] + gap <= surf[None, :]
+    left = []
+    for r in range(H // b):
+        if ok[r].sum() >= 4:
+            v = level[r, ok[r]]
+            left.append(v - np.median(v))
+    if sum(len(v) for v in left) < 8:
+        return float("nan")
+    return float(np.std(np.concatenate(left)))
+
+
+def frame_statistics(gray_grid: np.ndarray, dynamic_range_db: float, grid_mm: float = GRID_MM,
+                     surface: np.ndarray | None = None) -> dict:
     """Every statistic of :data:`STATISTICS` of one frame on the grid (:func:`to_grid`); NaN
     where the frame has none (no homogeneous patch, no bone echo). ``dynamic_range_db``: the
-    log compression's range (the simulator's own; for a real scanner an assumption)."""
+    log compression's range (the simulator's own; for a real scanner an assumption).
+    ``surface``: the known bone surface, a grid row per grid column (:func:`surface_to_grid`),
+    for :data:`SURFACE_STATISTICS` (NaN without it)."""
     g = np.asarray(gray_grid, float)
     nan = float("nan")
     out = dict.fromkeys(STATISTICS, nan)
@@ -238,13 +294,30 @@ def frame_statistics(gray_grid: np.ndarray, dynamic_range_db: float, grid_mm: fl
     if keep.sum() >= 2:
         level_db = g.mean(axis=1) / 255.0 * dynamic_range_db  # the gray value is log-compressed
         out["depth_slope_db_per_cm"] = float(np.polyfit(depth_cm[keep], level_db[keep], 1)[0])
+    if surface is not None:
+        peaks, ratios = [], []
+        up, down = int(round(0.3 / grid_mm)), int(round(2.0 / grid_mm))
+        for c in np.flatnonzero(np.isfinite(surface[: g.shape[1]])):
+            r = int(round(surface[c]))
+            if r - above5 < 0 or r + down >= g.shape[0]:
+                continue
+            k = r - up + int(np.argmax(g[r - up : r + down + 1, c]))
+            peaks.append(g[k, c])
+            tissue = max(float(env[r - above5 : r - above2, c].mean()), 1e-12)
+            ratios.append(20.0 * np.log10(env[k, c] / tissue))
+        if peaks:
+            out["surface_gray_p50"] = float(np.median(peaks))
+            out["surface_to_tissue_db"] = float(np.median(ratios))
+        out["tissue_texture_db"] = tissue_texture_db(env, surface, grid_mm)
     return out
 
 
 def recording_statistics(frames_grid: list[np.ndarray], dynamic_range_db: float,
-                         grid_mm: float = GRID_MM) -> dict:
-    """The median over a recording's frames (on the grid) of each statistic (NaN: in none)."""
-    per = [frame_statistics(f, dynamic_range_db, grid_mm) for f in frames_grid]
+                         grid_mm: float = GRID_MM, surfaces: list | None = None) -> dict:
+    """The median over a recording's frames (on the grid) of each statistic (NaN: in none);
+    ``surfaces``: per frame its known bone surface on the grid (:func:`surface_to_grid`) or None."""
+    surfaces = surfaces if surfaces is not None else [None] * len(frames_grid)
+    per = [frame_statistics(f, dynamic_range_db, grid_mm, sf) for f, sf in zip(frames_grid, surfaces)]
     out = {}
     for k in STATISTICS:
         v = np.array([d[k] for d in per], float)
