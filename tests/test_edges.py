@@ -199,3 +199,49 @@ def test_recall_facing_excludes_steep_walls():
     s = edge_scores(est, true, sp)
     assert s["edge_recall_facing"] == 1.0
     assert s["edge_recall"] == pytest.approx(10 / 15, abs=1 / 15)  # (the wall's top is near)
+
+
+def _bright_layer(tip: bool) -> np.ndarray:
+    """A bright textured layer 0-18 mm over dark tissue (0.2 x 0.1 mm pixels), and with ``tip``
+    a bone tip at 10 mm inside it: no echo of its own, only its 6 mm wide shadow."""
+    rng = np.random.default_rng(4)
+    img = np.clip(rng.normal(40, 8, (400, 200)), 0, 255)
+    img[:180] = np.clip(rng.normal(200, 20, (180, 200)), 0, 255)
+    if tip:
+        img[100:, 85:115] = np.clip(rng.normal(10, 3, (300, 30)), 0, 255)
+    return img.astype(np.uint8)
+
+
+def test_the_shadow_apex_finds_a_tip_inside_a_bright_layer_and_not_the_layers_bottom():
+    """The apex term (off by default) marks a tip whose echo does not stand out of the bright
+    layer around it, where its shadow begins; the bottom of the layer, dark below in every
+    column, is no apex; the default dp finds neither."""
+    from lpguide.imaging.edges.dp import bone_score, edges_dp
+
+    sp = (0.2, 0.1)
+    tip, plain = _bright_layer(True), _bright_layer(False)
+    sc = bone_score(tip, sp, apex_lo=0.5)
+    assert sc["apex"][:, 95:105].max() > 0.9  # a dark column beside bright ones, below bright tissue
+    r = int(np.argmax(sc["score"][:, 100]))  # apex x shadow: where the dark begins
+    assert 92 <= r <= 105
+    assert bone_score(plain, sp, apex_lo=0.5)["apex"].max() == 0.0
+    assert "apex" not in bone_score(tip, sp)  # off by default
+    found = edges_dp(tip, sp, apex_lo=0.5).rows
+    # on the layer's brightest pixel within refine_mm (2 mm) above where the shadow begins
+    assert np.isfinite(found[92:108]).mean() > 0.8
+    assert 100 - 25 <= np.nanmedian(found[92:108]) <= 100 + 3
+    assert np.isfinite(edges_dp(plain, sp, apex_lo=0.5).rows).sum() == 0
+    assert np.isfinite(edges_dp(tip, sp).rows[92:108]).sum() == 0
+
+
+def test_the_contrast_term_multiplies_the_default_score_not_replaces_it(frames):
+    """dp+contrast is dp's score (onset and skin band included) times the contrast: it used to
+    replace the onset and the skin band by multiplying the contrast into the score without them."""
+    from lpguide.imaging.edges.dp import bone_score
+
+    for f in frames[:3]:
+        base = bone_score(f.bmode, f.pixel_spacing_mm)
+        with_c = bone_score(f.bmode, f.pixel_spacing_mm, contrast_lo=1.4, contrast_hi=2.2)
+        np.testing.assert_allclose(with_c["score"], base["score"] * with_c["contrast"], atol=1e-6)
+        skin = int(round(6.0 / f.pixel_spacing_mm[1]))
+        assert with_c["score"][:skin].max() == 0.0

@@ -18,7 +18,8 @@ minus annotated row, mm; positive = deeper) over the columns where both exist, w
 much of the error is where on a thick echo a method puts the surface (the annotation marks the
 echo's proximal boundary). ``dp, no onset`` is ``dp`` without the onset term and the skin band
 that these frames asked for (:func:`lpguide.imaging.edges.dp.bone_score`), as it was before them;
-``dp+contrast`` is ``dp`` with its depth-relative contrast term on (``contrast_lo``). The annotation's repeatability:
+``dp+contrast`` is ``dp`` with its depth-relative contrast term on (``contrast_lo``), ``dp+apex``
+with its shadow-apex term (``apex_lo``). The annotation's repeatability:
 a second pass over five frames (``SpinePhantomFreehand.bone.pass2.json``) scored against the
 first, as if it were a detector. With ``--pictures`` it writes ``docs/edges_real.json`` and
 ``docs/edges_real_annotated.jpg`` (real frames: annotation green, detector yellow; twin frames:
@@ -61,6 +62,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "dp, no onset": ("dp", NO_ONSET),
     "dp": ("dp", {}),
     "dp+contrast": ("dp", {"contrast_lo": 1.4, "contrast_hi": 2.2}),
+    "dp+apex": ("dp", {"apex_lo": 0.5}),
     "canny": ("canny", {}),
     "threshold": ("threshold", {}),
 }

@@ -20,7 +20,9 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
                shadow_pow: float = 1.0, deep_mm: float = 20.0, onset_lo: float = 1.2,
                onset_hi: float = 2.0, onset_mm: float = 3.0, skin_mm: float = 6.0,
                contrast_lo: float = 0.0, contrast_hi: float = 3.0,
-               contrast_pct: float = 50.0) -> dict[str, np.ndarray]:
+               contrast_pct: float = 50.0, apex_lo: float = 0.0, apex_hi: float = 0.8,
+               apex_side_mm: float = 4.0, apex_front: float = 0.8,
+               apex_min_gray: float = 100.0) -> dict[str, np.ndarray]:
     """Per-pixel bone score of the ``dp`` method, in [0, 1].
 
     ``score = intensity * shadow * last_bright``, with ``intensity = min(I / bright_ref, 1)``
@@ -53,6 +55,15 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     bright_ref : gray level counted as a fully bright echo.
     onset_lo, onset_hi, onset_mm : the onset term (above); ``onset_lo <= 0`` turns it off.
     skin_mm : depth below the probe face without bone, mm.
+    apex_lo, apex_hi, apex_side_mm, apex_front, apex_min_gray : the shadow-apex term, off unless
+        ``apex_lo > 0``: where a bone tip sits inside a bright layer its echo does not stand out
+        (the onset is 0) but its shadow does, against the layer at the same depth
+        ``apex_side_mm`` to either side (:func:`_apex`); the score is then the larger of the
+        terms above and ``apex * shadow``. The real spine phantom's spinous tips are like that
+        (``annotations/``, the shadow-apex polylines); measured there, not on by default. Like
+        every path row, an apex's snaps to the brightest pixel within ``refine_mm`` (in the
+        layer just above the shadow; left where the path put it, the real phantom's apexes
+        matched their annotation worse).
     contrast_lo, contrast_hi, contrast_pct : off unless ``contrast_lo > 0``. The score is then
         multiplied by ``contrast = clip((c - contrast_lo) / (contrast_hi - contrast_lo), 0, 1)``,
         ``c = I / ref(v)`` with ``ref(v)`` the ``contrast_pct`` percentile of I over the image's
@@ -65,7 +76,7 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     Returns
     -------
     dict of (H, W) float32 arrays: ``smooth``, ``intensity``, ``shadow``, ``last_bright``,
-    ``score`` (and ``contrast`` when on).
+    ``score`` (and ``onset``, ``apex``, ``contrast`` when on).
     """
     img, su, sv = check_image(image, spacing_mm)
     H, W = img.shape
@@ -90,8 +101,6 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
                                max(2, int(round(onset_mm / sv))), float(onset_lo), float(onset_hi))
         out["onset"] = onset
         out["score"] = (out["score"] * onset).astype(np.float32)
-    if skin_mm > 0:
-        out["score"][: min(H, int(round(skin_mm / sv)))] = 0.0
     if contrast_lo > 0:
         region = img.max(axis=0) > 0
         cols = np.flatnonzero(region) if region.any() else np.arange(W)
@@ -99,7 +108,50 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
         c = Is / ref[:, None]
         contrast = np.clip((c - contrast_lo) / (contrast_hi - contrast_lo), 0.0, 1.0)
         out["contrast"] = contrast.astype(np.float32)
-        out["score"] = (score * contrast).astype(np.float32)
+        out["score"] = (out["score"] * contrast).astype(np.float32)
+    if apex_lo > 0:
+        apex = _apex(Is, g, nb, na, max(1, int(round(apex_side_mm / su))), apex_lo, apex_hi, apex_front,
+                     apex_min_gray)
+        out["apex"] = apex
+        out["score"] = np.maximum(out["score"], apex * shadow).astype(np.float32)
+    if skin_mm > 0:
+        out["score"][: min(H, int(round(skin_mm / sv)))] = 0.0
+    return out
+
+
+def _apex(Is: np.ndarray, g: int, nb: int, na: int, side: int, lo: float, hi: float,
+          front: float, min_gray: float) -> np.ndarray:
+    """The shadow-apex term of :func:`bone_score`: a column dark below the pixel where the
+    columns ``side`` pixels to both sides are not, under tissue as bright as theirs (a bone tip
+    inside a bright layer, whose echo does not stand out but whose shadow does).
+    ``clip((1 - below / side_below - lo) / (hi - lo), 0, 1)``, ``below`` the mean over the
+    ``nb`` rows from ``g`` below the pixel, ``side_below`` the lesser of the same at ``u - side``
+    and ``u + side``; 0 unless the mean over the ``na`` rows ending ``g`` above the pixel is at
+    least ``front`` times ``side_below`` and at least ``min_gray`` (inside a bright layer: in
+    darker tissue a dark patch beside brighter speckle is no sign of bone), and within ``side``
+    of the image's edges."""
+    H, W = Is.shape
+    below = np.zeros_like(Is)
+    above = np.zeros_like(Is)
+    box_b = cv2.boxFilter(Is, cv2.CV_32F, (1, nb), anchor=(0, 0), normalize=True,
+                          borderType=cv2.BORDER_REPLICATE)
+    box_a = cv2.boxFilter(Is, cv2.CV_32F, (1, na), anchor=(0, na - 1), normalize=True,
+                          borderType=cv2.BORDER_REPLICATE)
+    if g < H:
+        below[: H - g] = box_b[g:]
+    if g + 1 < H:
+        above[g + 1 :] = box_a[: H - g - 1]
+    out = np.zeros_like(Is)
+    if 2 * side >= W:
+        return out
+    ref = np.minimum(below[:, : W - 2 * side], below[:, 2 * side :])  # at u - side and u + side
+    mid = below[:, side : W - side]
+    c = 1.0 - mid / np.maximum(ref, 1.0)
+    a = np.clip((c - lo) / (hi - lo), 0.0, 1.0)
+    front_mean = above[:, side : W - side]
+    a[(front_mean < front * ref) | (front_mean < min_gray)] = 0.0
+    a[: g + na] = 0.0
+    out[:, side : W - side] = a
     return out
 
 
@@ -216,7 +268,7 @@ def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float =
         default: on the twin benchmark it lowered recall (0.82 -> 0.73-0.80).
     **score_params : passed to :func:`bone_score` (``sigma_u_mm``, ``sigma_v_mm``, ``gap_mm``,
         ``shadow_mm``, ``above_mm``, ``bright_ref``, ``shadow_pow``, ``onset_lo``, ``onset_hi``,
-        ``onset_mm``, ``skin_mm``, ``contrast_*``).
+        ``onset_mm``, ``skin_mm``, ``apex_*``, ``contrast_*``).
 
     Returns
     -------
