@@ -33,7 +33,7 @@ __all__ = ["ErrorModel", "GateThresholds", "IcpSettings", "IntegrityLimits", "LO
            "SweepChecks", "TrackingLimits", "load_pipeline_config", "pipeline_schema"]
 
 LOCAL_MODES = ("off", "in-plane", "6dof")
-EDGE_METHODS = ("dp", "thesis", "thesis_loop", "canny", "threshold")
+EDGE_METHODS = ("dp", "dp-contrast", "thesis", "thesis_loop", "canny", "threshold")
 REGISTRATION_VARIANTS = ("robust", "thesis", "landmark-free")
 
 

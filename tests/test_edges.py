@@ -87,7 +87,7 @@ def test_every_method_runs(frames):
     """Every registered method returns per-column rows and matching (u, v) points."""
     f = frames[0]
     H, W = f.bmode.shape
-    for name in ("thesis", "dp", "canny", "threshold"):
+    for name in ("thesis", "dp", "dp-contrast", "canny", "threshold"):
         res = METHODS[name](f.bmode, f.pixel_spacing_mm)
         assert res.method == name and res.rows.shape == (W,)
         ok = np.isfinite(res.rows)
@@ -245,3 +245,15 @@ def test_the_contrast_term_multiplies_the_default_score_not_replaces_it(frames):
         np.testing.assert_allclose(with_c["score"], base["score"] * with_c["contrast"], atol=1e-6)
         skin = int(round(6.0 / f.pixel_spacing_mm[1]))
         assert with_c["score"][:skin].max() == 0.0
+
+
+def test_dp_contrast_is_dp_with_its_contrast_term(frames):
+    """The named variant is dp with contrast_lo 1.4 / contrast_hi 2.2, and a scenario can pick it."""
+    from lpguide.config import PipelineConfig
+    from lpguide.imaging.edges.dp import CONTRAST, edges_dp, edges_dp_contrast
+
+    for f in frames[:3]:
+        a = edges_dp_contrast(f.bmode, f.pixel_spacing_mm)
+        b = edges_dp(f.bmode, f.pixel_spacing_mm, **CONTRAST)
+        np.testing.assert_array_equal(a.rows, b.rows)
+    assert PipelineConfig(edge_method="dp-contrast").edge_method == "dp-contrast"

@@ -61,7 +61,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "thesis": ("thesis", {}),
     "dp, no onset": ("dp", NO_ONSET),
     "dp": ("dp", {}),
-    "dp+contrast": ("dp", {"contrast_lo": 1.4, "contrast_hi": 2.2}),
+    "dp+contrast": ("dp-contrast", {}),
     "dp+apex": ("dp", {"apex_lo": 0.5}),
     "canny": ("canny", {}),
     "threshold": ("threshold", {}),

@@ -46,6 +46,12 @@ Methods (:data:`METHODS`, picked by :func:`detect_edges`):
     ``trim_mm`` is cut off the interior ends of each run (the lateral beam width spreads an
     echo past the bone's end).
 
+``dp-contrast``
+    ``dp`` with one more factor in its score: an echo must also be brighter than the tissue at
+    its own depth (the median over the frame's columns; ``bone_score``'s ``contrast_lo``). The
+    best variant on the two annotated real recordings (``lpguide bench --only edges-real``), at
+    some recall on the ideal twin; not the default yet.
+
 ``canny``
     Baseline: ``cv2.Canny`` edges of the smoothed image; per column the deepest edge pixel that
     has a bright echo just above it and a dark shadow below it (the edge found is the echo's
@@ -69,7 +75,7 @@ import numpy as np
 
 from lpguide.imaging.edges.baselines import edges_canny, edges_threshold
 from lpguide.imaging.edges.common import EdgeResult
-from lpguide.imaging.edges.dp import bone_score, edges_dp
+from lpguide.imaging.edges.dp import bone_score, edges_dp, edges_dp_contrast
 from lpguide.imaging.edges.drawing import draw_rows, thesis_debug_picture
 from lpguide.imaging.edges.thesis import edges_thesis, edges_thesis_loop
 
@@ -81,6 +87,7 @@ __all__ = [
     "edges_thesis",
     "edges_thesis_loop",
     "edges_dp",
+    "edges_dp_contrast",
     "bone_score",
     "edges_canny",
     "edges_threshold",
@@ -93,6 +100,7 @@ METHODS: dict[str, Callable[..., EdgeResult]] = {
     "thesis": edges_thesis,
     "thesis_loop": edges_thesis_loop,
     "dp": edges_dp,
+    "dp-contrast": edges_dp_contrast,
     "canny": edges_canny,
     "threshold": edges_threshold,
 }

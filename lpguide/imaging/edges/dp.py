@@ -303,3 +303,18 @@ def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float =
     rows = _clean_runs(rows, int(round(min_run_mm / su)), max_step_mm / sv * 2,
                        int(round(trim_mm / su)))
     return make_result(rows, "dp", {**sc, "path_rows": path})
+
+
+#: ``dp-contrast``'s contrast term (``bone_score``'s ``contrast_lo`` / ``contrast_hi``)
+CONTRAST = {"contrast_lo": 1.4, "contrast_hi": 2.2}
+
+
+def edges_dp_contrast(image: np.ndarray, spacing_mm: tuple[float, float], **params: Any) -> EdgeResult:
+    """``dp`` with its depth-relative contrast term on (:data:`CONTRAST`; ``params`` may
+    override it): an echo must also be brighter than the tissue at its own depth. On the two
+    annotated real recordings it is the best variant (``lpguide bench --only edges-real``:
+    1.63 mm on the spine phantom, 0.36 mm on the tissue, against ``dp``'s 1.82 and 0.95 mm); on
+    the ideal twin it costs recall (0.68 -> 0.63). Not the default yet."""
+    result = edges_dp(image, spacing_mm, **{**CONTRAST, **params})
+    result.method = "dp-contrast"
+    return result
