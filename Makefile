@@ -8,9 +8,8 @@ venv:
 demo: venv
 	.venv/bin/lpguide demo --out $(OUT)
 
-# two workers, each test file on one of them (its module fixtures built once): CI has 2 cores
 test: venv
-	.venv/bin/python -m pytest -q -n 2 --dist loadfile
+	.venv/bin/python -m pytest -q
 
 lint: venv
 	.venv/bin/ruff check lpguide sim experiments lpguide_cli tests
@@ -19,4 +18,4 @@ bench: venv
 	.venv/bin/lpguide bench --all
 
 test-fast: venv
-	.venv/bin/python -m pytest -q -n 2 --dist loadfile -m "not slow"
+	.venv/bin/python -m pytest -q -m "not slow"
