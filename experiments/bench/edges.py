@@ -38,14 +38,11 @@ def make_frames(n: int, seed: int, fine: bool, appearance: str = "ideal", gains=
     (:mod:`sim.ultrasound.appearance`), on the anatomy it was fitted on
     (:func:`~sim.ultrasound.appearance.appearance_anatomy`); returns the SimFrames and their pose
     descriptions. The frames cycle through ``orientations``, the levels and ``gains``."""
-    from sim.phantom.library import build_phantom
+    from experiments.bench.realism import twin_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
     from sim.ultrasound.appearance import appearance_anatomy, appearance_overrides
 
-    overrides = {k: dict(v) for k, v in appearance_anatomy(appearance).items()}
-    if not fine:
-        overrides.setdefault("mesh", {})["voxel_mm"] = 1.0
-    ph = build_phantom("kyoto-lp2a", overrides=overrides or None)
+    ph = twin_phantom(not fine, appearance_anatomy(appearance))
     base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **appearance_overrides(appearance)))
     sims = {g: base.replace(gain=float(g)) for g in gains}
     rng = np.random.default_rng(seed)

@@ -26,6 +26,7 @@ over L3: depth 4/5/6 in (rows) x gain 30/60/90 (columns)) and ``docs/us_vertical
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,10 +141,16 @@ def twin_poses(phantom, levels=("L1", "L2", "L3", "L4"),
 def twin_phantom(quick: bool = False, anatomy: dict | None = None):
     """The kyoto-lp2a phantom the twin's frames are made over (``quick``: a 1 mm mesh;
     ``anatomy``: more phantom overrides, e.g. an appearance's
-    :func:`~sim.ultrasound.appearance.appearance_anatomy`)."""
+    :func:`~sim.ultrasound.appearance.appearance_anatomy`), built once per process for each
+    (treat it as read-only)."""
+    return _twin_phantom(bool(quick), json.dumps(anatomy or {}, sort_keys=True))
+
+
+@functools.lru_cache(maxsize=4)
+def _twin_phantom(quick: bool, anatomy_json: str):
     from sim.phantom.library import build_phantom
 
-    overrides = {k: dict(v) for k, v in (anatomy or {}).items()}
+    overrides = {k: dict(v) for k, v in json.loads(anatomy_json).items()}
     if quick:
         overrides.setdefault("mesh", {})["voxel_mm"] = 1.0
     return build_phantom("kyoto-lp2a", overrides=overrides or None)
