@@ -56,6 +56,10 @@ protocol:
   probe_press_mm: 0.0  # how far the operator presses the probe face into the skin, mm (sim/pressure.py: the tissue under it compressed, the patient pushed by motion.probe_push_share of it; a few mm in practice: the ultrasound depth of the epidural space reads a few mm shorter than the needle's)
   probe_press_variation_mm: 0.0  # RMS of the press's slow variation with the operator's force (periods 4-15 s), mm
   pairing: latest  # pose for each frame: the thesis' latest sample, or interpolated
+capture:
+  source_lines: 0  # lines of the console's video output that the capture card scales to the 1080-line screen (e.g. 720 for a 720p output); 0 = 1080, no scaling
+  jpeg_quality: 0  # MJPEG quality of the capture card's compression, 1-100 (IJG scale; 0 = lossless, an uncompressed YUY2/RGB capture; the real PLUS recordings show no block artefacts, so there is no measured default)
+  limited_range: false  # the card delivers TV-range levels (16-235) that are read as full range: every gray level compressed into 16-235
 motion:
   drift_mm_per_min: 0.0  # slow patient drift, mm/min
   drift_deg_per_min: 0.0  # slow patient rotation, deg/min

@@ -154,6 +154,14 @@ SPEC: dict[str, Key] = {
                                              "force (periods 4-15 s), mm", lo=0, hi=10),
     "protocol.pairing": Key("latest", str, "pose for each frame: the thesis' latest sample, or interpolated", choices=("latest", "interpolate")),
     # motion: the true world_T_mri(t)
+    # capture: the card between the console's video output and the recorded screen (sim/capture.py)
+    "capture.source_lines": Key(0, int, "lines of the console's video output that the capture card scales to "
+                                "the 1080-line screen (e.g. 720 for a 720p output); 0 = 1080, no scaling", lo=0, hi=2160),
+    "capture.jpeg_quality": Key(0, int, "MJPEG quality of the capture card's compression, 1-100 (IJG scale; "
+                                "0 = lossless, an uncompressed YUY2/RGB capture; the real PLUS recordings show no "
+                                "block artefacts, so there is no measured default)", lo=0, hi=100),
+    "capture.limited_range": Key(False, bool, "the card delivers TV-range levels (16-235) that are read as full "
+                                 "range: every gray level compressed into 16-235"),
     "motion.drift_mm_per_min": Key(float(_MO.drift_mm_per_min), NUM, "slow patient drift, mm/min", lo=0, hi=100),
     "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
     "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),
@@ -302,6 +310,9 @@ def validate(raw: dict, where: str = "scenario") -> dict:
             raise UsageError(f"{where}: faults.tracking contains {name!r} (allowed: {', '.join(TRACKING_FAULTS)})")
         if name.startswith("reference-") and not out["tracking"]["patient_reference"]:
             raise UsageError(f"{where}: faults.tracking {name!r} needs tracking.patient_reference: true")
+    lines = out["capture"]["source_lines"]
+    if 0 < lines < 240:
+        raise UsageError(f"{where}: capture.source_lines = {lines}: a video output has 240 lines or more (0 = no scaling)")
     _check_phantom_name(out["phantom"]["name"], where)
     check_memory(out, where)
     return out

@@ -29,6 +29,7 @@ from lpguide.hardware.types import ScreenFrame
 from lpguide.io_utils import MARKER_NAME, atomic_output_dir, check_output_dir, to_jsonable
 from lpguide.progress import progress
 from lpguide.recorder import record
+from sim.capture import CaptureParams, capture, capture_params_from_scenario
 from sim.faults import inject
 from sim.motion import PatientMotion, motion_params_from_scenario
 from sim.phantom.library import build_phantom
@@ -109,15 +110,17 @@ def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Tra
 
 
 class SimFrameSource:
-    """The twin's capture card: a simulated Logiq E9 screen at each scheduled frame time.
+    """The twin's capture card: a simulated Logiq E9 screen at each scheduled frame time, through
+    the card's capture path (:mod:`sim.capture`: scaling, MJPEG, levels; lossless by default).
 
     Keeps the :class:`~lpguide.hardware.protocols.FrameSource` contract. The truth of every
     delivered frame (the simulator's :class:`~sim.ultrasound.SimFrame`) is kept in :attr:`truth`.
     """
 
     def __init__(self, simulator: UltrasoundSimulator, trajectory: Trajectory, motion: PatientMotion,
-                 show_progress: bool = False):
+                 show_progress: bool = False, capture_params: CaptureParams | None = None):
         self.sim = simulator
+        self.capture = capture_params if capture_params is not None else CaptureParams()
         self.traj = trajectory
         self.motion = motion
         p = simulator.params
@@ -138,6 +141,7 @@ class SimFrameSource:
         screen = compose_screen(f.bmode, self.layout, depth_in=p.depth_in, gain=p.gain,
                                 frequency_mhz=p.frequency_mhz, dynamic_range_db=p.dynamic_range_db,
                                 focus_mm=p.focus_mm)
+        screen = capture(screen, self.capture)  # what the capture card delivers (sim/capture.py)
         self.truth.append(f)
         self._i += 1
         if self._bar_iter is not None:
@@ -149,7 +153,9 @@ class SimFrameSource:
         return {"kind": "sim", "device": "digital twin (GE Logiq E9 + 9L, simulated)",
                 "size_px": list(self.layout.screen_size_px),
                 "requested_rate_hz": None, "n_frames": len(self.traj.times_s),
-                "ultrasound": p.to_dict()}
+                "ultrasound": p.to_dict(),
+                "capture": {"source_lines": self.capture.source_lines, "jpeg_quality": self.capture.jpeg_quality,
+                            "limited_range": self.capture.limited_range}}
 
     def close(self) -> None:
         self._closed = True
@@ -240,7 +246,8 @@ def build_sim_run(scenario: dict, *, show_progress: bool = True) -> SimRun:
     calib_true = _crop_calibration(sim)
     calib_error = calibration_error(scenario, seeds["calibration"])
     calib_crop = _stated_calibration(_recorded_calibration(calib_true, calib_error), scenario)
-    frames = SimFrameSource(sim, traj, motion, show_progress=show_progress)
+    frames = SimFrameSource(sim, traj, motion, show_progress=show_progress,
+                            capture_params=capture_params_from_scenario(scenario))
     frames.calibration = calib_crop
     margin = 1.0  # tracker runs a little before the first and after the last frame, s
     reference = None

@@ -5,7 +5,7 @@
 description: >-
   The default scenario and the conditions a real rig meets: the thesis' own pipeline (landmarks +
   point-to-point ICP, in-plane local optimisation) on kyoto-lp2a and visible-human, patient motion (with and without interleaved transverse frames, and with a registration sweep that comes back; on a rig with a patient reference, with its faults),
-  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, tissue not at the scanner's 1540 m/s, the spine flexed by 8 deg per level against the MRI, all of a real rig's modelled error sources together (scenarios/realistic.yaml), a T1 MRI segmented as if its bone were bright (the marrow: every surface a cortex inside), and each tracking fault of poses.csv; three seeds each.
+  high tracking noise, 30 % marker occlusion, a probe calibration off by 0.5 mm / 0.5 deg, tissue not at the scanner's 1540 m/s, the spine flexed by 8 deg per level against the MRI, all of a real rig's modelled error sources together (scenarios/realistic.yaml), a T1 MRI segmented as if its bone were bright (the marrow: every surface a cortex inside), a capture card that scales and compresses the screen or reads its levels as TV range, and each tracking fault of poses.csv; three seeds each.
 base: ../scenarios/default.yaml
 mode: cases
 cases:
@@ -83,6 +83,11 @@ cases:
     protocol.landmark_capture_offset_mm: 4.0
     protocol.probe_press_mm: 3.0
     protocol.probe_press_variation_mm: 1.0
+  capture-mjpeg-720p:  # sim/capture.py: a 720-line video output scaled to 1080 by a USB card in MJPEG mode
+    capture.source_lines: 720
+    capture.jpeg_quality: 75
+  capture-limited-range:  # the card's TV-range levels (16-235) read as full range
+    capture.limited_range: true
   fault-mri-marrow-segmented:  # a T1 MRI segmented as if its bone were bright: the marrow, a cortex inside the bone
     mri.appearance: t1
     pipeline.mri_contrast: bright

@@ -31,6 +31,8 @@ def test_every_shipped_scenario_is_valid(path):
     ({"protocol": {"registration_sweep": 1}}, "protocol.registration_sweep = 1: wrong type"),
     ({"mri": {"voxel_mm": [0.3, 0.3]}}, "mri.voxel_mm"),
     ({"tracking": 3}, "tracking = 3"),
+    ({"capture": {"jpeg_quality": 101}}, "capture.jpeg_quality = 101: out of range"),
+    ({"capture": {"source_lines": 100}}, "capture.source_lines = 100: a video output has 240 lines"),
 ])
 def test_invalid_scenarios_name_the_key(raw, needle):
     """Unknown keys, wrong types and out-of-range values raise UsageError (exit 2) naming the key."""

@@ -237,3 +237,94 @@ def test_the_real_part_alone_is_the_full_fields_real_part():
     re, im = f.sample_plane(*args)
     (only,) = f.sample_plane(*args, real_only=True)
     assert np.array_equal(only, re) and not np.array_equal(re, im)
+
+
+@pytest.mark.parametrize("changes", [
+    {},  # skin band, fascia layers
+    {"subcutaneous_mm": 12.0, "subcutaneous_echogenicity_db": 20.0, "fat_thickness_mm": 15.0,
+     "fat_sound_speed_m_s": 1450.0, "tissue_sound_speed_m_s": 1580.0, "elevation_rays": 4},
+])
+def test_the_compiled_profiles_are_the_numpy_reference(sim, coarse, changes):
+    """``_walk_profiles`` (a pass down the rows, the level carried by a constant factor between
+    events) against the dense cumulative sums of ``_profiles_numpy``: the diffuse level of every
+    sample and the log level at every query, in both orientations and with every band on (an
+    even number of elevation rays adds a zero-weight central ray)."""
+    s = sim.replace(**changes)
+    for level, orientation in (("L3", "horizontal"), ("L4", "vertical")):
+        hits, beam = s._cast(probe_pose_over(coarse, level, orientation))
+        cr = s._crossings(*hits, beam)
+        diffuse, levels = s._profiles(cr)
+        ref_diffuse, ref_levels = s._profiles_numpy(cr)
+        assert diffuse.shape == (s.params.samples, s.params.lines) and levels.shape == (len(ref_levels),)
+        assert len(levels) > cr.n or s.params.layer_reflection == 0
+        np.testing.assert_allclose(diffuse, ref_diffuse, rtol=1e-5, atol=1e-30)
+        np.testing.assert_allclose(levels, ref_levels, rtol=1e-9, atol=1e-9)
+        assert np.all(diffuse >= 0) and diffuse.max() > 0
+
+
+def test_a_smooth_field_sampled_coarsely_and_interpolated_matches_the_full_sampling():
+    """``sample_smooth_plane`` (the tissue texture's look-up): within 1.5 % RMS of the full
+    sampling at half a lattice cell per step, aligned (a shifted grid would be far off), and
+    the full sampling itself where the grid is already coarse."""
+    from sim.ultrasound.speckle import ScattererField
+
+    tex = ScattererField(5, 1.4, 32, smoothing_mm=2.8)
+    o, du, dv = np.array([3.0, -7.0, 11.0]), np.array([0.2, 0.0, 0.03]), np.array([0.01, 0.6, 0.0])
+    (full,) = tex.sample_plane(o, du, dv, (300, 128), real_only=True)
+    smooth = tex.sample_smooth_plane(o, du, dv, (300, 128), max_step_cells=0.5)
+    assert smooth.shape == full.shape and smooth.dtype == np.float32
+    assert np.sqrt(np.mean((smooth - full) ** 2)) < 0.015 * full.std()
+    (shifted,) = tex.sample_plane(o + 0.5 * du, du, dv, (300, 128), real_only=True)
+    assert np.sqrt(np.mean((shifted - full) ** 2)) > 3 * np.sqrt(np.mean((smooth - full) ** 2))
+    assert np.array_equal(tex.sample_smooth_plane(o, du * 10, dv, (300, 128)),
+                          tex.sample_plane(o, du * 10, dv, (300, 128), real_only=True)[0])
+
+
+def _echo_rows(f, half: int = 25) -> tuple[np.ndarray, np.ndarray]:
+    """Per column with bone: the row offset (px) of the brightest pixel within ``half`` rows of
+    the true surface, and its gray level."""
+    off, gray = [], []
+    for u in np.flatnonzero(np.isfinite(f.bone_surface_px)):
+        v = f.bone_surface_px[u]
+        lo = max(0, int(round(v)) - half)
+        col = f.bmode[lo : int(round(v)) + half, u].astype(float)
+        off.append(lo + int(np.argmax(col)) - v)
+        gray.append(col.max())
+    return np.array(off), np.array(gray)
+
+
+def test_the_bone_relief_moves_the_echo_and_leaves_the_truth_on_the_mesh(sim, pose):
+    """``bone_roughness_mm``: the echo scatters about the true surface (its offset's spread
+    grows), the truth rows and masks stay the mesh's, the relief is fixed in the phantom (the
+    same pose gives the same frame), and with the relief off a change of its length changes
+    nothing."""
+    plain = sim.simulate(pose)
+    rough_sim = sim.replace(bone_roughness_mm=0.4)
+    rough = rough_sim.simulate(pose)
+    assert np.array_equal(rough.bone_surface_px, plain.bone_surface_px, equal_nan=True)
+    assert np.array_equal(rough.bone_mask, plain.bone_mask) and np.array_equal(rough.shadow_mask, plain.shadow_mask)
+    assert not np.array_equal(rough.bmode, plain.bmode)
+    sv = sim.params.pixel_spacing_mm[1]
+    spread = {k: float(np.std(_echo_rows(f)[0]) * sv) for k, f in (("plain", plain), ("rough", rough))}
+    assert spread["rough"] > spread["plain"] + 0.1, spread
+    assert np.array_equal(rough_sim.simulate(pose).bmode, rough.bmode)
+    assert np.array_equal(sim.replace(bone_roughness_corr_mm=3.0).simulate(pose).bmode, plain.bmode)
+
+
+def test_the_bone_echo_varies_along_a_rough_surface_and_a_diffuse_share_lights_the_flanks(sim, pose):
+    """``bone_echo_variation_db`` spreads the echo's brightness along the surface: each bone
+    entry's amplitude factor has that standard deviation in dB and mean power 1, and the echo's
+    gray spreads; ``bone_diffuse_fraction`` raises the echo of the oblique parts (cos(theta) >
+    cos(theta)**3), so the mean echo gray rises."""
+    var = sim.replace(bone_echo_variation_db=8.0)
+    hits, beam = var._cast(pose)
+    cr = var._crossings(*hits, beam, T=pose)
+    entry = (cr.med_after == 3) & (cr.med_before != 3)
+    g = cr.bone_gain[entry]
+    assert entry.sum() > 100 and np.all(cr.bone_gain[~entry] == 1.0)
+    assert 5.0 < np.std(20 * np.log10(g)) < 11.0 and 0.6 < np.mean(g**2) < 1.6
+    _, g0 = _echo_rows(sim.simulate(pose))
+    _, g8 = _echo_rows(var.simulate(pose))
+    _, gd = _echo_rows(sim.replace(bone_diffuse_fraction=0.6).simulate(pose))
+    assert np.std(g8) > np.std(g0) + 3.0, (np.std(g0), np.std(g8))
+    assert np.mean(gd) > np.mean(g0) + 2.0, (np.mean(g0), np.mean(gd))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -71,6 +72,35 @@ def _sim_poses(ctx: Context, n: int) -> list[np.ndarray]:
                      float(rng.uniform(-3, 3))) for i in range(n)]
 
 
+#: the appearance of the realistic twin's frame rate (fitted to the real spine phantom)
+REALISTIC_APPEARANCE = "spine-phantom-fit"
+
+
+def realistic_overrides() -> dict[str, Any]:
+    """Simulator settings of the realistic twin: :data:`REALISTIC_APPEARANCE`'s, plus the sound
+    speeds of ``scenarios/realistic.yaml`` (read from the file, so the two cannot drift)."""
+    import yaml
+
+    from sim.ultrasound.appearance import appearance_overrides
+
+    doc = yaml.safe_load((Path(__file__).resolve().parents[2] / "scenarios" / "realistic.yaml").read_text())
+    us = {k: v for k, v in doc["ultrasound"].items() if "sound_speed" in k or k.startswith("fat_")}
+    return {**appearance_overrides(REALISTIC_APPEARANCE), **us}
+
+
+def _frames_per_s(sim, poses: list[np.ndarray]) -> tuple[float, dict[str, float]]:
+    """Frames/s (from the median frame time) and the median ms of each timed stage."""
+    sim.simulate(poses[0])  # warm-up (compiled kernels, caches)
+    wall, stages = [], {}
+    for i, T in enumerate(poses):
+        t0 = time.perf_counter()
+        f = sim.simulate(T, frame_index=i)
+        wall.append(time.perf_counter() - t0)
+        for k, v in f.timings_s.items():
+            stages.setdefault(k, []).append(1e3 * v)
+    return 1.0 / float(np.median(wall)), {k: float(np.median(v)) for k, v in stages.items()}
+
+
 def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     """Simulator frames/s and ray-cast ms, batched vs one call per scan line."""
     sim = ctx.simulator
@@ -116,17 +146,18 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     rows.append(Row("sim", "truth (bone surface and masks) p50", ms["truth"], "ms/frame", n=len(poses)))
     # the same frames with the tissue's structure on (sim/ultrasound/params.py tissue_texture_*)
     tex = sim.replace(tissue_texture_db=6.0, tissue_texture_mm=1.0, tissue_texture_anisotropy=3.0)
-    tex.simulate(poses[0])
-    wall_tex, tex_ms = [], []
-    for i, T in enumerate(poses):
-        t0 = time.perf_counter()
-        f = tex.simulate(T, frame_index=i)
-        wall_tex.append(time.perf_counter() - t0)
-        tex_ms.append(1e3 * f.timings_s["physics_texture"])
-    fps_tex = 1.0 / float(np.median(wall_tex))
+    fps_tex, tex_ms = _frames_per_s(tex, poses)
     rows.append(Row("sim", "frames/s with tissue texture (6 dB, 1 mm, x3)", fps_tex, "frames/s",
                     "without", fps, higher_is_better=True, n=len(poses)))
-    rows.append(Row("sim", "stage texture p50", float(np.median(tex_ms)), "ms/frame", n=len(poses)))
+    rows.append(Row("sim", "stage texture p50", tex_ms["physics_texture"], "ms/frame", n=len(poses)))
+    # the realistic twin: the appearance fitted to the real phantom (texture, subcutaneous band,
+    # the bone's attenuation) and scenarios/realistic.yaml's sound speeds (travel-time depths)
+    real = sim.replace(**realistic_overrides())
+    fps_real, real_ms = _frames_per_s(real, poses)
+    rows.append(Row("sim", f"frames/s realistic twin ({REALISTIC_APPEARANCE} + realistic.yaml sound speeds)",
+                    fps_real, "frames/s", "target", 60.0, higher_is_better=True, n=len(poses)))
+    rows += [Row("sim", f"stage {k[len('physics_'):]} p50, realistic twin", v, "ms/frame", n=len(poses))
+             for k, v in real_ms.items() if k.startswith("physics_")]
     detail = {
         "frames": len(poses), "frames_per_line_baseline": n_slow,
         "lines": p.lines, "samples": p.samples, "elevation_rays": p.elevation_rays,
@@ -139,5 +170,7 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
                      "stages_ms_median": ms_slow},
         "identical_frames": identical,
         "frames_per_s_with_texture": fps_tex,
+        "realistic": {"appearance": REALISTIC_APPEARANCE, "overrides": realistic_overrides(),
+                      "frames_per_s": fps_real, "stages_ms_median": real_ms},
     }
     return rows, detail

@@ -97,6 +97,19 @@ class UltrasoundParams:
         transmit ``1 - R``.
     specular_exponent : n in the specular echo amplitude ``sqrt(R) * cos(theta)**n``
         (theta: angle between the beam and the surface normal).
+    bone_roughness_mm, bone_roughness_corr_mm : the bone surface's relief under the mesh (the
+        cortex is not the smooth surface a segmentation gives): each bone entry's echo, and the
+        bright cortex behind it, shown ``bone_roughness_mm`` (RMS) deeper or shallower, a
+        Gaussian random field fixed in the mri frame with correlation length
+        ``bone_roughness_corr_mm`` (0 = the mesh itself, the ideal twin). The truth stays on the
+        mesh: the relief is the part of the echo's position no detector can know.
+    bone_echo_variation_db : standard deviation (dB) of the bone echo's amplitude along the
+        surface, from a second field of the same correlation length (mean power kept): a rough
+        interface's echo is not a uniform line (Mattausch & Goksel 2016: rough interfaces
+        reflect with a speckle-like amplitude).
+    bone_diffuse_fraction : share d of the bone echo that a rough surface scatters diffusely,
+        ``(1 - d) cos(theta)**n + d cos(theta)`` in place of ``cos(theta)**n``: the faint echo
+        of steep flanks that a specular law misses.
     specular_echo_db : echo level of a planar, normally incident ``R = 1`` interface at the
         focus, dB re the tissue speckle RMS (before attenuation).
     reverberation : strength (0 = off, the default) of multiple reflections between the probe face and each
@@ -162,6 +175,10 @@ class UltrasoundParams:
     impedance_bone_mrayl: float = 7.8
     specular_exponent: float = 3.0
     specular_echo_db: float = 46.0
+    bone_roughness_mm: float = 0.0
+    bone_roughness_corr_mm: float = 1.0
+    bone_echo_variation_db: float = 0.0
+    bone_diffuse_fraction: float = 0.0
     reverberation: float = 0.0
     reverberation_orders: int = 2
     noise_floor_db: float = -24.0
@@ -194,6 +211,8 @@ class UltrasoundParams:
         "impedance_gel_mrayl": (0.01, 100.0), "impedance_tissue_mrayl": (0.01, 100.0),
         "impedance_csf_mrayl": (0.01, 100.0), "impedance_bone_mrayl": (0.01, 100.0),
         "specular_exponent": (0.0, 50.0), "specular_echo_db": (-100.0, 200.0),
+        "bone_roughness_mm": (0.0, 2.0), "bone_roughness_corr_mm": (0.1, 10.0),
+        "bone_echo_variation_db": (0.0, 20.0), "bone_diffuse_fraction": (0.0, 1.0),
         "reverberation": (0.0, 1.0), "reverberation_orders": (0, 10),
         "noise_floor_db": (-200.0, 100.0), "noise_frames": (1, 64),
         "ray_standoff_mm": (0.0, 1000.0), "tissue_sound_speed_m_s": (1300.0, 1800.0),

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
+import numba
 import numpy as np
 import open3d as o3d
 
@@ -131,6 +132,7 @@ class UltrasoundSimulator:
                                          p.scatterer_fraction, p.speckle_smoothing_mm)
             self._field._key = fkey
         self._texture = self._texture_field(p, _field)
+        self._relief = self._relief_field(p, _field)
         self._setup()
 
     # ---------------------------------------------------------------------------------------
@@ -155,6 +157,24 @@ class UltrasoundSimulator:
         if shared is not None:
             shared._texture = tex
         return tex
+
+    @staticmethod
+    def _relief_field(p: UltrasoundParams, shared: ScattererField | None) -> ScattererField | None:
+        """The bone surface's relief and echo variation (:attr:`UltrasoundParams.bone_roughness_mm`,
+        ``bone_echo_variation_db``): a complex lattice of their correlation length, its real part
+        the relief, its imaginary part the amplitude (independent); None when both are off."""
+        if p.bone_roughness_mm <= 0 and p.bone_echo_variation_db <= 0:
+            return None
+        key = ("relief", p.seed, p.bone_roughness_corr_mm)
+        cached = getattr(shared, "_relief", None)
+        if cached is not None and getattr(cached, "_key", None) == key:
+            return cached
+        f = ScattererField(p.seed ^ 0xB0E5, 0.5 * p.bone_roughness_corr_mm, 64,
+                           smoothing_mm=p.bone_roughness_corr_mm)
+        f._key = key
+        if shared is not None:
+            shared._relief = f
+        return f
 
     def replace(self, **changes: Any) -> UltrasoundSimulator:
         """A simulator with some settings changed, sharing this one's scene (and lattice)."""
@@ -264,12 +284,6 @@ class UltrasoundSimulator:
         self._s1 = (np.arange(S, dtype=np.float32) + 1)[:, None]
         self._rows = np.arange(S, dtype=np.float64)[:, None] * sv
 
-    def _log_level(self, integ: np.ndarray, rows: np.ndarray, cols: np.ndarray, EL: int) -> np.ndarray:
-        """``ln(amp) - c A`` (the log diffuse level) at (sample, ray column) pairs."""
-        P = integ[rows, cols + 1].astype(np.float64) - integ[rows, cols]
-        Q = integ[rows, EL + cols + 1].astype(np.float64) - integ[rows, EL + cols]
-        return Q - (rows + 1) * P + self._lnamp[GEL]
-
     def _speckle_normalisation(self, S: int, L: int, su: float, sv: float) -> np.ndarray:
         """Per-row factor making the speckle RMS after the PSF 1 (unit echogenicity), (S, 1).
 
@@ -291,13 +305,6 @@ class UltrasoundSimulator:
             rms.append(np.sqrt(power[a:b].mean()))
         scale = 1.0 / np.interp(np.arange(S), centers, rms)
         return scale.astype(np.float32)[:, None]
-
-    def _dense_buffer(self, size: int) -> np.ndarray:
-        """A zeroed float32 work buffer, reused between frames (callers reset what they touch)."""
-        buf = getattr(self, "_buf", None)
-        if buf is None or buf.size != size:
-            buf = self._buf = np.zeros(size, np.float32)
-        return buf
 
     # ---------------------------------------------------------------------------------------
     # per frame: the stages of :meth:`simulate`, each its own method
@@ -331,11 +338,11 @@ class UltrasoundSimulator:
         p = self.params
         hits, beam = self._cast(T)
         t1 = time.perf_counter()
-        cr = self._crossings(*hits, beam)
+        cr = self._crossings(*hits, beam, T=T)
         tk = {"sparse": time.perf_counter()}
-        integ, diffuse, col, EL = self._profiles(cr)
+        diffuse, levels = self._profiles(cr)
         tk["profiles"] = time.perf_counter()
-        idx2, a2 = self._specular(cr, integ, col, EL)
+        idx2, a2 = self._specular(cr, levels)
         tk["specular"] = time.perf_counter()
         f_re, f_im = self._speckle(T)
         tk["speckle"] = time.perf_counter()
@@ -378,8 +385,9 @@ class UltrasoundSimulator:
         return hits, beam
 
     def _crossings(self, t_hit: np.ndarray, ray: np.ndarray, gid: np.ndarray, prim: np.ndarray,
-                   beam: np.ndarray) -> _Crossings:
-        """The crossings along each ray, in order, with the media on both sides."""
+                   beam: np.ndarray, T: np.ndarray | None = None) -> _Crossings:
+        """The crossings along each ray, in order, with the media on both sides (``T``, the
+        probe pose, places them in the mri frame for the bone's relief; needed when it is on)."""
         p = self.params
         L, S = p.lines, p.samples
         keep = t_hit <= p.ray_standoff_mm + p.depth_mm + 1.0
@@ -420,10 +428,41 @@ class UltrasoundSimulator:
         shown = depth
         if self._speed_errors:
             shown = self._displayed_depth(depth, ray, first, med_before, skin_first)
+        bone_gain = np.ones(n)
+        if self._relief is not None:
+            if T is None:
+                raise ValueError("the bone's relief needs the probe pose T")
+            shown, bone_gain = self._bone_relief(shown, t_hit, ray, first, med_before, med_after, beam, T)
         ks = np.clip(np.ceil(shown / self._dz), 0, S).astype(np.int64)
         return _Crossings(n=n, ray=ray, depth=shown, ks=ks, e_idx=e_idx, l_idx=l_idx,
                           med_before=med_before, med_after=med_after, changed=changed, rc=rc,
-                          cosang=np.abs(dot), skin_first=skin_first, true_depth=depth)
+                          cosang=np.abs(dot), skin_first=skin_first, true_depth=depth,
+                          bone_gain=bone_gain)
+
+    def _bone_relief(self, shown: np.ndarray, t_hit: np.ndarray, ray: np.ndarray, first: np.ndarray,
+                     med_before: np.ndarray, med_after: np.ndarray, beam: np.ndarray,
+                     T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each bone entry moved along the beam by the relief at its point (kept between the
+        crossings before and after it on its ray), and its echo's amplitude factor."""
+        p = self.params
+        n = len(shown)
+        entry = np.flatnonzero((med_after == BONE) & (med_before != BONE))
+        gain = np.ones(n)
+        if entry.size == 0:
+            return shown, gain
+        pts = self._local_origins[ray[entry]] @ T[:3, :3].T + T[:3, 3] + t_hit[entry, None] * beam
+        re, im = self._relief._sample_lattice(*np.moveaxis(self._relief.lattice_coords(pts), -1, 0))
+        out = shown.copy()
+        if p.bone_roughness_mm > 0:
+            d = shown[entry] + p.bone_roughness_mm * math.sqrt(2.0) * re.astype(np.float64)
+            last = np.append(first[1:], True)  # the ray's last crossing
+            lo = np.where(first[entry], -np.inf, shown[np.maximum(entry - 1, 0)] + 1e-3)
+            hi = np.where(last[entry], np.inf, shown[np.minimum(entry + 1, n - 1)] - 1e-3)
+            out[entry] = np.clip(d, lo, np.maximum(lo, hi))
+        if p.bone_echo_variation_db > 0:
+            k = p.bone_echo_variation_db * _LN10_20
+            gain[entry] = np.exp(k * math.sqrt(2.0) * im.astype(np.float64) - k * k)  # mean power 1
+        return out, gain
 
     def _displayed_depth(self, depth: np.ndarray, ray: np.ndarray, first: np.ndarray,
                          med_before: np.ndarray, skin_first: np.ndarray) -> np.ndarray:
@@ -454,20 +493,18 @@ class UltrasoundSimulator:
         out = cum - (cum - shown)[start]
         return np.where(depth > 0.0, out, depth)
 
-    def _profiles(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """The diffuse echo level of every sample: ``(integ, diffuse (S, L), col, EL)``.
+    def _profile_events(self, cr: _Crossings) -> tuple[np.ndarray, ...]:
+        """The jumps of the log diffuse level along each ray: ``(rows, cols, dP, dQ)``.
 
-        Dense per-ray profiles: rows = samples, columns = (quantity, elevation ray, line). The
-        diffuse echo level of sample s is amp(s) * 10**(-A(s) / 20), A the two-way attenuation.
-        With c = ln(10) / 20 its log is  Q(s) - (s + 1) * P(s), where P and Q are column cumulative
-        sums of per-crossing jumps (cv2.integral, then a column difference): P: c * attenuation
-        rate (dB/sample), Q: jump of ln(amp) + c * (rate * ks - loss).
+        With c = ln(10) / 20, the log diffuse level of sample s on a ray (a column, ``col`` =
+        elevation ray * lines + line) is ``Q(s) - (s + 1) P(s) + ln(amp_gel)``, where P and Q
+        are the sums of the jumps at rows <= s: P the jump of c * attenuation rate (dB/sample),
+        Q the jump of ln(amp) + c * (rate * ks - loss); the skin's dermis band and the
+        subcutaneous band add a jump of ln(amp) where they start and take it back where they end.
         """
         p = self.params
         L, S = p.lines, p.samples
-        E1 = len(self._z_rays)
         dz = self._dz
-        EL = E1 * L
         col = cr.e_idx * L + cr.l_idx
         ks, depth = cr.ks, cr.depth
         c_ln = _LN10_20
@@ -476,72 +513,117 @@ class UltrasoundSimulator:
             loss = -20.0 * np.log10(np.maximum(1.0 - cr.rc**2, 1e-12))  # two-way transmission loss, dB
         lnamp = self._lnamp[cr.med_after] - self._lnamp[cr.med_before]
         dens = ks < S
-        D = self._dense_buffer(S * 2 * EL)
-        base = ks[dens] * (2 * EL) + col[dens]
-        touched = [base, base + EL]
-        np.add.at(D, base, (c_ln * rate)[dens])
-        np.add.at(D, base + EL, (lnamp + c_ln * (rate * ks - loss))[dens])
+        rows, cols = [ks[dens]], [col[dens]]
+        dP, dQ = [(c_ln * rate)[dens]], [(lnamp + c_ln * (rate * ks - loss))[dens]]
+        bands = []
         if p.skin_echogenicity > 0 and p.skin_thickness_mm > 0:
             jump = math.log1p(p.skin_echogenicity / max(p.tissue_echogenicity, 1e-6))
-            ks2 = np.clip(np.ceil((depth + p.skin_thickness_mm) / dz), 0, S).astype(np.int64)
-            sf = cr.skin_first & dens
-            np.add.at(D, ks[sf] * (2 * EL) + EL + col[sf], jump)
-            sf2 = sf & (ks2 < S)
-            i2 = ks2[sf2] * (2 * EL) + EL + col[sf2]
-            np.add.at(D, i2, -jump)
-            touched.append(i2)
+            bands.append((0.0, p.skin_thickness_mm, jump))
         if p.subcutaneous_echogenicity_db != 0 and p.subcutaneous_mm > 0:
             # the band under the dermis: its echogenicity relative to the tissue below
-            jump = p.subcutaneous_echogenicity_db * c_ln
-            for dd, sign in ((p.skin_thickness_mm, 1.0), (p.skin_thickness_mm + p.subcutaneous_mm, -1.0)):
-                kb = np.clip(np.ceil((depth + dd) / dz), 0, S).astype(np.int64)
-                sb = cr.skin_first & (kb < S)
-                ib = kb[sb] * (2 * EL) + EL + col[sb]
-                np.add.at(D, ib, sign * jump)
-                touched.append(ib)
-        integ = cv2.integral(D.reshape(S, 2 * EL), sdepth=cv2.CV_32F)[1:]
-        for ix in touched:  # reset the buffer for the next frame
-            D[ix] = 0.0
-        logd = integ[:, 1 : EL + 1] - integ[:, :EL]  # P
-        logd *= self._s1
-        np.subtract(integ[:, EL + 1 :], logd, out=logd)
-        logd -= integ[:, EL : 2 * EL]  # Q - (s + 1) P
-        logd += np.float32(self._lnamp[GEL])  # every ray starts in the gel
-        np.maximum(logd, np.float32(-60.0), out=logd)  # below e**-60 is zero (and no denormals)
-        expo = cv2.exp(logd)
-        c0 = self._center_ray
-        diffuse = expo[:, c0 * L : (c0 + 1) * L] * self._w_rays[c0]
-        for e in range(E1):
-            if e != c0 and self._w_rays[e] > 0:
-                diffuse += expo[:, e * L : (e + 1) * L] * self._w_rays[e]
-        diffuse *= self._speckle_row_scale
-        return integ, diffuse, col, EL
+            bands.append((p.skin_thickness_mm, p.skin_thickness_mm + p.subcutaneous_mm,
+                          p.subcutaneous_echogenicity_db * c_ln))
+        sf = cr.skin_first
+        for d0, d1, jump in bands:
+            for dd, sign in ((d0, 1.0), (d1, -1.0)):
+                kb = ks[sf] if dd == 0.0 else np.clip(np.ceil((depth[sf] + dd) / dz), 0, S).astype(np.int64)
+                inside = kb < S
+                rows.append(kb[inside])
+                cols.append(col[sf][inside])
+                dP.append(np.zeros(int(inside.sum())))
+                dQ.append(np.full(int(inside.sum()), sign * jump))
+        return (np.concatenate(rows), np.concatenate(cols), np.concatenate(dP), np.concatenate(dQ))
 
-    def _specular(self, cr: _Crossings, integ: np.ndarray, col: np.ndarray,
-                  EL: int) -> tuple[np.ndarray, np.ndarray]:
+    def _level_queries(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Where :meth:`_specular` needs the log diffuse level: just above each crossing, and at
+        each fascia layer under the skin; ``(rows, cols, sizes)`` (sizes: crossings, then one
+        block per layer)."""
+        p = self.params
+        L, S = p.lines, p.samples
+        col = cr.e_idx * L + cr.l_idx
+        rows, cols = [np.clip(cr.ks - 1, 0, S - 1)], [col]
+        if p.layer_reflection > 0 and p.layer_depths_mm:
+            sf = cr.skin_first & (self._w_rays[cr.e_idx] > 0)
+            for dl in p.layer_depths_mm:
+                rows.append(np.clip(np.ceil((cr.depth[sf] + dl) / self._dz), 0, S - 1).astype(np.int64))
+                cols.append(col[sf])
+        return np.concatenate(rows), np.concatenate(cols), [len(r) for r in rows]
+
+    def _profiles(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray]:
+        """The diffuse echo level of every sample, ``diffuse (S, L)`` (the elevation rays'
+        weighted sum, times the speckle normalisation), and the log level at
+        :meth:`_level_queries`.
+
+        One compiled pass (:func:`_walk_profiles`) down the rows: each ray's P and Q change only
+        at its :meth:`_profile_events`; between them the level falls by the constant factor
+        ``exp(-P)`` per sample. :meth:`_profiles_numpy` is the same with column sums of a dense
+        event image (the reference the tests hold it to)."""
+        p = self.params
+        L, S = p.lines, p.samples
+        EL = len(self._z_rays) * L
+        ev = self._profile_events(cr)
+        q_rows, q_cols, _ = self._level_queries(cr)
+        diffuse = np.empty((S, L), np.float32)
+        levels = np.empty(len(q_rows), np.float64)
+        _walk_profiles(*ev, S, EL, L, self._w_rays, float(self._lnamp[GEL]),
+                       self._speckle_row_scale.ravel(), q_rows, q_cols, diffuse, levels)
+        return diffuse, levels
+
+    def _profiles_numpy(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_profiles` with numpy and OpenCV: the events scattered into a dense image
+        (rows = samples, columns = (P or Q, elevation ray, line)), summed down the columns
+        (``cv2.integral``), the level exponentiated at every sample."""
+        p = self.params
+        L, S = p.lines, p.samples
+        E1 = len(self._z_rays)
+        EL = E1 * L
+        rows, cols, dP, dQ = self._profile_events(cr)
+        D = np.zeros((S, 2 * EL), np.float64)
+        np.add.at(D, (rows, cols), dP)
+        np.add.at(D, (rows, EL + cols), dQ)
+        cum = np.cumsum(D, axis=0)
+        P, Q = cum[:, :EL], cum[:, EL:]
+        s1 = np.arange(1, S + 1, dtype=np.float64)[:, None]
+        logd = np.maximum(Q - s1 * P + self._lnamp[GEL], -60.0)
+        expo = np.exp(logd)
+        diffuse = np.zeros((S, L))
+        for e in range(E1):
+            if self._w_rays[e] > 0:
+                diffuse += expo[:, e * L : (e + 1) * L] * float(self._w_rays[e])
+        diffuse *= self._speckle_row_scale
+        q_rows, q_cols, _ = self._level_queries(cr)
+        levels = Q[q_rows, q_cols] - (q_rows + 1) * P[q_rows, q_cols] + self._lnamp[GEL]
+        return diffuse.astype(np.float32), levels
+
+    def _specular(self, cr: _Crossings, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Specular echoes (and their reverberations), splatted at sub-sample depth: the flat
-        image indices and amplitudes to add."""
+        image indices and amplitudes to add. ``levels``: the log diffuse level at
+        :meth:`_level_queries` (from :meth:`_profiles`)."""
         p = self.params
         L, S = p.lines, p.samples
         dz = self._dz
         depth, l_idx = cr.depth, cr.l_idx
         # two-way path attenuation (as an amplitude factor) to each crossing: exp(-c A)
-        ks_prev = np.clip(cr.ks - 1, 0, S - 1)
-        g = np.exp(np.minimum(self._log_level(integ, ks_prev, col, EL) - self._lnamp[cr.med_before], 0.0))
+        n = cr.n
+        g = np.exp(np.minimum(levels[:n] - self._lnamp[cr.med_before], 0.0))
         wr = self._w_rays[cr.e_idx]
         cos_n = cr.cosang ** p.specular_exponent
+        if p.bone_diffuse_fraction > 0:  # a rough bone surface scatters part of its echo diffusely
+            bone = cr.changed & ((cr.med_after == BONE) | (cr.med_before == BONE))
+            d = p.bone_diffuse_fraction
+            cos_n = np.where(bone, (1.0 - d) * cos_n + d * cr.cosang, cos_n)
         sel = cr.changed & (wr > 0)
         ech_d = [depth[sel]]
-        ech_a = [self._spec_scale * cr.rc[sel] * cos_n[sel] * g[sel] * wr[sel]]
+        ech_a = [self._spec_scale * cr.rc[sel] * cos_n[sel] * g[sel] * wr[sel] * cr.bone_gain[sel]]
         ech_l = [l_idx[sel]]
         ech_g = [g[sel]]
         if p.layer_reflection > 0 and p.layer_depths_mm:
-            sf = cr.skin_first & (wr > 0)
-            for dl in p.layer_depths_mm:
+            sf = cr.skin_first & (wr > 0)  # as in _level_queries
+            m = int(sf.sum())
+            for i, dl in enumerate(p.layer_depths_mm):
                 dd = depth[sf] + dl
-                kk = np.clip(np.ceil(dd / dz), 0, S - 1).astype(np.int64)
                 # the layer's echo follows the local diffuse level (none in gel, weak in CSF)
-                gl = np.exp(np.minimum(self._log_level(integ, kk, col[sf], EL), 10.0)) / self._amp[TISSUE]
+                gl = np.exp(np.minimum(levels[n + i * m : n + (i + 1) * m], 10.0)) / self._amp[TISSUE]
                 ech_d.append(dd)
                 ech_a.append(self._spec_scale * math.sqrt(p.layer_reflection) * cos_n[sf] * gl * wr[sf])
                 ech_l.append(l_idx[sf])
@@ -589,9 +671,11 @@ class UltrasoundSimulator:
         R3, t3 = T[:3, :3], T[:3, 3]
         o_mri = R3 @ np.array([self._x_lines[0], 0.0, 0.0]) + t3
         stretch = np.array([1.0, p.tissue_texture_anisotropy, 1.0])  # short along mri y (depth)
-        (g,) = self._texture.sample_plane(o_mri * stretch, R3[:, 0] * self._su * stretch,
-                                          R3[:, 1] * self._dz * stretch, (p.samples, p.lines),
-                                          real_only=True)
+        # smooth on the pixel scale: sampled within half a lattice cell (a quarter of its
+        # smoothing) and interpolated, 0.5-0.8 % RMS of the field from the full sampling
+        g = self._texture.sample_smooth_plane(o_mri * stretch, R3[:, 0] * self._su * stretch,
+                                              R3[:, 1] * self._dz * stretch, (p.samples, p.lines),
+                                              max_step_cells=0.5)
         k = np.float32(p.tissue_texture_db * _LN10_20)
         g *= np.float32(math.sqrt(2.0)) * k  # the real part has variance 1/2
         g -= k * k  # E[exp(2 k g)] = exp(2 k^2): keep the mean power
@@ -677,3 +761,71 @@ class _Crossings:
     cosang: np.ndarray  # |cos| of the incidence angle
     skin_first: np.ndarray  # the ray's first entry into tissue (the skin)
     true_depth: np.ndarray  # the geometric depth (``depth`` is where the scanner shows it)
+    bone_gain: np.ndarray  # the bone echo's amplitude factor (bone_echo_variation_db; 1 elsewhere)
+
+
+@numba.njit(cache=True)
+def _walk_profiles(ev_rows, ev_cols, ev_dp, ev_dq, S, EL, L, w_rays, ln_gel, row_scale, q_rows, q_cols,
+                   diffuse, levels):  # pragma: no cover - compiled
+    """:meth:`UltrasoundSimulator._profiles` in one pass down the rows (see there): the events
+    bucketed by row, each column's P and Q updated at its events, the level ``exp(Q - (s + 1) P
+    + ln_gel)`` (floored at ``e**-60``) recomputed there and carried down by the factor
+    ``exp(-P)`` in between; ``diffuse[s, l]`` the elevation rays' weighted sum times
+    ``row_scale[s]``, ``levels[i]`` the (unfloored) log level at ``(q_rows[i], q_cols[i])``."""
+    floor_ln = -60.0
+    floor = math.exp(floor_ln)
+    # bucket the events and the queries by row (counting sort)
+    ev_start = np.zeros(S + 1, np.int64)
+    for i in range(ev_rows.size):
+        ev_start[ev_rows[i] + 1] += 1
+    for s in range(S):
+        ev_start[s + 1] += ev_start[s]
+    ev_order = np.empty(ev_rows.size, np.int64)
+    fill = ev_start[:-1].copy()
+    for i in range(ev_rows.size):
+        r = ev_rows[i]
+        ev_order[fill[r]] = i
+        fill[r] += 1
+    q_start = np.zeros(S + 1, np.int64)
+    for i in range(q_rows.size):
+        q_start[q_rows[i] + 1] += 1
+    for s in range(S):
+        q_start[s + 1] += q_start[s]
+    q_order = np.empty(q_rows.size, np.int64)
+    fill = q_start[:-1].copy()
+    for i in range(q_rows.size):
+        r = q_rows[i]
+        q_order[fill[r]] = i
+        fill[r] += 1
+    E1 = EL // L
+    P = np.zeros(EL)
+    Q = np.zeros(EL)
+    level = np.full(EL, math.exp(max(ln_gel, floor_ln)))  # every ray starts in the gel
+    step = np.ones(EL)
+    acc = np.empty(L)
+    for s in range(S):
+        if s > 0:  # between events the log level falls by P per sample (branch-free: vectorised)
+            for c in range(EL):
+                level[c] = max(level[c] * step[c], floor)
+        for j in range(ev_start[s], ev_start[s + 1]):
+            c = ev_cols[ev_order[j]]
+            P[c] += ev_dp[ev_order[j]]
+            Q[c] += ev_dq[ev_order[j]]
+        for j in range(ev_start[s], ev_start[s + 1]):  # where an event fell: the exact level
+            c = ev_cols[ev_order[j]]
+            level[c] = math.exp(max(Q[c] - (s + 1) * P[c] + ln_gel, floor_ln))
+            step[c] = math.exp(-P[c])
+        for j in range(q_start[s], q_start[s + 1]):
+            i = q_order[j]
+            c = q_cols[i]
+            levels[i] = Q[c] - (s + 1) * P[c] + ln_gel
+        for u in range(L):
+            acc[u] = 0.0
+        for e in range(E1):
+            w = w_rays[e]
+            if w > 0:
+                for u in range(L):
+                    acc[u] += w * level[e * L + u]
+        rs = row_scale[s]
+        for u in range(L):
+            diffuse[s, u] = acc[u] * rs

@@ -132,3 +132,26 @@ class ScattererField:
         """
         qx, qy, qz = self.plane_coords(origin_mri, du_mri, dv_mri, shape)
         return self._sample_lattice(qx, qy, qz, parts=1 if real_only else 2)
+
+    def sample_smooth_plane(self, origin_mri: np.ndarray, du_mri: np.ndarray, dv_mri: np.ndarray,
+                            shape: tuple[int, int], max_step_cells: float = 0.5) -> np.ndarray:
+        """The real part on an image-plane grid, for a field smooth on the grid's scale: sampled
+        every ``fr`` rows and ``fc`` columns (the largest factors keeping a step within
+        ``max_step_cells`` lattice cells; the field's own smoothing is ``smoothing_mm /
+        spacing_mm`` cells) and interpolated bilinearly between (``cv2.resize``). With factors 1
+        it is :meth:`sample_plane`'s real part. Returns one (rows, cols) float32 array.
+        """
+        rows, cols = (int(v) for v in shape)
+        du, dv = np.asarray(du_mri, float), np.asarray(dv_mri, float)
+        f = [max(1, int(max_step_cells * self.spacing_mm / max(np.linalg.norm(d), 1e-12)))
+             for d in (dv, du)]
+        fr, fc = min(f[0], rows), min(f[1], cols)
+        if fr == 1 and fc == 1:
+            return self.sample_plane(origin_mri, du, dv, shape, real_only=True)[0]
+        # coarse point j sits at fine position (f - 1) / 2 + (j - 1) f, one point beyond each
+        # end, where cv2.resize's pixel-centre mapping puts it on the f-times larger grid
+        nr, nc = -(-rows // fr) + 2, -(-cols // fc) + 2
+        o = (np.asarray(origin_mri, float) + ((fc - 1) / 2 - fc) * du + ((fr - 1) / 2 - fr) * dv)
+        (g,) = self.sample_plane(o, du * fc, dv * fr, (nr, nc), real_only=True)
+        up = cv2.resize(g, (nc * fc, nr * fr), interpolation=cv2.INTER_LINEAR)
+        return np.ascontiguousarray(up[fr : fr + rows, fc : fc + cols])
