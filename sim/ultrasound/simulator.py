@@ -570,9 +570,9 @@ class UltrasoundSimulator:
         return diffuse, levels
 
     def _profiles_numpy(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_profiles` with numpy and OpenCV: the events scattered into a dense image
-        (rows = samples, columns = (P or Q, elevation ray, line)), summed down the columns
-        (``cv2.integral``), the level exponentiated at every sample."""
+        """:meth:`_profiles` in numpy (the reference of the compiled pass; slower): the events
+        scattered into a dense image (rows = samples, columns = (P or Q, elevation ray, line)),
+        summed down the columns in float64, the level exponentiated at every sample."""
         p = self.params
         L, S = p.lines, p.samples
         E1 = len(self._z_rays)
