@@ -139,7 +139,22 @@ class UltrasoundSimulator:
     # set-up (once per settings)
 
     @staticmethod
-    def _texture_field(p: UltrasoundParams, shared: ScattererField | None) -> ScattererField | None:
+    def _smooth_field(shared: ScattererField | None, name: str, seed: int, length_mm: float,
+                      cells: int) -> ScattererField:
+        """A band-limited lattice of correlation length ``length_mm`` (spacing half of it), kept
+        on the shared speckle field as ``_<name>`` so that :meth:`replace` reuses it."""
+        key = (name, seed, length_mm)
+        cached = getattr(shared, f"_{name}", None)
+        if cached is not None and getattr(cached, "_key", None) == key:
+            return cached
+        f = ScattererField(seed, 0.5 * length_mm, cells, smoothing_mm=length_mm)
+        f._key = key
+        if shared is not None:
+            setattr(shared, f"_{name}", f)
+        return f
+
+    @classmethod
+    def _texture_field(cls, p: UltrasoundParams, shared: ScattererField | None) -> ScattererField | None:
         """The tissue-structure field (:attr:`UltrasoundParams.tissue_texture_db`), or None.
 
         A second scatterer lattice, its own seed, band-limited to the texture's correlation
@@ -147,34 +162,16 @@ class UltrasoundSimulator:
         along its own rotated axes)."""
         if p.tissue_texture_db <= 0:
             return None
-        key = ("texture", p.seed, p.tissue_texture_mm)
-        cached = getattr(shared, "_texture", None)
-        if cached is not None and getattr(cached, "_key", None) == key:
-            return cached
-        tex = ScattererField(p.seed ^ 0x7E47, 0.5 * p.tissue_texture_mm, 96,
-                             smoothing_mm=p.tissue_texture_mm)
-        tex._key = key
-        if shared is not None:
-            shared._texture = tex
-        return tex
+        return cls._smooth_field(shared, "texture", p.seed ^ 0x7E47, p.tissue_texture_mm, 96)
 
-    @staticmethod
-    def _relief_field(p: UltrasoundParams, shared: ScattererField | None) -> ScattererField | None:
+    @classmethod
+    def _relief_field(cls, p: UltrasoundParams, shared: ScattererField | None) -> ScattererField | None:
         """The bone surface's relief and echo variation (:attr:`UltrasoundParams.bone_roughness_mm`,
         ``bone_echo_variation_db``): a complex lattice of their correlation length, its real part
         the relief, its imaginary part the amplitude (independent); None when both are off."""
         if p.bone_roughness_mm <= 0 and p.bone_echo_variation_db <= 0:
             return None
-        key = ("relief", p.seed, p.bone_roughness_corr_mm)
-        cached = getattr(shared, "_relief", None)
-        if cached is not None and getattr(cached, "_key", None) == key:
-            return cached
-        f = ScattererField(p.seed ^ 0xB0E5, 0.5 * p.bone_roughness_corr_mm, 64,
-                           smoothing_mm=p.bone_roughness_corr_mm)
-        f._key = key
-        if shared is not None:
-            shared._relief = f
-        return f
+        return cls._smooth_field(shared, "relief", p.seed ^ 0xB0E5, p.bone_roughness_corr_mm, 64)
 
     def replace(self, **changes: Any) -> UltrasoundSimulator:
         """A simulator with some settings changed, sharing this one's scene (and lattice)."""
@@ -765,6 +762,23 @@ class _Crossings:
 
 
 @numba.njit(cache=True)
+def _bucket_by_row(rows, S):  # pragma: no cover - compiled
+    """A counting sort by row: ``order[start[s]:start[s + 1]]`` are the indices with row ``s``."""
+    start = np.zeros(S + 1, np.int64)
+    for i in range(rows.size):
+        start[rows[i] + 1] += 1
+    for s in range(S):
+        start[s + 1] += start[s]
+    order = np.empty(rows.size, np.int64)
+    fill = start[:-1].copy()
+    for i in range(rows.size):
+        r = rows[i]
+        order[fill[r]] = i
+        fill[r] += 1
+    return start, order
+
+
+@numba.njit(cache=True)
 def _walk_profiles(ev_rows, ev_cols, ev_dp, ev_dq, S, EL, L, w_rays, ln_gel, row_scale, q_rows, q_cols,
                    diffuse, levels):  # pragma: no cover - compiled
     """:meth:`UltrasoundSimulator._profiles` in one pass down the rows (see there): the events
@@ -774,29 +788,8 @@ def _walk_profiles(ev_rows, ev_cols, ev_dp, ev_dq, S, EL, L, w_rays, ln_gel, row
     ``row_scale[s]``, ``levels[i]`` the (unfloored) log level at ``(q_rows[i], q_cols[i])``."""
     floor_ln = -60.0
     floor = math.exp(floor_ln)
-    # bucket the events and the queries by row (counting sort)
-    ev_start = np.zeros(S + 1, np.int64)
-    for i in range(ev_rows.size):
-        ev_start[ev_rows[i] + 1] += 1
-    for s in range(S):
-        ev_start[s + 1] += ev_start[s]
-    ev_order = np.empty(ev_rows.size, np.int64)
-    fill = ev_start[:-1].copy()
-    for i in range(ev_rows.size):
-        r = ev_rows[i]
-        ev_order[fill[r]] = i
-        fill[r] += 1
-    q_start = np.zeros(S + 1, np.int64)
-    for i in range(q_rows.size):
-        q_start[q_rows[i] + 1] += 1
-    for s in range(S):
-        q_start[s + 1] += q_start[s]
-    q_order = np.empty(q_rows.size, np.int64)
-    fill = q_start[:-1].copy()
-    for i in range(q_rows.size):
-        r = q_rows[i]
-        q_order[fill[r]] = i
-        fill[r] += 1
+    ev_start, ev_order = _bucket_by_row(ev_rows, S)
+    q_start, q_order = _bucket_by_row(q_rows, S)
     E1 = EL // L
     P = np.zeros(EL)
     Q = np.zeros(EL)
