@@ -35,6 +35,10 @@ every sample, the interfaces and the incidence angle (from the hit triangle's no
   the depth-gain output, so constant with depth; dark, not zero). The bone's own backscatter
   (``bone_echogenicity``) in the first ~0.5 mm, before its attenuation extinguishes the beam,
   gives the bright cortex that stays visible at oblique incidence.
+- A rough bone surface (``bone_roughness_mm``, ``bone_roughness_corr_mm``,
+  ``bone_echo_variation_db``, ``bone_diffuse_fraction``; off by default): each bone entry's echo
+  moved along the beam by a relief field fixed in the ``mri`` frame, its amplitude varied by a
+  second one, and a diffuse share following ``cos(theta)``; the truth stays on the mesh.
 - Speckle (``speckle_spacing_mm``, ``speckle_cells``, ``scatterer_fraction``,
   ``*_echogenicity``): a lattice of complex Gaussian scatterers fixed in the ``mri`` frame
   (:class:`~sim.ultrasound.speckle.ScattererField`), sampled on the image plane and weighted by

@@ -278,7 +278,6 @@ class UltrasoundSimulator:
         nrms = (10 ** ((p.noise_floor_db - tgc) / 20) / math.sqrt(2.0)).astype(np.float32)[:, None]
         self._noise = [rng.standard_normal((2, S, L), dtype=np.float32) * nrms
                        for _ in range(p.noise_frames)]
-        self._s1 = (np.arange(S, dtype=np.float32) + 1)[:, None]
         self._rows = np.arange(S, dtype=np.float64)[:, None] * sv
 
     def _speckle_normalisation(self, S: int, L: int, su: float, sv: float) -> np.ndarray:
