@@ -9,9 +9,9 @@ transverse frames, gain 60. For each setting of the relief (:data:`VARIANTS`, th
 ``bone_roughness_mm`` / ``bone_echo_variation_db`` / ``bone_diffuse_fraction`` settings of
 :class:`sim.ultrasound.UltrasoundParams`): the realism statistics at the bone
 (:mod:`sim.ultrasound.realism`) on the appearance fit's own frames (L2 and L3, three offsets,
-seed 0), and ``dp``'s error, recall and precision on ``--frames`` frames of each seed (levels
-L1-L5 in turn, a random lateral offset within 6 mm), as ``lpguide bench --only edges-real``
-scores them. Prints a markdown table; ``--out`` also writes every number as JSON. Needs the shared
+seed 0), and ``dp``'s error, recall and precision on ``--frames`` frames of each seed
+(:func:`experiments.bench.edges.make_frames`, as ``edges-real``'s matched column makes them),
+scored as ``lpguide bench --only edges-real`` scores them. Prints a markdown table; ``--out`` also writes every number as JSON. Needs the shared
 data (the real recording).
 """
 
@@ -40,9 +40,9 @@ STATS = ("bone_echo_fwhm_mm", "surface_gray_p50", "surface_to_tissue_db")
 def measure(seeds: list[int], n_frames: int) -> dict:
     """Every variant's statistics and detector scores, and the real recording's statistics."""
     from experiments.bench import realism as R
-    from experiments.bench.edges import LEVELS
+    from experiments.bench.edges import make_frames
     from experiments.bench.edges_real import detect, scores
-    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
+    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
     from sim.ultrasound.appearance import appearance_anatomy, appearance_overrides
 
     ph = R.twin_phantom(False, appearance_anatomy(APPEARANCE))
@@ -56,11 +56,8 @@ def measure(seeds: list[int], n_frames: int) -> dict:
                          sim.params.dynamic_range_db, [f.bone_surface_px for f in fr]).statistics()
         per_seed = []
         for seed in seeds:
-            s = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **app, **ov))
-            rng = np.random.default_rng(seed)
-            frames = [s.simulate(probe_pose_over(ph, LEVELS[i % len(LEVELS)], "horizontal",
-                                                 lateral_offset_mm=float(rng.uniform(-6, 6))), frame_index=i)
-                      for i in range(n_frames)]
+            frames, _ = make_frames(n_frames, seed, False, APPEARANCE, gains=(60,), orientations=("horizontal",),
+                                    overrides=ov)
             true = np.stack([f.bone_surface_px for f in frames])
             sp = frames[0].pixel_spacing_mm
             sc = scores(detect([f.bmode for f in frames], sp, "dp"), true, sp)

@@ -153,7 +153,6 @@ SPEC: dict[str, Key] = {
     "protocol.probe_press_variation_mm": Key(0.0, NUM, "RMS of the press's slow variation with the operator's "
                                              "force (periods 4-15 s), mm", lo=0, hi=10),
     "protocol.pairing": Key("latest", str, "pose for each frame: the thesis' latest sample, or interpolated", choices=("latest", "interpolate")),
-    # motion: the true world_T_mri(t)
     # capture: the card between the console's video output and the recorded screen (sim/capture.py)
     "capture.source_lines": Key(0, int, "lines of the console's video output that the capture card scales to "
                                 "the 1080-line screen (e.g. 720 for a 720p output); 0 = 1080, no scaling", lo=0, hi=2160),
@@ -162,6 +161,7 @@ SPEC: dict[str, Key] = {
                                 "block artefacts, so there is no measured default)", lo=0, hi=100),
     "capture.limited_range": Key(False, bool, "the card delivers TV-range levels (16-235) that are read as full "
                                  "range: every gray level compressed into 16-235"),
+    # motion: the true world_T_mri(t)
     "motion.drift_mm_per_min": Key(float(_MO.drift_mm_per_min), NUM, "slow patient drift, mm/min", lo=0, hi=100),
     "motion.drift_deg_per_min": Key(_MO.drift_deg_per_min, NUM, "slow patient rotation, deg/min", lo=0, hi=30),
     "motion.breathing_amplitude_mm": Key(_MO.breathing_amplitude_mm, NUM, "breathing motion amplitude, mm", lo=0, hi=20),

@@ -18,7 +18,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -154,8 +154,7 @@ class SimFrameSource:
                 "size_px": list(self.layout.screen_size_px),
                 "requested_rate_hz": None, "n_frames": len(self.traj.times_s),
                 "ultrasound": p.to_dict(),
-                "capture": {"source_lines": self.capture.source_lines, "jpeg_quality": self.capture.jpeg_quality,
-                            "limited_range": self.capture.limited_range}}
+                "capture": asdict(self.capture)}
 
     def close(self) -> None:
         self._closed = True

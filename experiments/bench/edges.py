@@ -33,17 +33,19 @@ LEVELS = ["L1", "L2", "L3", "L4", "L5", "L1/L2", "L2/L3", "L3/L4", "L4/L5"]
 
 
 def make_frames(n: int, seed: int, fine: bool, appearance: str = "ideal", gains=(40, 60, 80),
-                orientations=("horizontal", "vertical")) -> tuple[list, list[dict]]:
+                orientations=("horizontal", "vertical"), overrides: dict | None = None) -> tuple[list, list[dict]]:
     """Simulate ``n`` seeded twin frames with the named ``appearance``
     (:mod:`sim.ultrasound.appearance`), on the anatomy it was fitted on
     (:func:`~sim.ultrasound.appearance.appearance_anatomy`); returns the SimFrames and their pose
-    descriptions. The frames cycle through ``orientations``, the levels and ``gains``."""
+    descriptions. The frames cycle through ``orientations``, the levels and ``gains``;
+    ``overrides``: more simulator settings on top of the appearance's."""
     from experiments.bench.realism import twin_phantom
     from sim.ultrasound import UltrasoundParams, UltrasoundSimulator, probe_pose_over
     from sim.ultrasound.appearance import appearance_anatomy, appearance_overrides
 
     ph = twin_phantom(not fine, appearance_anatomy(appearance))
-    base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **appearance_overrides(appearance)))
+    base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **{**appearance_overrides(appearance),
+                                                                  **(overrides or {})}))
     sims = {g: base.replace(gain=float(g)) for g in gains}
     rng = np.random.default_rng(seed)
     frames, info = [], []

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import copy
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from experiments.bench.core import Context, Row, _shifted
+from lpguide.paths import REPO_ROOT
 
 # --------------------------------------------------------------------------------------------------
 # sim: simulator frames per second, batched ray cast vs one call per scan line
@@ -83,7 +83,7 @@ def realistic_overrides() -> dict[str, Any]:
 
     from sim.ultrasound.appearance import appearance_overrides
 
-    doc = yaml.safe_load((Path(__file__).resolve().parents[2] / "scenarios" / "realistic.yaml").read_text())
+    doc = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
     us = {k: v for k, v in doc["ultrasound"].items() if "sound_speed" in k or k.startswith("fat_")}
     return {**appearance_overrides(REALISTIC_APPEARANCE), **us}
 

@@ -447,7 +447,7 @@ class UltrasoundSimulator:
         if entry.size == 0:
             return shown, gain
         pts = self._local_origins[ray[entry]] @ T[:3, :3].T + T[:3, 3] + t_hit[entry, None] * beam
-        re, im = self._relief._sample_lattice(*np.moveaxis(self._relief.lattice_coords(pts), -1, 0))
+        re, im = self._relief.sample_points(pts)
         out = shown.copy()
         if p.bone_roughness_mm > 0:
             d = shown[entry] + p.bone_roughness_mm * math.sqrt(2.0) * re.astype(np.float64)
@@ -530,10 +530,9 @@ class UltrasoundSimulator:
                 dQ.append(np.full(int(inside.sum()), sign * jump))
         return (np.concatenate(rows), np.concatenate(cols), np.concatenate(dP), np.concatenate(dQ))
 
-    def _level_queries(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray, list[int]]:
-        """Where :meth:`_specular` needs the log diffuse level: just above each crossing, and at
-        each fascia layer under the skin; ``(rows, cols, sizes)`` (sizes: crossings, then one
-        block per layer)."""
+    def _level_queries(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray]:
+        """Where :meth:`_specular` needs the log diffuse level: just above each crossing, then at
+        each fascia layer under the skin (one block per layer); ``(rows, cols)``."""
         p = self.params
         L, S = p.lines, p.samples
         col = cr.e_idx * L + cr.l_idx
@@ -543,7 +542,7 @@ class UltrasoundSimulator:
             for dl in p.layer_depths_mm:
                 rows.append(np.clip(np.ceil((cr.depth[sf] + dl) / self._dz), 0, S - 1).astype(np.int64))
                 cols.append(col[sf])
-        return np.concatenate(rows), np.concatenate(cols), [len(r) for r in rows]
+        return np.concatenate(rows), np.concatenate(cols)
 
     def _profiles(self, cr: _Crossings) -> tuple[np.ndarray, np.ndarray]:
         """The diffuse echo level of every sample, ``diffuse (S, L)`` (the elevation rays'
@@ -558,7 +557,7 @@ class UltrasoundSimulator:
         L, S = p.lines, p.samples
         EL = len(self._z_rays) * L
         ev = self._profile_events(cr)
-        q_rows, q_cols, _ = self._level_queries(cr)
+        q_rows, q_cols = self._level_queries(cr)
         diffuse = np.empty((S, L), np.float32)
         levels = np.empty(len(q_rows), np.float64)
         _walk_profiles(*ev, S, EL, L, self._w_rays, float(self._lnamp[GEL]),
@@ -587,7 +586,7 @@ class UltrasoundSimulator:
             if self._w_rays[e] > 0:
                 diffuse += expo[:, e * L : (e + 1) * L] * float(self._w_rays[e])
         diffuse *= self._speckle_row_scale
-        q_rows, q_cols, _ = self._level_queries(cr)
+        q_rows, q_cols = self._level_queries(cr)
         levels = Q[q_rows, q_cols] - (q_rows + 1) * P[q_rows, q_cols] + self._lnamp[GEL]
         return diffuse.astype(np.float32), levels
 

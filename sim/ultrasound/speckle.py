@@ -79,6 +79,11 @@ class ScattererField:
         """Continuous lattice coordinates (cells) of ``mri`` points, (..., 3)."""
         return ((np.asarray(points_mri, float) + self._offset) @ self._rot) / self.spacing_mm
 
+    def sample_points(self, points_mri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The complex field (real, imaginary; float32, RMS 1 together) at ``mri`` points (n, 3)."""
+        q = self.lattice_coords(np.asarray(points_mri, float).reshape(-1, 3))
+        return self._sample_lattice(q[:, 0], q[:, 1], q[:, 2])
+
     def plane_coords(self, origin_mri: np.ndarray, du_mri: np.ndarray, dv_mri: np.ndarray,
                      shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Lattice coordinates on a regular grid of an image plane, float32 (rows, cols) each.
