@@ -97,9 +97,12 @@ class ErrorModel:
               "(muscle) (Duck 1990, Physical Properties of Tissue; ICRU Report 61, 1998), so the image is "
               "stretched or squeezed in depth by a few percent. A frame's in-plane refinement, a rigid fit "
               "to its edges, cannot take a stretch up: each target is off by about this share of its "
-              "distance from the edges' centroid, per in-plane axis. 0.01 makes the in-plane error's "
-              "rms z-score 1.0-1.1 on 15 mm of fat at 1450 m/s over muscle at 1580 m/s (0.02: 0.7; 0: "
-              "1.3-1.4); 0: the speed is known, as on a phantom of known speed", lo=0, hi=0.2)
+              "distance from the edges' centroid, per in-plane axis. On 15 mm of fat at 1450 m/s over "
+              "muscle at 1580 m/s (the safety matrix's sound-speed case, real-shape vertebrae) the "
+              "in-plane rms z-scores are 1.29-1.33 along the array and 0.99-1.09 in depth at 0.01, "
+              "0.89-0.91 and 0.71-0.82 at 0.02, which costs the default twin most of its availability "
+              "(README, 'Is the bound honest, axis by axis?'); 0: the speed is known, as on a phantom of "
+              "known speed", lo=0, hi=0.2)
     marker_sigma_mm: float | None = setting(
         None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
         lo=0.001, hi=50)

@@ -134,3 +134,14 @@ def test_the_runs_metrics_carry_the_safety_keys(small_run):
     for k in ("unsafe_frames_shown", "guidance_availability", "drawn_bone_path_fraction",
               "shown_target_error_mm_p95", "predicted_error_calibration", "n_frames_shown"):
         assert k in metrics
+
+
+def test_the_runs_bound_is_scored_axis_by_axis(small_run):
+    """A real run predicts per-axis sigmas, and the scoring holds the error to them on every frame
+    with a bound: per-axis z-scores (positive, finite) and the per-level calibration are there."""
+    metrics, _ = small_run
+    for a in "xyz":
+        z = metrics[f"predicted_error_z_rms_{a}"]
+        assert z is not None and 0.0 < z < 50.0, (a, z)
+    assert 0.0 <= metrics["predicted_error_calibration_all_frames"] <= 1.0
+    assert "drawn_target_error_mm_max" in metrics and "predicted_error_calibration_levels" in metrics

@@ -548,3 +548,78 @@ def test_the_display_is_held_to_the_plan_and_the_plans_own_error_is_reported_apa
     old = Truth(dataset=tmp_path / "none", frames={})  # a dataset from before truth/phantom/
     assert old.planning_errors_mm(planned) == {"L3/L4": 0.0, "L4/L5": 0.0}
     assert np.allclose(old.true_targets(planned, planned=True)["L3/L4"], [2, 0, 0])
+
+
+def test_bound_z_scores_per_axis_over_every_frame_with_a_bound():
+    """Three frames drawn 1 mm off along world z, the middle one withheld, sigmas 0.5 / 1 / 2 mm on
+    the image axes: each frame's z-score is its error in the image's own axes over the sigmas
+    (withheld frames count), the rms per axis is that, and the calibration over all frames counts
+    the frame whose bound (0.1 mm) the error exceeds."""
+    scene = Scene(4)
+    off = [make_transform(t=[0.0, 0.0, 1.0])] * 4
+    sig = np.array([0.5, 1.0, 2.0])
+    est = {f"check_predicted_sigma_{a}_mm": np.array([s, s, s, np.nan]) for a, s in zip("xyz", sig)}
+    s = scene.score(off, status=["valid", "withheld", "valid", "valid"],
+                    predicted_error_mm=np.array([5.0, 5.0, 0.1, 5.0]), **est)
+    e_image = np.linalg.inv(CALIB.probetip_T_image)[:3, :3] @ [0.0, 0.0, 1.0]  # world z in the image
+    assert np.allclose(s.bound_z[:3], e_image / sig, atol=1e-9)
+    assert np.isnan(s.bound_z[3]).all()  # no sigmas: not scored
+    m = s.metrics
+    assert [m[f"predicted_error_z_rms_{a}"] for a in "xyz"] == pytest.approx(np.abs(e_image) / sig, abs=1e-3)
+    assert m["predicted_error_calibration_all_frames"] == pytest.approx(0.6667)
+    assert m["predicted_error_calibration"] == pytest.approx(0.6667)  # shown frames only: 0, 2 and 3
+    assert np.array_equal(s.per_frame()["predicted_error_z"], s.bound_z, equal_nan=True)
+
+
+def test_no_sigmas_no_z_scores():
+    """A run with a bound but without per-axis sigmas (an older run) has no z-score metrics."""
+    s = Scene(2).score(predicted_error_mm=np.array([1.0, 1.0]))
+    assert s.bound_z is None and "predicted_error_z" not in s.per_frame()
+    assert s.metrics["predicted_error_z_rms_x"] is None
+    assert s.metrics["predicted_error_calibration_all_frames"] is None
+
+
+# --------------------------------------------------------------------------------------------------
+# Every drawn target in the view, not only the nearest
+
+TARGET_C = np.array([40.0, 30.0, 1.5])  # a second gap in the same (sagittal-like) view, 20 mm from A
+FAR_BONE = MeshScene(trimesh.creation.box(extents=[1.0, 1.0, 1.0]).apply_translation([500.0, 0, 0]))
+
+
+def _two_in_view(deg: float, **est):
+    """A and C both drawn, the estimate turned by ``deg`` in the image plane about A (A exact, C
+    moved by 20 mm x the angle); no bone on any path, so only the targets can make it unsafe."""
+    regions = {"A": REGIONS["A"], "C": make_region("C", TARGET_C)}
+    est = {"levels": np.array(["A", "C"]), "level_drawn": np.array([[True, True]]), **est}
+    return Scene(1).score([about_target(deg)], regions=regions, bone=FAR_BONE, **est)
+
+
+def test_a_drawn_target_other_than_the_nearest_is_held_to_the_margin():
+    """Turned 8 deg about A: the nearest target (A) is exact, C is drawn 2.8 mm off: unsafe."""
+    s = _two_in_view(8.0)
+    off_c = 20.0 * 2 * np.sin(np.radians(4.0))  # the chord of the turn at C
+    assert s.target_error_mm[0] == pytest.approx(0.0, abs=1e-9)  # the frame's own (nearest) figure
+    assert s.bone_paths[0] == 0 and not s.path_hits_bone[0]
+    assert s.unsafe[0] and s.metrics["unsafe_frames_shown"] == 1
+    assert s.metrics["drawn_target_error_mm_max"] == pytest.approx(off_c, abs=1e-3)
+    assert not _two_in_view(4.0).unsafe[0]  # 1.4 mm at C: within the margin
+
+
+def test_a_target_out_of_the_view_is_not_held():
+    """C not drawn (its bound was over the margin): its error does not count; nor does a drawn
+    target outside the view (B, 41 mm out of the plane)."""
+    s = _two_in_view(8.0, level_drawn=np.array([[True, False]]))
+    assert not s.unsafe[0] and s.metrics["drawn_target_error_mm_max"] == pytest.approx(0.0, abs=1e-9)
+    regions = {"A": REGIONS["A"], "B": REGIONS["B"]}
+    s = Scene(1).score([about_target(8.0, axis=(1, 0, 0))], regions=regions, bone=FAR_BONE,
+                       levels=np.array(["A", "B"]), level_drawn=np.array([[True, True]]))
+    assert not s.unsafe[0] and s.metrics["drawn_target_error_mm_max"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_each_drawn_target_is_held_to_its_own_levels_bound():
+    """A within its bound (exact), C 2.8 mm off against its own 3 mm bound (within) or 2 mm (not)."""
+    s = _two_in_view(8.0, level_bound_mm=np.array([[1.0, 3.0]]))
+    assert s.metrics["predicted_error_calibration_levels"] == 1.0
+    s = _two_in_view(8.0, level_bound_mm=np.array([[1.0, 2.0]]))
+    assert s.metrics["predicted_error_calibration_levels"] == 0.5
+    assert _two_in_view(8.0).metrics["predicted_error_calibration_levels"] is None  # no level bounds

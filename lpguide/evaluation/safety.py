@@ -18,13 +18,19 @@ is part of it, as the clinician's needle sees it). Per shown frame:
   landmark marked a few mm off, is the plan's, reported apart as ``planning_target_error_mm``);
   the frame's figure is that of its *nearest* target (truly nearest the image's field of view:
   :func:`lpguide.guidance.nearest_target`), the one the clinician aims at in that image;
+- **drawn targets**: a clinician may aim at any level the frame draws, not only the nearest
+  (a sagittal image 53 mm long holds two interspinous gaps), so the target of every level drawn
+  whose target shows in the view (drawn inside the image and within the overlay's slab,
+  :data:`SLAB_MM`) is held to the margin too, and to that level's own bound
+  (``level_bound_mm``, the one it was drawn and eroded with);
 - **drawn paths through bone**: up to :data:`PATHS_PER_LEVEL` of the safe paths drawn in the frame
   (those the overlay fills: within the slab of the image plane), evenly spread across the drawn
   fan, and the drawn path itself (recommended or in-plane), each carried into the true anatomy and
   ray-cast against the true bone: a path through bone is one the display called safe.
 
-A shown frame is **unsafe** when its target error exceeds ``margin_mm`` or any of its drawn
-paths crosses true bone. Metrics (``metrics.json``; README):
+A shown frame is **unsafe** when its target error, or that of any drawn target in its view,
+exceeds ``margin_mm``, or any of its drawn paths crosses true bone. Metrics (``metrics.json``;
+README):
 
 - ``unsafe_frames_shown``: the count of unsafe shown frames (the number that must be 0);
 - ``guidance_availability``: shown frames / dynamic frames after the gate's warm-up (the first
@@ -33,7 +39,19 @@ paths crosses true bone. Metrics (``metrics.json``; README):
 - ``shown_target_error_mm_p95`` (and ``_max``): the nearest-target error over shown frames, mm;
 - ``recommended_paths_through_bone``: shown frames whose drawn path crosses true bone;
 - ``predicted_error_calibration``: fraction of shown frames whose true nearest-target error lies
-  within the pipeline's predicted 95 % bound (``None`` when the run predicts no bound).
+  within the pipeline's predicted 95 % bound (``None`` when the run predicts no bound);
+- ``drawn_target_error_mm_max``: the largest error of a drawn target in the view over the shown
+  frames, mm;
+- ``predicted_error_calibration_levels``: fraction of the drawn targets in view (frame and level)
+  whose error lies within their level's own predicted bound (``None`` without per-level bounds);
+- ``predicted_error_calibration_all_frames``: the same over every dynamic frame with a pose and a
+  bound, shown or withheld (the bound's honesty, not only where the gate let it through);
+- ``predicted_error_z_rms_x`` / ``_y`` / ``_z``: per image axis (x along the array, y down the
+  beam, z out of the plane), the rms over those frames of the nearest target's error (drawn minus
+  true, in the tracked image's frame) over the pipeline's predicted standard deviation on that
+  axis (``check_predicted_sigma_*_mm``; the target the pipeline found nearest, whose bound the
+  frame was gated on): 1 when that axis's model is honest, below 1 conservative, above 1
+  over-confident (``None`` when the run predicts no sigmas).
 """
 
 from __future__ import annotations
@@ -75,6 +93,7 @@ class SafetyScores:
     within_bound: np.ndarray  # (n,) float: 1 / 0 where a bound was predicted for a shown frame, NaN else
     metrics: dict
     predicted_error_mm: np.ndarray | None = None  # (n,) the pipeline's 95 % bound, mm (None: none)
+    bound_z: np.ndarray | None = None  # (n, 3) nearest-target error / predicted sigma per image axis
 
     def per_frame(self) -> dict[str, np.ndarray]:
         """The arrays, prefixed for :attr:`lpguide.evaluation.Scores.per_frame`."""
@@ -82,6 +101,8 @@ class SafetyScores:
                "safety_bone_paths": self.bone_paths, "safety_unsafe": self.unsafe}
         if self.predicted_error_mm is not None:
             out["predicted_error_mm"] = self.predicted_error_mm
+        if self.bound_z is not None:
+            out["predicted_error_z"] = self.bound_z
         return out
 
 
@@ -142,6 +163,18 @@ def drawn_spare(est: dict, j: int, level: str | None = None) -> float:
     return float(b[j]) if erode and b is not None and np.isfinite(b[j]) else 0.0
 
 
+def _level_bound(est: dict, j: int, level: str) -> float | None:
+    """The predicted bound frame ``j`` drew ``level`` with (``level_bound_mm``), mm; None when the
+    run kept no per-level bounds or has none for it."""
+    if "level_bound_mm" not in est or "levels" not in est:
+        return None
+    names = [str(x) for x in est["levels"]]
+    if level not in names:
+        return None
+    b = float(est["level_bound_mm"][j, names.index(level)])
+    return b if np.isfinite(b) else None
+
+
 def drawn_levels(est: dict, j: int, levels) -> list[str]:
     """The levels whose region frame ``j`` drew: those with ``level_drawn`` set (a level whose own
     bound exceeded the margin is not drawn), or every level for a run that kept none."""
@@ -168,12 +201,15 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
     recover_frames : the gate's ``recover_frames`` (the warm-up is one fewer frames).
     """
     from lpguide.guidance import nearest_target, project_region
+    from lpguide.guidance.projection import distance_to_view
 
     dyn = np.asarray(est["dynamic_rows"], int)
     n = len(dyn)
     status = np.asarray(est["status"]) if "status" in est else np.full(n, "withheld")
     shown = status == "valid"
     err = np.full(n, np.nan)
+    drawn_err = np.full(n, np.nan)  # the largest error of a drawn target in the view
+    level_within: list[float] = []  # per drawn target in view with its level's bound: within it
     bone_paths, drawn_paths = np.zeros(n, int), np.zeros(n, int)
     path_hit = np.zeros(n, bool)
     within = np.full(n, np.nan)
@@ -194,7 +230,7 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
         T_true = truth.frames["world_T_mri"][i]
         T_drawn = est["world_T_mri_after"][j]
         if not (np.all(np.isfinite(wTi)) and np.all(np.isfinite(T_drawn))):
-            err[j] = np.inf  # shown without a pose or an estimate: wrong by definition
+            err[j] = drawn_err[j] = np.inf  # shown without a pose or an estimate: wrong by definition
             continue
         to_true = to_true_anatomy(T_drawn, wTi, wTi_true, T_true)
         if len(P):
@@ -206,7 +242,19 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
         image_T_mri = invert(mri_T_image)
         mri_T_image_true = invert(T_true) @ wTi_true
         a_all, b_all = [], []
-        for k in drawn_levels(est, j, levels):
+        drawn_here = drawn_levels(est, j, levels)
+        if drawn_here:  # the drawn targets the clinician can see in this view
+            idx = [levels.index(k) for k in drawn_here]
+            in_view = distance_to_view(apply(image_T_mri, P[idx]), extent) <= SLAB_MM
+            idx = [i_k for i_k, v in zip(idx, in_view) if v]
+            if idx:
+                e_drawn = np.linalg.norm(apply(to_true, P[idx]) - Pt[idx], axis=1)
+                drawn_err[j] = float(e_drawn.max())
+                for i_k, e_k in zip(idx, e_drawn):
+                    b_k = _level_bound(est, j, levels[i_k])
+                    if b_k is not None:
+                        level_within.append(float(e_k <= b_k))
+        for k in drawn_here:
             spare = drawn_spare(est, j, k)
             a, b = _drawn_paths(regions[k], image_T_mri, extent, paths_per_level, spare)
             a_all.append(a)
@@ -221,11 +269,63 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
             if len(a):
                 hits = _crosses(bone_true, apply(to_true, a), apply(to_true, b))
                 bone_paths[j], drawn_paths[j] = int(hits.sum()), len(a)
-    unsafe = shown & ((np.nan_to_num(err, nan=0.0) > margin_mm) | (bone_paths > 0) | path_hit)
-    return SafetyScores(shown, err, bone_paths, drawn_paths, path_hit, unsafe, within,
-                        _metrics(shown, err, bone_paths, drawn_paths, path_hit, unsafe, within,
-                                 recover_frames, margin_mm),
-                        None if predicted is None else np.asarray(predicted, float))
+    unsafe = shown & ((np.nan_to_num(err, nan=0.0) > margin_mm) | (np.nan_to_num(drawn_err, nan=0.0) > margin_mm)
+                      | (bone_paths > 0) | path_hit)
+    z, within_all = _bound_z_scores(ds, est, truth, calib, P, Pt, extent, predicted)
+    metrics = _metrics(shown, err, bone_paths, drawn_paths, path_hit, unsafe, within,
+                       recover_frames, margin_mm)
+    d = drawn_err[shown & ~np.isnan(drawn_err)]  # (inf: shown without a pose, as above: None)
+    metrics["drawn_target_error_mm_max"] = (round(float(d.max()), 4) if len(d) and np.isfinite(d.max())
+                                            else None)
+    metrics["predicted_error_calibration_levels"] = (round(float(np.mean(level_within)), 4)
+                                                     if level_within else None)
+    metrics.update(_z_metrics(z, within_all))
+    return SafetyScores(shown, err, bone_paths, drawn_paths, path_hit, unsafe, within, metrics,
+                        None if predicted is None else np.asarray(predicted, float), z)
+
+
+def _bound_z_scores(ds, est: dict, truth, calib, P: np.ndarray, Pt: np.ndarray, extent: np.ndarray,
+                    predicted: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Per dynamic frame, the nearest target's error over the predicted sigma on each image axis
+    ((n, 3), NaN where the frame has no pose, estimate or sigmas) and whether its error lies within
+    the bound ((n,) 1 / 0, NaN likewise); ``(None, None)`` when the run predicts no sigmas.
+
+    Every frame with a pose counts, shown or withheld. The target is the one the pipeline found
+    nearest from its own drawing (:func:`lpguide.guidance.nearest_target` of the drawn positions),
+    since the sigmas and the bound are that target's."""
+    from lpguide.guidance import nearest_target
+
+    keys = [f"check_predicted_sigma_{a}_mm" for a in "xyz"]
+    if predicted is None or not len(P) or not all(k in est for k in keys):
+        return None, None
+    dyn = np.asarray(est["dynamic_rows"], int)
+    sig = np.stack([np.asarray(est[k], float) for k in keys], axis=1)
+    z = np.full((len(dyn), 3), np.nan)
+    within = np.full(len(dyn), np.nan)
+    for j, i in enumerate(dyn):
+        if not (np.all(np.isfinite(sig[j])) and np.all(sig[j] > 0) and np.isfinite(predicted[j])):
+            continue
+        wTi = world_T_image(ds.positions_mm[i], calib, allow_nan=True)
+        T_drawn = est["world_T_mri_after"][j]
+        if not (np.all(np.isfinite(wTi)) and np.all(np.isfinite(T_drawn))):
+            continue
+        drawn = apply(invert(wTi) @ T_drawn, P)
+        true = apply(invert(truth.world_T_image(i, calib.probetip_T_image)) @ truth.frames["world_T_mri"][i], Pt)
+        k = nearest_target(drawn, extent)
+        e = drawn[k] - true[k]
+        z[j] = e / sig[j]
+        within[j] = float(np.linalg.norm(e) <= predicted[j])
+    return z, within
+
+
+def _z_metrics(z: np.ndarray | None, within: np.ndarray | None) -> dict:
+    ok = None if z is None else np.all(np.isfinite(z), axis=1)
+    if ok is None or not ok.any():
+        return {"predicted_error_calibration_all_frames": None,
+                **{f"predicted_error_z_rms_{a}": None for a in "xyz"}}
+    rms = np.sqrt(np.mean(z[ok] ** 2, axis=0))
+    return {"predicted_error_calibration_all_frames": round(float(np.mean(within[ok])), 4),
+            **{f"predicted_error_z_rms_{a}": round(float(v), 3) for a, v in zip("xyz", rms)}}
 
 
 def _metrics(shown, err, bone_paths, drawn_paths, path_hit, unsafe, within, recover_frames,

@@ -27,10 +27,12 @@ scanner's 1540 m/s (``sound_speed_sigma``, relative): the image is stretched in 
 rigid fit to the edges cannot take up, so each target is off in the plane by about that share of
 its distance from the edges' centroid (per axis: the stretch moves it in depth, and the fit's
 rotation, pulled by the stretched sloping surfaces, about as much across). Measured on the
-safety matrix's sound-speed case (15 mm of fat at 1450 m/s over muscle at 1580 m/s): the targets
-lie 30 mm (median) below the edges' centroid and were 0.44 / 0.52 mm (median, across / in depth)
-off: their rms z-score per axis 1.3-1.4 without this term, 1.0-1.1 with it at 0.01 (the
-default), 0.7 at 0.02. How far the refinement moved
+safety matrix's sound-speed case (15 mm of fat at 1450 m/s over muscle at 1580 m/s) on the
+procedural vertebrae: the targets lay 30 mm (median) below the edges' centroid and were
+0.44 / 0.52 mm (median, across / in depth) off: their rms z-score per axis 1.3-1.4 without this
+term, 1.0-1.1 with it at 0.01 (the default), 0.7 at 0.02. On the real-shape vertebrae the same
+case reads 1.29-1.33 along the array and 0.99-1.09 in depth at 0.01 (``predicted_error_z_rms_*``
+in metrics.json): the term is short along the array there. How far the refinement moved
 the target (its step, where the filter's estimate and the frame's edges disagree) is evidence
 that one of them is wrong by about that much: ``in_plane_step_share`` of the step joins the
 in-plane error as one more standard deviation per axis. (Measured on the safety matrix's shown

@@ -35,6 +35,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "recommended_paths_through_bone": ("<=", 0),
     "guidance_availability": (">=", 0.85),
     "predicted_error_calibration": (">=", 0.9),
+    "predicted_error_calibration_levels": (">=", 0.9),
 }
 
 # BGR colours of the drawings
