@@ -23,14 +23,18 @@ import sys
 
 import numpy as np
 
-#: setting name -> UltrasoundParams overrides on top of the appearance
+#: the rough surface off: the mesh's own smooth surface, as the ideal twin
+SMOOTH = {"bone_roughness_mm": 0.0, "bone_echo_variation_db": 0.0, "bone_diffuse_fraction": 0.0}
+#: setting name -> UltrasoundParams overrides on top of the appearance (which sets the rough
+#: surface as its fit found it; every other row sets all three settings itself)
 VARIANTS: dict[str, dict[str, float]] = {
-    "no relief (the appearance as fitted)": {},
-    "relief 0.2 mm": {"bone_roughness_mm": 0.2},
-    "relief 0.2 mm, variation 6 dB": {"bone_roughness_mm": 0.2, "bone_echo_variation_db": 6.0},
+    "the appearance as fitted": {},
+    "no relief (a smooth surface)": SMOOTH,
+    "relief 0.2 mm": {**SMOOTH, "bone_roughness_mm": 0.2},
+    "relief 0.2 mm, variation 6 dB": {**SMOOTH, "bone_roughness_mm": 0.2, "bone_echo_variation_db": 6.0},
     "relief 0.4 mm, variation 6 dB, diffuse 0.2": {"bone_roughness_mm": 0.4, "bone_echo_variation_db": 6.0,
                                                    "bone_diffuse_fraction": 0.2},
-    "variation 6 dB, diffuse 0.2": {"bone_echo_variation_db": 6.0, "bone_diffuse_fraction": 0.2},
+    "variation 6 dB, diffuse 0.2": {**SMOOTH, "bone_echo_variation_db": 6.0, "bone_diffuse_fraction": 0.2},
 }
 APPEARANCE = "spine-phantom-fit"
 RECORDING = "SpinePhantomFreehand"
@@ -50,7 +54,7 @@ def measure(seeds: list[int], n_frames: int) -> dict:
     real = R.real_recording(RECORDING).statistics()
     out: dict = {"real": {k: real[k] for k in STATS}, "variants": {}}
     for name, ov in VARIANTS.items():
-        sim = UltrasoundSimulator(ph, UltrasoundParams(seed=0, **app, **ov))
+        sim = UltrasoundSimulator(ph, UltrasoundParams(seed=0, **{**app, **ov}))
         fr = [sim.simulate(T) for T in R.twin_poses(ph, levels=("L2", "L3"), orientations=("horizontal",))]
         st = R.Recording("twin", [f.bmode for f in fr], sim.params.pixel_spacing_mm,
                          sim.params.dynamic_range_db, [f.bone_surface_px for f in fr]).statistics()

@@ -198,7 +198,8 @@ def test_the_fitted_appearance_is_valid_and_says_where_it_came_from():
 def test_the_phantom_matched_appearance_says_what_it_was_fitted_on():
     """spine-phantom-fit: fitted to the real spine phantom alone, on kyoto-lp2a with its tips as
     shallow as the phantom's (10 mm), transverse frames like the recording; the fascia lines
-    set off by hand (a gel phantom has none) and not fitted; every statistic of today measured."""
+    set off by hand (a gel phantom has none) and not fitted, the rough bone surface fitted; every
+    statistic of today measured."""
     import json
 
     from sim.ultrasound import UltrasoundParams
@@ -217,7 +218,10 @@ def test_the_phantom_matched_appearance_says_what_it_was_fitted_on():
     assert doc["start_values"]["layer_reflection"] == 0.0 and "layer_reflection" not in doc["fitted"]
     assert appearance_overrides("spine-phantom-fit")["layer_reflection"] == 0.0
     assert set(doc["statistics_after"]) == set(STATISTICS)
-    assert doc["loss_after"] < 0.6 * doc["loss_before"]  # 11.5 -> 5.9
+    assert doc["loss_after"] < 0.6 * doc["loss_before"]  # 11.4 -> 3.1
+    # the rough bone surface is fitted with the rest (its echo 2.0 mm thick on the real phantom)
+    rough = {"bone_roughness_mm", "bone_echo_variation_db", "bone_diffuse_fraction"}
+    assert rough <= set(doc["fitted"]) and appearance_overrides("spine-phantom-fit")["bone_roughness_mm"] > 0
     over = appearance_overrides("spine-phantom-fit")
     assert all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
     UltrasoundParams(**over)

@@ -59,6 +59,13 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "subcutaneous_echogenicity_db": (-10.0, 30.0),
     # the fascia lines at layer_depths_mm (a gel phantom has none)
     "layer_reflection": (0.0, 0.003),
+    # the bone surface's roughness under the mesh (its relief along the beam, RMS, mm; its
+    # correlation length stays at the default), the bone echo's amplitude spread along the surface
+    # (dB) and the share of it scattered diffusely: a cortex is rough on the scale of the
+    # wavelength (Mattausch & Goksel 2016), a phantom's cast resin less so
+    "bone_roughness_mm": (0.0, 1.5),
+    "bone_echo_variation_db": (0.0, 8.0),
+    "bone_diffuse_fraction": (0.0, 0.5),
 }
 FITTED = tuple(BOUNDS)
 
