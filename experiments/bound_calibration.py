@@ -59,7 +59,7 @@ def rescore(run: Path) -> dict:
     """The run's metrics, scored again from its dataset and results."""
     from lpguide.evaluation.score import score_run
 
-    return score_run(run / "dataset", run / "results", run / "dataset" / "phantom" / "mri").metrics
+    return score_run(run / "dataset", run / "results", run / "dataset" / "phantom").metrics  # as run_scenario
 
 
 def _scored(runs: list[Path], workers: int):

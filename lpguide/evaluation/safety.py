@@ -155,24 +155,19 @@ def drawn_spare(est: dict, j: int, level: str | None = None) -> float:
     one per level) was eroded by, mm: the bound when the run eroded, else 0."""
     b = drawn_bound(est)
     erode = bool(est["eroded"]) if "eroded" in est else b is not None
-    if level is not None and "level_bound_mm" in est and "levels" in est:
-        names = [str(x) for x in est["levels"]]
-        if level in names:
-            lb = float(est["level_bound_mm"][j, names.index(level)])
-            return lb if erode and np.isfinite(lb) else 0.0
+    lb = None if level is None else _level_bound(est, j, level)
+    if lb is not None:
+        return lb if erode and np.isfinite(lb) else 0.0
     return float(b[j]) if erode and b is not None and np.isfinite(b[j]) else 0.0
 
 
 def _level_bound(est: dict, j: int, level: str) -> float | None:
-    """The predicted bound frame ``j`` drew ``level`` with (``level_bound_mm``), mm; None when the
-    run kept no per-level bounds or has none for it."""
+    """The predicted bound frame ``j`` kept for ``level`` (``level_bound_mm``; NaN: none, the level
+    out of reach), mm; None when the run kept no per-level bounds or none for that level."""
     if "level_bound_mm" not in est or "levels" not in est:
         return None
     names = [str(x) for x in est["levels"]]
-    if level not in names:
-        return None
-    b = float(est["level_bound_mm"][j, names.index(level)])
-    return b if np.isfinite(b) else None
+    return float(est["level_bound_mm"][j, names.index(level)]) if level in names else None
 
 
 def drawn_levels(est: dict, j: int, levels) -> list[str]:
@@ -252,7 +247,7 @@ def score_safety(ds, est: dict, truth, regions: dict, calib, bone_true: MeshScen
                 drawn_err[j] = float(e_drawn.max())
                 for i_k, e_k in zip(idx, e_drawn):
                     b_k = _level_bound(est, j, levels[i_k])
-                    if b_k is not None:
+                    if b_k is not None and np.isfinite(b_k):
                         level_within.append(float(e_k <= b_k))
         for k in drawn_here:
             spare = drawn_spare(est, j, k)
