@@ -103,6 +103,14 @@ class ErrorModel:
               "0.89-0.91 and 0.71-0.82 at 0.02, which costs the default twin most of its availability "
               "(README, 'Is the bound honest, axis by axis?'); 0: the speed is known, as on a phantom of "
               "known speed", lo=0, hi=0.2)
+    stretch_frames: int = setting(
+        20, "recent frames whose edges' measured stretch in depth against the MRI (a depth scale "
+            "fitted beside the in-plane refinement's rigid motion) is pooled, as their median, into "
+            "the speed-of-sound term: the stretch beyond the median's standard error joins "
+            "sound_speed_sigma in quadrature, so a session whose tissue is measurably slower or faster "
+            "than 1540 m/s is known less well than the prior says (the targets are not moved by it: a "
+            "fat layer's offset in depth would then move them the wrong way); 0: the prior alone",
+        lo=0, hi=1000)
     marker_sigma_mm: float | None = setting(
         None, "tracker noise per marker and axis, mm (null: from the data's marker distances, else 0.2)",
         lo=0.001, hi=50)

@@ -68,7 +68,12 @@ from lpguide.integrity.anatomy import (
     face_image_mm,
     targets_moved_mm,
 )
-from lpguide.integrity.bound import predicted_covariances, quantile_norm, reference_covariance
+from lpguide.integrity.bound import (
+    pooled_stretch,
+    predicted_covariances,
+    quantile_norm,
+    reference_covariance,
+)
 from lpguide.integrity.consistency import edge_consistency
 from lpguide.integrity.reference import REFERENCE, ReferenceGuard, patient_reference, reference_step
 from lpguide.integrity.surface import surface_offset_mm
@@ -166,7 +171,8 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
 #: ``estimates.npz`` as ``check_<name>``.
 FRAME_CHECKS = ("probe_tilt_deg", "skin_gap_mm", "drift_mm", "drift_deg", "explained_edges",
                 "explained_bone", "predicted_error_mm", "predicted_sigma_x_mm", "predicted_sigma_y_mm",
-                "predicted_sigma_z_mm")
+                "predicted_sigma_z_mm", "depth_stretch", "depth_stretch_sigma", "depth_stretch_pooled",
+                "depth_stretch_pooled_sigma")
 
 
 @dataclass
@@ -295,6 +301,8 @@ class DynamicGuidance:
         self._normals: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._drift_anchor: tuple[float, np.ndarray] | None = None  # (time, kept pivot) once settled
         self._t_first_frame: float | None = None  # the first dynamic frame's time
+        # the recent frames' measured depth stretch, (s, sigma_s) (:func:`pooled_stretch`)
+        self._stretches: list[tuple[float, float]] = []
 
     @property
     def T(self) -> np.ndarray:
@@ -306,11 +314,14 @@ class DynamicGuidance:
         """A copy of everything :meth:`frame` changes (estimate, filter, gate), for :meth:`restore`."""
         return (self._T.copy(), None if self.tracker is None else self.tracker.state(),
                 copy.deepcopy(self.gate), list(self._drawn_pivots), list(self._normals),
-                self._reference_last, self.P_registration.copy(), self._drift_anchor, self._t_first_frame)
+                self._reference_last, self.P_registration.copy(), self._drift_anchor, self._t_first_frame,
+                list(self._stretches))
 
     def restore(self, state: tuple) -> None:
         """Go back to a :meth:`state` (e.g. to replay a frame with other settings)."""
-        T, tracker_state, gate, pivots, normals, ref_last, P_reg, self._drift_anchor, self._t_first_frame = state
+        (T, tracker_state, gate, pivots, normals, ref_last, P_reg, self._drift_anchor, self._t_first_frame,
+         stretches) = state
+        self._stretches = list(stretches)
         self._T, self.gate, self._drawn_pivots = T.copy(), copy.deepcopy(gate), list(pivots)
         self._reference_last, self.P_registration = ref_last, P_reg.copy()
         self._normals = list(normals)
@@ -387,6 +398,7 @@ class DynamicGuidance:
         T_frame = self.T
         updated = in_plane = False
         D_plane = None  # the in-plane refinement's motion of the image plane (image mm), when it ran
+        stretch = None  # the depth stretch its edges show against the MRI, (s, sigma_s), when it ran
         wTi = None if tracking_fault else world_T_image
         if cfg.local_optimisation != "off" and wTi is not None:
             if self.tracker is not None:
@@ -402,6 +414,11 @@ class DynamicGuidance:
                 self._T = T_frame = lr.world_T_mri
                 updated = in_plane = lr.updated
             D_plane = lr.image_D if lr.updated else None
+            stretch = (lr.stretch, lr.stretch_sigma) if lr.updated else None
+        n_pool = cfg.error_model.stretch_frames
+        if stretch is not None and n_pool > 0:
+            self._stretches = (self._stretches + [stretch])[-n_pool:]
+        pooled = pooled_stretch(np.array(self._stretches)) if n_pool > 0 else None
         t2 = time.perf_counter()
         # guidance (Algorithm 2): the safe regions in this image plane, only when trusted
         problem = tracking_fault or ("no pose" if wTi is None else "") or self.registration_problem or distrust
@@ -412,10 +429,15 @@ class DynamicGuidance:
         level_bounds = np.full(len(self.levels), np.nan)
         if wTi is not None:
             check_problem, verified, checks = self.frame_checks(T_frame, wTi, res.rows)
+            if stretch is not None:  # this frame's own measurement; the bound used the pooled one
+                checks["depth_stretch"], checks["depth_stretch_sigma"] = stretch
+            if pooled is not None:
+                checks["depth_stretch_pooled"], checks["depth_stretch_pooled_sigma"] = pooled
             problem = problem or check_problem
             uv = np.asarray(res.points_uv, float).reshape(-1, 2)
             centroid = uv.mean(axis=0) * np.asarray(spacing, float) if len(uv) else None
-            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane, D_plane, centroid)
+            level_bounds, covs, k = self.predicted_errors(T_frame, wTi, t_s, in_plane, D_plane, centroid,
+                                                          pooled)
             if k >= 0:
                 bound = float(level_bounds[k])
                 checks["predicted_error_mm"] = bound
@@ -449,7 +471,8 @@ class DynamicGuidance:
 
     def predicted_errors(self, T_frame: np.ndarray, wTi: np.ndarray, t_s: float,
                          in_plane: bool, D_plane: np.ndarray | None = None,
-                         edge_centroid_mm: np.ndarray | None = None
+                         edge_centroid_mm: np.ndarray | None = None,
+                         stretch: tuple[float, float] | None = None
                          ) -> tuple[np.ndarray, np.ndarray, int]:
         """The predicted 95 % bound (mm) on the error of each target as drawn, their (3, 3)
         image-frame covariances and the index of the frame's nearest target
@@ -460,7 +483,8 @@ class DynamicGuidance:
         this frame's tracking noise, the patient reference's noise (when there is one) and the
         calibration's error (with ``D_plane``, the in-plane refinement's (4, 4) motion of the image
         plane, its step at each target) and the speed of sound's stretch about the frame's edges
-        (``edge_centroid_mm``, image x, y); then, out of the plane, the drift the filter has seen carried on for
+        (``edge_centroid_mm``, image x, y; ``stretch``, the stretch the recent frames' edges show,
+        :func:`lpguide.integrity.bound.pooled_stretch`); then, out of the plane, the drift the filter has seen carried on for
         as long as no frame has seen this direction, the estimate's own move along it since a
         frame last saw it (``error_model.unseen_move_share``), and the drawn estimate's recent
         frame-to-frame jitter (:meth:`_jitter_variances`). Call once per frame (it keeps the
@@ -493,7 +517,7 @@ class DynamicGuidance:
         C[near] = predicted_covariances(P, pivot, T_frame, wTi, self.calib, self.targets[near], self.face,
                                         self.config.error_model, self.marker_sigma_mm, in_plane,
                                         extra=extra, in_plane_step_mm=step,
-                                        edge_centroid_mm=edge_centroid_mm)
+                                        edge_centroid_mm=edge_centroid_mm, stretch=stretch)
         C[near] += self.target_var[near, None, None] * np.eye(3)  # e.g. the deformation's own move
         # the patient's drift in the directions no frame has seen since: sagittal frames cannot
         # see lateral motion, so the drift the filter has observed (:meth:`drift_speed`) is

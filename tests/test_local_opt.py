@@ -71,3 +71,73 @@ def test_no_edges_leaves_registration_unchanged(setup):
     res = local_update(est, world_T_image, np.zeros((0, 2)), bone, f.pixel_spacing_mm, f.bmode.shape)
     assert not res.updated and res.reason == "no bone edges"
     np.testing.assert_array_equal(res.world_T_mri, est)
+
+
+def _bone_profile(x_mm: np.ndarray) -> np.ndarray:
+    """A sagittal bone line: two spinous processes (rounded tops) over a laminar floor, depth mm."""
+    y = np.full_like(x_mm, 40.0)
+    for c in (12.0, 38.0):
+        y = np.minimum(y, 22.0 + 0.08 * (x_mm - c) ** 2)
+    return y
+
+
+@pytest.mark.parametrize("s_true", [-0.025, 0.0, 0.02])
+def test_depth_stretch_is_measured(s_true):
+    """The depth scale fitted beside the rigid motion recovers a known stretch of the edges in depth
+    (about the probe face, with a fat layer's constant offset on top), and says when it cannot."""
+    from lpguide.registration.in_plane import depth_stretch, refine_in_plane
+
+    rng = np.random.default_rng(3)
+    x = np.arange(0.0, 53.0, 0.1)
+    mri = np.stack([x, _bone_profile(x)], 1)
+    us = mri.copy()
+    us[:, 1] = (1 + s_true) * mri[:, 1] + 0.9  # stretched about the face, plus the fat's offset
+    us[:, 0] += 0.4  # and a small misregistration along the array
+    us = us[::3] + rng.normal(0, 0.08, (len(us[::3]), 2))
+    D, _, _, n = refine_in_plane(us, mri)
+    assert n > 100
+    s, sigma = depth_stretch(us, mri, D)
+    assert abs(s - s_true) < 0.004, (s, s_true)
+    assert 0 < sigma < 0.004
+    # a flat floor alone holds no depth spread beyond what the translation takes: nothing measured
+    flat = np.stack([x, np.full_like(x, 30.0)], 1)
+    s_flat, sigma_flat = depth_stretch(flat + [0, 0.5], flat, np.eye(3))
+    assert not np.isfinite(s_flat) or sigma_flat > abs(s_flat)
+
+
+def test_measured_stretch_widens_the_bound_only_beyond_its_noise():
+    """The speed-of-sound term grows with the stretch the frames' edges show, not with a stretch
+    within its own standard error; the frames are pooled by their median, so one frame's wild
+    fit (a shape the MRI does not share) neither widens nor hides it."""
+    from lpguide.config import ErrorModel
+    from lpguide.integrity.bound import pooled_stretch, predicted_covariances
+
+    # no filter, tracking or calibration error: the speed of sound's term alone in the plane
+    args = (np.zeros((6, 6)), np.zeros(3), np.eye(4), np.eye(4), None, np.array([[26.0, 55.0, 0.0]]),
+            np.array([26.0, 0.0, 0.0]))
+
+    def var(model, stretch):
+        C = predicted_covariances(*args, model, 0.0, True, edge_centroid_mm=np.array([26.0, 25.0]),
+                                  stretch=stretch)
+        return C[0, 1, 1] - model.in_plane_sigma_mm**2
+
+    m = ErrorModel(calibration_sigma_mm=0.0, calibration_sigma_deg=0.0)
+    prior = var(m, None)
+    assert prior == pytest.approx((0.01 * 30.0) ** 2)
+    assert var(m, (0.004, 0.005)) == pytest.approx(prior)  # within its noise: the prior alone
+    assert var(m, (-0.025, 0.005)) == pytest.approx((0.01**2 + 0.025**2 - 0.005**2) * 30.0**2)
+    assert var(m, (np.nan, np.nan)) == pytest.approx(prior)
+
+    rng = np.random.default_rng(0)
+    slow = np.stack([rng.normal(-0.022, 0.002, 20), np.full(20, 0.001)], 1)
+    s, se = pooled_stretch(slow)
+    assert s == pytest.approx(-0.022, abs=0.0015) and 0 < se < 0.002
+    wild = slow.copy()
+    wild[::4, 0] = [-0.5, 0.24, -0.15, 0.3, 0.09]  # transverse frames' fits, not the speed of sound
+    assert pooled_stretch(wild)[0] == pytest.approx(s, abs=0.003)
+    right = np.stack([rng.normal(0.0, 0.002, 20), np.full(20, 0.001)], 1)
+    right[::5, 0] = [0.08, -0.09, 0.07, -0.06]
+    s0, se0 = pooled_stretch(right)
+    assert abs(s0) < 0.003 and var(m, (s0, se0)) < 1.05 * prior
+    assert np.isnan(pooled_stretch(slow[:2])[0])  # too few frames: the prior alone
+    assert np.isnan(pooled_stretch(np.array([[0.5, 0.01]] * 5))[0])  # none plausible

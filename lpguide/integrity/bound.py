@@ -32,7 +32,14 @@ procedural vertebrae: the targets lay 30 mm (median) below the edges' centroid a
 0.44 / 0.52 mm (median, across / in depth) off: their rms z-score per axis 1.3-1.4 without this
 term, 1.0-1.1 with it at 0.01 (the default), 0.7 at 0.02. On the real-shape vertebrae the same
 case reads 1.29-1.33 along the array and 0.99-1.09 in depth at 0.01 (``predicted_error_z_rms_*``
-in metrics.json): the term is short along the array there. How far the refinement moved
+in metrics.json): the term is short along the array there. So the frame's own edges are asked
+too: beside the rigid fit, a depth scale is fitted to its correspondences
+(:func:`lpguide.registration.in_plane.depth_stretch`, with a jackknife standard error); the
+median over the recent frames (:func:`pooled_stretch`, ``stretch_frames``: the speed is one bias
+of the session, and one frame's scale is easily pulled by a shape the MRI does not share) beyond
+its standard error joins the prior in quadrature. The target is not moved by it: a fat layer adds an offset in depth as well as a stretch, and a scale
+about the probe face would push the target the wrong way (measured: the error in depth doubled).
+How far the refinement moved
 the target (its step, where the filter's estimate and the frame's edges disagree) is evidence
 that one of them is wrong by about that much: ``in_plane_step_share`` of the step joins the
 in-plane error as one more standard deviation per axis. (Measured on the safety matrix's shown
@@ -52,8 +59,9 @@ from lpguide.calibration import centroid_frame, world_T_image
 from lpguide.config import ErrorModel
 from lpguide.geometry.transforms import apply, invert
 
-__all__ = ["DEFAULT_CALIBRATION_SIGMA", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance", "predicted_bound", "predicted_covariances",
-           "quantile_norm", "reference_covariance", "tracking_covariance"]
+__all__ = ["DEFAULT_CALIBRATION_SIGMA", "STRETCH_PLAUSIBLE", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance",
+           "pooled_stretch", "predicted_bound", "predicted_covariances", "quantile_norm", "reference_covariance",
+           "tracking_covariance"]
 
 _Z = np.random.default_rng(20261215).standard_normal((4000, 3))
 
@@ -68,6 +76,31 @@ def quantile_norm(cov: np.ndarray, q: float = 0.95) -> float:
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+#: a frame's measured stretch beyond this (relative) is not the speed of sound: soft tissue's mean
+#: speed lies within 1450-1640 m/s (Duck 1990), -6 % to +6 % of 1540; a larger fitted scale is the
+#: frame's edges disagreeing with the MRI's in shape (seen on transverse frames: -50 % to +24 %)
+STRETCH_PLAUSIBLE = 0.1
+
+
+def pooled_stretch(stretches: np.ndarray, min_frames: int = 3) -> tuple[float, float]:
+    """The session's stretch in depth from its recent frames' measurements: ``(median, its standard
+    error)``, relative. ``stretches`` (N, 2): each frame's ``(s, sigma_s)``
+    (:func:`lpguide.registration.in_plane.depth_stretch`); those not finite or beyond
+    :data:`STRETCH_PLAUSIBLE` are left out. The speed of sound is one bias of the session's
+    tissue, so the frames are pooled: one frame's fit is easily pulled by a shape the MRI does not
+    share, the median of many is not. The standard error is the larger of the median's (1.25 x
+    the robust spread, 1.4826 MAD, over sqrt(n)) and the frames' own median sigma over sqrt(n).
+    NaN, NaN with fewer than ``min_frames`` usable frames."""
+    a = np.asarray(stretches, float).reshape(-1, 2)
+    a = a[np.isfinite(a).all(axis=1) & (np.abs(a[:, 0]) <= STRETCH_PLAUSIBLE)]
+    if len(a) < max(min_frames, 1):
+        return np.nan, np.nan
+    med = float(np.median(a[:, 0]))
+    spread = 1.4826 * float(np.median(np.abs(a[:, 0] - med)))
+    se = max(1.2533 * spread, float(np.median(a[:, 1]))) / np.sqrt(len(a))
+    return med, float(se)
 
 
 def filter_covariance(P6: np.ndarray, pivot_world: np.ndarray, point_world: np.ndarray) -> np.ndarray:
@@ -155,7 +188,8 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
                           face_image_mm: np.ndarray, model: ErrorModel, marker_sigma_mm: float,
                           in_plane_refined: bool, extra: np.ndarray | None = None,
                           in_plane_step_mm: np.ndarray | None = None,
-                          edge_centroid_mm: np.ndarray | None = None) -> np.ndarray:
+                          edge_centroid_mm: np.ndarray | None = None,
+                          stretch: tuple[float, float] | None = None) -> np.ndarray:
     """(K, 3, 3) image-frame covariances of the drawn targets' errors (module docstring; the
     bound of each is :func:`quantile_norm` of it). ``extra`` (K, 3, 3): further image-frame
     covariances of the same kind (e.g. :func:`reference_covariance`), added before the in-plane
@@ -163,7 +197,9 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
     moved each target in the image plane (None: not known, nothing added). ``edge_centroid_mm``
     (2,): the centroid of the frame's edges in the image (x, y mm), where the speed of sound's
     stretch leaves the frame's fit right (None: no edges, the stretch counted from the probe face,
-    along the beam).
+    along the beam). ``stretch`` ``(s, sigma_s)``: the depth stretch the recent frames' edges show
+    (:func:`pooled_stretch`); its excess over its standard error joins ``sound_speed_sigma`` in
+    quadrature (None or NaN: the prior alone).
 
     The tracking part does not depend on where the probe is (the cuff moves rigidly with the
     image), so it is computed with the cuff's markers in the probetip frame."""
@@ -186,6 +222,9 @@ def predicted_covariances(P6: np.ndarray, pivot_world: np.ndarray, world_T_mri: 
             C[:, 0, 0] += v
             C[:, 1, 1] += v
     sc = model.sound_speed_sigma
+    if stretch is not None and np.all(np.isfinite(stretch)):
+        s, s_sigma = (float(v) for v in stretch)
+        sc = float(np.sqrt(sc**2 + max(s**2 - s_sigma**2, 0.0)))
     if sc > 0:  # the image stretched in depth by the speed of sound (module docstring)
         if edge_centroid_mm is not None:
             v = (sc * np.linalg.norm(q[:, :2] - np.asarray(edge_centroid_mm, float)[:2], axis=1)) ** 2

@@ -40,6 +40,11 @@ class LocalResult:
     n_pairs: int
     updated: bool
     reason: str = ""
+    # the image's stretch in depth against the MRI that the frame's edges show (relative; -0.02: the
+    # image 2 % shorter in depth than the anatomy) and its standard error (:func:`depth_stretch`);
+    # NaN when not fitted
+    stretch: float = np.nan
+    stretch_sigma: float = np.nan
 
 
 def virtual_probe_rows(bone: MeshScene, mri_T_image: np.ndarray, spacing_mm: tuple[float, float],
@@ -127,6 +132,92 @@ def refine_in_plane(us_mm: np.ndarray, mri_mm: np.ndarray, *, max_iter: int = 30
     return D, float(msd0), float(np.mean(d**2)) if len(d) else msd, n
 
 
+#: blocks of the delete-a-block jackknife of :func:`depth_stretch`'s standard error
+_STRETCH_BLOCKS = 8
+
+
+def _normals_2d(pts_mm: np.ndarray, max_gap_mm: float = 1.5) -> np.ndarray:
+    """Unit normals (N, 2) of a polyline ordered along the image (the virtual probe's rows, by
+    column), from each point's two neighbours; NaN where a neighbour is missing or farther than
+    ``max_gap_mm`` (the edge of a shadow, where the line jumps to another surface)."""
+    n = np.full(pts_mm.shape, np.nan)
+    if len(pts_mm) < 3:
+        return n
+    prev, nxt = pts_mm[:-2], pts_mm[2:]
+    ok = (np.linalg.norm(pts_mm[1:-1] - prev, axis=1) <= max_gap_mm) & \
+         (np.linalg.norm(nxt - pts_mm[1:-1], axis=1) <= max_gap_mm)
+    t = nxt - prev
+    t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    n[1:-1][ok] = np.stack([-t[ok, 1], t[ok, 0]], 1)
+    return n
+
+
+def depth_stretch(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, *, max_corr_mm: float = 6.0,
+                  trim: float = 0.9, min_pairs: int = 10, **_) -> tuple[float, float]:
+    """The stretch in depth of the ultrasound edges against the MRI's, measured at the rigid fit.
+
+    The scanner converts echo time to depth at 1540 m/s; tissue of another mean speed stretches
+    the image in depth by the ratio, which a rigid fit cannot take up. With the rigid fit ``D``
+    (:func:`refine_in_plane`) converged, its trimmed correspondences are fitted once more,
+    linearised and point to line (along the MRI line's normal ``n``, which is what a nearest-point
+    match measures), with a depth scale beside the in-plane motion:
+    ``n . (u - m) ~ n . (-w (m_y - c_y) + t_x, w (m_x - c_x) + t_y + s (m_y - c_y))`` for each
+    ultrasound point ``u`` and the moved MRI point ``m`` it matched (``c`` their centroid).
+    ``mri_mm`` is ordered along the image (by column, as :func:`virtual_probe_rows` gives it), for
+    the normals. ``s`` is seen only where the edges span depths; the scale about the probe face and
+    about the centroid differ by a translation, which takes up a constant offset (a fat layer's)
+    as well.
+
+    Returns ``(s, sigma_s)``, relative: the fitted stretch and its standard error (a jackknife over
+    stretches of the array; inf when one stretch holds all the depth spread). NaN, NaN with fewer
+    than ``min_pairs`` pairs or no spread in depth.
+    """
+    tree = cKDTree(mri_mm)
+    Di = np.linalg.inv(D)
+    dist, idx = tree.query(us_mm @ Di[:2, :2].T + Di[:2, 2], distance_upper_bound=max_corr_mm)
+    normals = _normals_2d(mri_mm)
+    keep = np.flatnonzero(np.isfinite(dist))
+    keep = keep[np.isfinite(normals[idx[keep], 0])]
+    if len(keep) < min_pairs:
+        return np.nan, np.nan
+    m = mri_mm[idx[keep]] @ D[:2, :2].T + D[:2, 2]
+    nrm = normals[idx[keep]] @ D[:2, :2].T
+    c = m.mean(axis=0)
+    dx, dy = m[:, 0] - c[0], m[:, 1] - c[1]
+    # unknowns: w (rad), t_x, t_y (mm), s; one row per pair, along its normal
+    A = np.stack([-nrm[:, 0] * dy + nrm[:, 1] * dx, nrm[:, 0], nrm[:, 1], nrm[:, 1] * dy], 1)
+    r = np.sum(nrm * (us_mm[keep] - m), axis=1)
+    # trimmed by this model's own residuals, not by the rigid fit's distances (which are largest
+    # exactly where the stretch shows most): fit all, drop the worst ``1 - trim``, fit again
+    use = np.ones(len(r), bool)
+    for it in range(3):
+        AtA = A[use].T @ A[use]
+        if not np.isfinite(AtA).all() or np.linalg.cond(AtA) > 1e10:
+            return np.nan, np.nan
+        x = np.linalg.solve(AtA, A[use].T @ r[use])
+        if it == 2:
+            break
+        res = np.abs(r - A @ x)
+        use = res <= np.quantile(res, trim)
+        if use.sum() < min_pairs:
+            return np.nan, np.nan
+    # its standard error by a delete-a-block jackknife over stretches of the array: an edge's
+    # errors run along the surface over a speckle's length, so the pairs are far from independent
+    # and the residuals alone would claim a precision the frame does not have
+    blocks = np.array_split(np.flatnonzero(use)[np.argsort(m[use, 0])], _STRETCH_BLOCKS)
+    s_k = []
+    for b in blocks:
+        rest = use.copy()
+        rest[b] = False
+        AtA_k = A[rest].T @ A[rest]
+        if rest.sum() < min_pairs or np.linalg.cond(AtA_k) > 1e10:
+            return float(x[3]), np.inf  # one stretch of the array holds all the depth spread
+        s_k.append(np.linalg.solve(AtA_k, A[rest].T @ r[rest])[3])
+    s_k = np.asarray(s_k)
+    var = (len(s_k) - 1) / len(s_k) * float(np.sum((s_k - s_k.mean()) ** 2))
+    return float(x[3]), float(np.sqrt(var))
+
+
 def local_update(world_T_mri: np.ndarray, world_T_image: np.ndarray, us_uv_px: np.ndarray,
                  bone: MeshScene, spacing_mm: tuple[float, float], image_shape: tuple[int, int],
                  *, max_step_mm: float = 10.0, max_step_deg: float = 10.0, **kw) -> LocalResult:
@@ -152,4 +243,5 @@ def local_update(world_T_mri: np.ndarray, world_T_image: np.ndarray, us_uv_px: n
     D = np.eye(4)
     D[:2, :2], D[:2, 3] = D2[:2, :2], D2[:2, 2]
     new = world_T_image @ D @ invert(world_T_image) @ world_T_mri
-    return LocalResult(new, D, msd0, msd1, n, True)
+    stretch, stretch_sigma = depth_stretch(us_mm, mri_mm, D2, **kw)
+    return LocalResult(new, D, msd0, msd1, n, True, stretch=stretch, stretch_sigma=stretch_sigma)
