@@ -9,7 +9,7 @@ demo: venv
 	.venv/bin/lpguide demo --out $(OUT)
 
 test: venv
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q -n 2 --dist loadfile
 
 lint: venv
 	.venv/bin/ruff check lpguide sim experiments lpguide_cli tests
@@ -18,4 +18,4 @@ bench: venv
 	.venv/bin/lpguide bench --all
 
 test-fast: venv
-	.venv/bin/python -m pytest -q -m "not slow"
+	.venv/bin/python -m pytest -q -n 2 --dist loadfile -m "not slow"
