@@ -819,6 +819,31 @@ def verify_registration(reg: RegistrationResult, cloud: np.ndarray, visible: tup
                  "warnings": warnings}
 
 
+#: the speed of sound every scanner converts echo time to depth with, m/s
+SCANNER_SOUND_SPEED_M_S = 1540.0
+
+
+def _stretch_summary(checks: dict, model) -> dict | None:
+    """The session's depth stretch as the last dynamic frame pooled it (:func:`pooled_stretch`),
+    the mean speed of sound it implies, and a warning when it is larger than the error model's
+    prior (``sound_speed_sigma``) and than three of its standard errors (the bound then had to
+    widen beyond what it assumes of any patient); None when no frame measured it."""
+    s_all, se_all = checks["depth_stretch_pooled"], checks["depth_stretch_pooled_sigma"]
+    ok = np.isfinite(s_all) & np.isfinite(se_all)
+    if not ok.any():
+        return None
+    s, se = float(s_all[ok][-1]), float(se_all[ok][-1])
+    c = SCANNER_SOUND_SPEED_M_S / (1.0 + s)  # shown depth = true depth * 1540 / c
+    warning = ""
+    if abs(s) > max(model.sound_speed_sigma, 3 * se):
+        warning = (f"the frames' edges are {'compressed' if s < 0 else 'stretched'} {abs(100 * s):.1f} % in "
+                   f"depth against the MRI: the tissue's "
+                   f"speed of sound is about {c:.0f} m/s, not the scanner's {SCANNER_SOUND_SPEED_M_S:.0f} "
+                   f"(the error bound counts it; the drawn positions are not corrected)")
+    return {"pooled": s, "pooled_sigma": se, "speed_of_sound_m_s": round(c, 1),
+            "n_frames_measured": int(np.isfinite(checks["depth_stretch"]).sum()), "warning": warning}
+
+
 def _withheld_summary(status: np.ndarray, reasons: list[str]) -> dict[str, int]:
     """Counts of the withheld frames by reason group."""
     counts: dict[str, int] = {}
@@ -992,6 +1017,11 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
                                     reference_occluded=ds_world.occluded[i, ref_idx] if ref_idx else None)
             log.add(j, i, f)
         withheld = _withheld_summary(log.status, log.reasons)
+        stretch = _stretch_summary(log.checks, config.error_model)
+        if stretch is not None and stretch["warning"]:
+            warnings.append(stretch.pop("warning"))
+        elif stretch is not None:
+            stretch.pop("warning")
 
         # the registration in world: as the patient reference was at the sweep's last frame
         T_world, ref_summary = reg.world_T_mri, None
@@ -1018,7 +1048,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             "n_frames_registration": len(reg_rows), "n_frames_registration_used": len(reg_usable),
             "n_frames_dynamic": n, "n_frames_updated": int(log.updated.sum()), "mri_segmentation": mri_info,
             "n_frames_withheld": int((log.status != "valid").sum()), "withheld_by_reason": withheld,
-            "tracking": tracking.to_dict(), "warnings": warnings,
+            "tracking": tracking.to_dict(), "depth_stretch": stretch, "warnings": warnings,
         }
         (tmp / "registration.json").write_text(dumps_json(summary))
         log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),

@@ -141,3 +141,50 @@ def test_measured_stretch_widens_the_bound_only_beyond_its_noise():
     assert abs(s0) < 0.003 and var(m, (s0, se0)) < 1.05 * prior
     assert np.isnan(pooled_stretch(slow[:2])[0])  # too few frames: the prior alone
     assert np.isnan(pooled_stretch(np.array([[0.5, 0.01]] * 5))[0])  # none plausible
+
+
+@pytest.mark.parametrize("muscle_m_s, expected", [(1540.0, 0.0), (1580.0, 1540.0 / 1580.0 - 1)])
+def test_the_twin_frames_stretch_is_measured(kyoto_coarse, muscle_m_s, expected):
+    """On twin frames whose muscle is not at the scanner's 1540 m/s (under 15 mm of fat at
+    1450 m/s), the depth scale fitted beside the frame's in-plane refinement, from the frame's
+    own detected edges, reads the muscle's stretch (-2.5 % at 1580 m/s; 0 at 1540), the median
+    over the sagittal frames of three levels within 0.6 points."""
+    from lpguide.imaging import detect_edges
+
+    ph = kyoto_coarse
+    sim = UltrasoundSimulator(ph, UltrasoundParams(seed=0, fat_thickness_mm=15.0, fat_sound_speed_m_s=1450.0,
+                                                   tissue_sound_speed_m_s=muscle_m_s))
+    bone = MeshScene(ph.bones)
+    s, sigma = [], []
+    for level in ("L2/L3", "L3/L4", "L4/L5"):
+        f = sim.simulate(probe_pose_over(ph, level, "vertical"))
+        world_T_image = f.mri_T_probetip @ default_probetip_T_image(53.0)
+        edges = detect_edges(f.bmode, f.pixel_spacing_mm)
+        res = local_update(np.eye(4), world_T_image, edges.points_uv, bone,
+                           f.pixel_spacing_mm, f.bmode.shape)
+        assert res.updated and np.isfinite(res.stretch)
+        s.append(res.stretch)
+        sigma.append(res.stretch_sigma)
+    assert abs(np.median(s) - expected) < 0.006, (s, expected)
+    assert np.median(sigma) < 0.002, sigma  # each fit says how well it knows it
+
+
+def test_the_sessions_stretch_is_reported_and_warned_of():
+    """registration.json's ``depth_stretch``: the last pooled value, the speed of sound it implies,
+    and a warning only when it exceeds both the prior and three of its standard errors."""
+    from lpguide.config import ErrorModel
+    from lpguide.pipeline import _stretch_summary
+
+    n = 10
+    checks = {"depth_stretch": np.full(n, -0.02), "depth_stretch_pooled": np.full(n, np.nan),
+              "depth_stretch_pooled_sigma": np.full(n, np.nan)}
+    assert _stretch_summary(checks, ErrorModel()) is None  # nothing pooled yet
+    checks["depth_stretch_pooled"][3:] = np.linspace(-0.01, -0.021, n - 3)
+    checks["depth_stretch_pooled_sigma"][3:] = 0.001
+    out = _stretch_summary(checks, ErrorModel())
+    assert out["pooled"] == pytest.approx(-0.021) and out["n_frames_measured"] == n
+    assert out["speed_of_sound_m_s"] == pytest.approx(1540 / 0.979, abs=0.1)
+    assert "compressed 2.1 % in depth" in out["warning"] and "1573 m/s" in out["warning"]
+    assert not _stretch_summary(checks, ErrorModel(sound_speed_sigma=0.03))["warning"]  # within the prior
+    checks["depth_stretch_pooled_sigma"][-1] = 0.008  # not measured well enough to say
+    assert not _stretch_summary(checks, ErrorModel())["warning"]
