@@ -99,8 +99,10 @@ class ErrorModel:
               "to its edges, cannot take a stretch up: each target is off by about this share of its "
               "distance from the edges' centroid, per in-plane axis. On 15 mm of fat at 1450 m/s over "
               "muscle at 1580 m/s (the safety matrix's sound-speed case, real-shape vertebrae) the "
-              "in-plane rms z-scores are 1.29-1.33 along the array and 0.99-1.09 in depth at 0.01, "
-              "0.89-0.91 and 0.71-0.82 at 0.02, which costs the default twin most of its availability "
+              "in-plane rms z-scores are 1.29-1.33 along the array and 0.99-1.09 in depth at 0.01 with "
+              "this prior alone (stretch_frames 0), 0.89-0.91 and 0.71-0.82 at 0.02, which costs the "
+              "default twin most of its availability; at 0.01 with the stretch the frames measure "
+              "(stretch_frames 20) 0.84-0.91 and 0.66-0.84, and the default twin keeps its availability "
               "(README, 'Is the bound honest, axis by axis?'); 0: the speed is known, as on a phantom of "
               "known speed", lo=0, hi=0.2)
     stretch_frames: int = setting(
