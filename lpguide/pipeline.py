@@ -1017,11 +1017,9 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
                                     reference_occluded=ds_world.occluded[i, ref_idx] if ref_idx else None)
             log.add(j, i, f)
         withheld = _withheld_summary(log.status, log.reasons)
-        stretch = _stretch_summary(log.checks, config.error_model)
-        if stretch is not None and stretch["warning"]:
-            warnings.append(stretch.pop("warning"))
-        elif stretch is not None:
-            stretch.pop("warning")
+        stretch = _stretch_summary(log.checks, config.error_model)  # the tissue's speed of sound, measured
+        if stretch is not None and (warning := stretch.pop("warning")):
+            warnings.append(warning)
 
         # the registration in world: as the patient reference was at the sweep's last frame
         T_world, ref_summary = reg.world_T_mri, None

@@ -37,10 +37,10 @@ too: beside the rigid fit, a depth scale is fitted to its correspondences
 (:func:`lpguide.registration.in_plane.depth_stretch`, with a jackknife standard error); the
 median over the recent frames (:func:`pooled_stretch`, ``stretch_frames``: the speed is one bias
 of the session, and one frame's scale is easily pulled by a shape the MRI does not share) beyond
-its standard error joins the prior in quadrature. The target is not moved by it: a fat layer adds an offset in depth as well as a stretch, and a scale
-about the probe face would push the target the wrong way (measured: the error in depth doubled).
-How far the refinement moved
-the target (its step, where the filter's estimate and the frame's edges disagree) is evidence
+its standard error joins the prior in quadrature. The target is not moved by it: a fat layer
+adds an offset in depth as well as a stretch, and a scale about the probe face would push the
+target the wrong way (measured: the error in depth doubled). How far the refinement moved the
+target (its step, where the filter's estimate and the frame's edges disagree) is evidence
 that one of them is wrong by about that much: ``in_plane_step_share`` of the step joins the
 in-plane error as one more standard deviation per axis. (Measured on the safety matrix's shown
 frames: after a step of 1-2 mm the in-plane error was 0.83 mm rms, against 0.25 mm after steps

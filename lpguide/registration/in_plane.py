@@ -158,9 +158,10 @@ def depth_stretch(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, *, max_c
 
     The scanner converts echo time to depth at 1540 m/s; tissue of another mean speed stretches
     the image in depth by the ratio, which a rigid fit cannot take up. With the rigid fit ``D``
-    (:func:`refine_in_plane`) converged, its trimmed correspondences are fitted once more,
-    linearised and point to line (along the MRI line's normal ``n``, which is what a nearest-point
-    match measures), with a depth scale beside the in-plane motion:
+    (:func:`refine_in_plane`) converged, its correspondences (every pair within ``max_corr_mm``)
+    are fitted once more, linearised and point to line (along the MRI line's normal ``n``, which is
+    what a nearest-point match measures), and trimmed to the best ``trim`` by this fit's own
+    residuals, with a depth scale beside the in-plane motion:
     ``n . (u - m) ~ n . (-w (m_y - c_y) + t_x, w (m_x - c_x) + t_y + s (m_y - c_y))`` for each
     ultrasound point ``u`` and the moved MRI point ``m`` it matched (``c`` their centroid).
     ``mri_mm`` is ordered along the image (by column, as :func:`virtual_probe_rows` gives it), for
