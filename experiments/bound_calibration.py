@@ -14,6 +14,16 @@ in the view held to the margin). Runs are grouped by case (``case<name>-seed<N>-
 sweep's run by its id without the seed); each cell is the median over the seeds (range), the
 counts are sums. Nothing in the sweep folders is written; ``--out`` writes every run's metrics
 as JSON. Needs the runs' datasets (``lpguide sweep`` keeps them).
+
+With ``--reprocess DIR`` each run's dataset is first processed again, by the pipeline of today
+with the run's own pipeline settings and any ``--set KEY=VALUE`` on top (a pipeline setting's
+dotted key, e.g. ``error_model.stretch_frames=0``), into ``DIR/runs/<run>/results`` (beside it
+``dataset``, a link to the run's own), and scored from there: a pipeline-only change measured on
+a sweep's datasets without simulating them again. ``DIR`` must be new (or empty); every
+setting is checked before any work.
+
+    .venv/bin/python -m experiments.bound_calibration out/sweeps/safety --reprocess out/reprocessed
+        --set error_model.stretch_frames=0 --workers 2
 """
 
 from __future__ import annotations
@@ -62,15 +72,64 @@ def rescore(run: Path) -> dict:
     return score_run(run / "dataset", run / "results", run / "dataset" / "phantom").metrics  # as run_scenario
 
 
-def _scored(runs: list[Path], workers: int):
-    """Each run's metrics in order (:func:`rescore`), ``workers`` processes at once."""
+def pipeline_settings(run: Path, overrides: dict) -> dict:
+    """The run's pipeline settings (its ``scenario.yaml``'s ``pipeline``) with ``overrides``
+    (dotted key -> value) on top."""
+    import yaml
+
+    settings = (yaml.safe_load((run / "scenario.yaml").read_text()) or {}).get("pipeline") or {}
+    for key, value in overrides.items():
+        node = settings
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return settings
+
+
+def reprocess(run: Path, out: Path, overrides: dict) -> Path:
+    """``run``'s dataset processed again into ``out / run.name`` (``results/``, and ``dataset``
+    linked to the run's own); returns that folder, laid out as a sweep's run."""
+    from lpguide.config import PipelineConfig
+    from lpguide.pipeline import process
+
+    folder = out / run.name
+    folder.mkdir(parents=True)
+    (folder / "dataset").symlink_to((run / "dataset").resolve(), target_is_directory=True)
+    cfg = PipelineConfig.from_dict(pipeline_settings(run, overrides))
+    process(run / "dataset", run / "dataset" / "phantom", folder / "results", cfg, show_progress=False)
+    return folder
+
+
+def _one(job: tuple) -> dict:
+    run, out, overrides = job
+    return rescore(run if out is None else reprocess(run, out, overrides))
+
+
+def _scored(runs: list[Path], workers: int, out: Path | None = None, overrides: dict | None = None):
+    """Each run's metrics in order (:func:`rescore`, after :func:`reprocess` into ``out`` when it
+    is given), ``workers`` processes at once."""
+    jobs = [(run, out, overrides or {}) for run in runs]
     if workers == 1:
-        yield from map(rescore, runs)
+        yield from map(_one, jobs)
         return
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(workers) as pool:
-        yield from pool.map(rescore, runs)
+        yield from pool.map(_one, jobs)
+
+
+def _overrides(items: list[str]) -> dict:
+    """``KEY=VALUE`` items -> {dotted key: value parsed as YAML}; ValueError names a bad one."""
+    import yaml
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item}: give KEY=VALUE (a pipeline setting's dotted key)")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
 
 
 def markdown(metrics: dict[str, dict]) -> str:
@@ -104,9 +163,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("sweeps", nargs="+", type=Path, help="sweep output folders (lpguide sweep --out)")
     ap.add_argument("--out", default=None, help="also write every run's metrics to this JSON file")
     ap.add_argument("--workers", type=int, default=1, help="runs scored at once, in processes (default 1)")
+    ap.add_argument("--reprocess", type=Path, default=None, metavar="DIR",
+                    help="process every run's dataset again into this new folder first, then score that")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
+                    help="with --reprocess: a pipeline setting on top of each run's own (repeatable)")
     a = ap.parse_args(argv)
     if not 1 <= a.workers <= 64:
         print(f"error: --workers {a.workers}: give 1 to 64", file=sys.stderr)
+        return 2
+    try:
+        overrides = _overrides(a.settings)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if overrides and a.reprocess is None:
+        print("error: --set changes the pipeline: give --reprocess DIR too", file=sys.stderr)
+        return 2
+    if a.reprocess is not None and a.reprocess.exists() and (
+            not a.reprocess.is_dir() or any(a.reprocess.iterdir())):
+        print(f"error: {a.reprocess}: exists and is not an empty folder (give a new one)", file=sys.stderr)
         return 2
     for sweep in a.sweeps:  # every folder checked before any work
         if not (sweep / "runs").is_dir():
@@ -118,11 +193,23 @@ def main(argv: list[str] | None = None) -> int:
     from lpguide.errors import LpguideError
 
     runs = [run for sweep in a.sweeps for run in run_folders(sweep)]
+    out = None
+    if a.reprocess is not None:
+        from lpguide.config import PipelineConfig
+
+        try:  # every run's settings, with the overrides, checked before any work
+            for run in runs:
+                PipelineConfig.from_dict(pipeline_settings(run, overrides))
+        except (LpguideError, OSError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        out = a.reprocess / "runs"
+        out.mkdir(parents=True, exist_ok=True)
     metrics: dict[str, dict] = {}
     try:
-        for run, m in zip(runs, _scored(runs, a.workers)):
+        for run, m in zip(runs, _scored(runs, a.workers, out, overrides)):
             metrics[run.name] = m
-            print(f"  {run.name}: scored", file=sys.stderr, flush=True)
+            print(f"  {run.name}: {'processed and ' if out else ''}scored", file=sys.stderr, flush=True)
     except LpguideError as err:  # e.g. a run folder damaged since the sweep
         print(f"error: {err}", file=sys.stderr)
         return getattr(err, "exit_code", 1)

@@ -60,3 +60,50 @@ def test_a_real_run_is_rescored_to_its_own_figures(small_run, tmp_path, capsys):
 def test_a_bad_worker_count_is_refused(tmp_path, capsys):
     assert bc.main([str(tmp_path), "--workers", "0"]) == 2
     assert "--workers 0" in capsys.readouterr().err
+
+
+def test_settings_are_checked_before_any_work(tmp_path, capsys, monkeypatch):
+    """--set without --reprocess, a malformed item, an unknown setting and a used folder each get
+    one line and exit 2, before any run is processed or any folder made."""
+    monkeypatch.setattr(bc, "reprocess", lambda *a: pytest.fail("work started before the check"))
+    run = tmp_path / "sweep" / "runs" / "caseA-seed0-abc"
+    (run / "dataset").mkdir(parents=True)
+    (run / "results").mkdir()
+    (run / "results" / "estimates.npz").write_bytes(b"")
+    (run / "scenario.yaml").write_text("pipeline: {}\n")
+    sweep, new = str(tmp_path / "sweep"), tmp_path / "new"
+    cases = [([sweep, "--set", "error_model.stretch_frames=0"], "give --reprocess"),
+             ([sweep, "--reprocess", str(new), "--set", "stretch_frames"], "give KEY=VALUE"),
+             ([sweep, "--reprocess", str(new), "--set", "error_model.stretch_framez=0"], "stretch_framez: unknown setting"),
+             ([sweep, "--reprocess", str(new), "--set", "error_model.stretch_frames=-1"], "out of range"),
+             ([sweep, "--reprocess", sweep], "not an empty folder")]
+    for argv, words in cases:
+        assert bc.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert words in err and "\n" not in err, err
+        assert not new.exists()
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_a_real_run_is_processed_again_with_a_setting(small_run, tmp_path, capsys):
+    """The small run processed again with the measured stretch off: the registration is the
+    run's own, no frame pooled a stretch, and the run itself is not touched."""
+    import numpy as np
+
+    metrics, run = small_run
+    (tmp_path / "sweep" / "runs").mkdir(parents=True)
+    (tmp_path / "sweep" / "runs" / "casesmall-seed0-abc").symlink_to(run, target_is_directory=True)
+    before = sorted(p.name for p in run.rglob("*"))
+    out = tmp_path / "again"
+    assert bc.main([str(tmp_path / "sweep"), "--reprocess", str(out), "--set", "error_model.stretch_frames=0",
+                    "--out", str(tmp_path / "m.json")]) == 0
+    again = json.loads((tmp_path / "m.json").read_text())["casesmall-seed0-abc"]
+    assert again["tre_mm_median"] == metrics["tre_mm_median"]
+    with np.load(out / "runs" / "casesmall-seed0-abc" / "results" / "estimates.npz") as z:
+        assert np.isnan(z["check_depth_stretch_pooled"]).all()
+        assert np.isfinite(z["check_depth_stretch"]).any()  # still measured, only not used
+    with np.load(run / "results" / "estimates.npz") as z:
+        assert np.isfinite(z["check_depth_stretch_pooled"]).any()
+    assert sorted(p.name for p in run.rglob("*")) == before
+    assert bc.run_folders(out) == [out / "runs" / "casesmall-seed0-abc"]  # itself a sweep to re-score
