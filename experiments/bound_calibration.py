@@ -194,6 +194,12 @@ def main(argv: list[str] | None = None) -> int:
 
     runs = [run for sweep in a.sweeps for run in run_folders(sweep)]
     out = None
+    names = [run.name for run in runs]
+    if a.reprocess is not None and len(set(names)) < len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})[0]
+        print(f"error: run {twice} is in more than one of the sweeps given: --reprocess keeps one folder "
+              "per run name", file=sys.stderr)
+        return 2
     if a.reprocess is not None:
         from lpguide.config import PipelineConfig
 

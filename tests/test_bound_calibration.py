@@ -76,7 +76,8 @@ def test_settings_are_checked_before_any_work(tmp_path, capsys, monkeypatch):
              ([sweep, "--reprocess", str(new), "--set", "stretch_frames"], "give KEY=VALUE"),
              ([sweep, "--reprocess", str(new), "--set", "error_model.stretch_framez=0"], "stretch_framez: unknown setting"),
              ([sweep, "--reprocess", str(new), "--set", "error_model.stretch_frames=-1"], "out of range"),
-             ([sweep, "--reprocess", sweep], "not an empty folder")]
+             ([sweep, "--reprocess", sweep], "not an empty folder"),
+             ([sweep, sweep, "--reprocess", str(new)], "in more than one of the sweeps")]
     for argv, words in cases:
         assert bc.main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
