@@ -87,29 +87,28 @@ def pipeline_settings(run: Path, overrides: dict) -> dict:
     return settings
 
 
-def reprocess(run: Path, out: Path, overrides: dict) -> Path:
-    """``run``'s dataset processed again into ``out / run.name`` (``results/``, and ``dataset``
-    linked to the run's own); returns that folder, laid out as a sweep's run."""
-    from lpguide.config import PipelineConfig
+def reprocess(run: Path, out: Path, config) -> Path:
+    """``run``'s dataset processed again with ``config`` (a :class:`lpguide.config.PipelineConfig`)
+    into ``out / run.name`` (``results/``, and ``dataset`` linked to the run's own); returns that
+    folder, laid out as a sweep's run."""
     from lpguide.pipeline import process
 
     folder = out / run.name
     folder.mkdir(parents=True)
     (folder / "dataset").symlink_to((run / "dataset").resolve(), target_is_directory=True)
-    cfg = PipelineConfig.from_dict(pipeline_settings(run, overrides))
-    process(run / "dataset", run / "dataset" / "phantom", folder / "results", cfg, show_progress=False)
+    process(run / "dataset", run / "dataset" / "phantom", folder / "results", config, show_progress=False)
     return folder
 
 
 def _one(job: tuple) -> dict:
-    run, out, overrides = job
-    return rescore(run if out is None else reprocess(run, out, overrides))
+    run, out, config = job
+    return rescore(run if out is None else reprocess(run, out, config))
 
 
-def _scored(runs: list[Path], workers: int, out: Path | None = None, overrides: dict | None = None):
-    """Each run's metrics in order (:func:`rescore`, after :func:`reprocess` into ``out`` when it
-    is given), ``workers`` processes at once."""
-    jobs = [(run, out, overrides or {}) for run in runs]
+def _scored(runs: list[Path], workers: int, out: Path | None = None, configs: list | None = None):
+    """Each run's metrics in order (:func:`rescore`, after :func:`reprocess` into ``out`` with
+    its config when ``out`` is given), ``workers`` processes at once."""
+    jobs = [(run, out, cfg) for run, cfg in zip(runs, configs or [None] * len(runs))]
     if workers == 1:
         yield from map(_one, jobs)
         return
@@ -193,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     from lpguide.errors import LpguideError
 
     runs = [run for sweep in a.sweeps for run in run_folders(sweep)]
-    out = None
+    out, configs = None, None
     names = [run.name for run in runs]
     if a.reprocess is not None and len(set(names)) < len(names):
         twice = sorted({n for n in names if names.count(n) > 1})[0]
@@ -204,8 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         from lpguide.config import PipelineConfig
 
         try:  # every run's settings, with the overrides, checked before any work
-            for run in runs:
-                PipelineConfig.from_dict(pipeline_settings(run, overrides))
+            configs = [PipelineConfig.from_dict(pipeline_settings(run, overrides)) for run in runs]
         except (LpguideError, OSError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
@@ -213,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
     metrics: dict[str, dict] = {}
     try:
-        for run, m in zip(runs, _scored(runs, a.workers, out, overrides)):
+        for run, m in zip(runs, _scored(runs, a.workers, out, configs)):
             metrics[run.name] = m
             print(f"  {run.name}: {'processed and ' if out else ''}scored", file=sys.stderr, flush=True)
     except LpguideError as err:  # e.g. a run folder damaged since the sweep

@@ -46,7 +46,7 @@ import numpy as np
 import trimesh
 
 from lpguide.calibration import world_T_image
-from lpguide.config import PipelineConfig
+from lpguide.config import ErrorModel, PipelineConfig
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
 from lpguide.geometry.raycast import MeshScene
@@ -823,7 +823,7 @@ def verify_registration(reg: RegistrationResult, cloud: np.ndarray, visible: tup
 SCANNER_SOUND_SPEED_M_S = 1540.0
 
 
-def _stretch_summary(checks: dict, model) -> dict | None:
+def _stretch_summary(checks: dict, model: ErrorModel) -> dict | None:
     """The session's depth stretch as the last dynamic frame pooled it (:func:`pooled_stretch`),
     the mean speed of sound it implies, and a warning when it is larger than the error model's
     prior (``sound_speed_sigma``) and than three of its standard errors (the bound then had to
