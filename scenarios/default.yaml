@@ -34,7 +34,7 @@ ultrasound:
   tissue_sound_speed_m_s: 1540.0  # speed of sound in the tissue under the fat, m/s; the scanner assumes 1540 (muscle about 1580, Duck 1990)
   fat_sound_speed_m_s: 1540.0  # speed of sound in the subcutaneous fat, m/s (about 1450, Duck 1990)
   fat_thickness_mm: 0.0  # subcutaneous fat under the skin along each scan line at fat_sound_speed_m_s, mm (0: none)
-  appearance: ideal  # display, attenuation, aperture and bone-echo settings: ideal (the twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: plus-fit, to the two PLUS recordings; spine-phantom-fit, to the spine phantom's alone, on tips 10 mm deep: set phantom.skin_depth_mm 10 with it; python -m experiments.fit_appearance)
+  appearance: ideal  # display, attenuation, aperture and bone-echo settings: ideal (the twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: plus-fit, to the two PLUS recordings; spine-phantom-fit, to the spine phantom's alone, on tips 10 mm deep: set phantom.skin_depth_mm 10 with it; tissue-fit, to real tissue (fascia, muscle) over bone, BoneUltrasound_L14, the realistic scenario's; python -m experiments.fit_appearance)
 tracking:
   marker_noise_mm: 0.15  # Gaussian noise per marker per axis, mm (Vicon static accuracy)
   rate_hz: 100.0  # tracker rate, Hz

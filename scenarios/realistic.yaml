@@ -11,14 +11,15 @@
 #   voxel's own partial volume, so that the segmentation must find the cortex's outer boundary;
 # - the probe pressed 3 mm (+- 1 mm, slowly, with the operator's force) into the back: the patient
 #   pushed along the beam by 30 % of it (motion.probe_push_share), the tissue under it compressed.
-# Not in it yet: a B-mode appearance fitted to a patient's ultrasound (plus-fit hides the bone;
-# spine-phantom-fit is fitted to a gel phantom, scenarios/spine-phantom.yaml: README, "How real the
-# twin's B-mode looks"). The posture change between the MRI and the puncture is
-# scenarios/posture-flexion.yaml.
+# - the B-mode of real tissue (ultrasound.appearance tissue-fit: fitted to BoneUltrasound_L14, real
+#   fascia and muscle over bone; its gray levels, speckle, texture, fall-off with depth and bone echo;
+#   README, "How real the twin's B-mode looks").
+# The posture change between the MRI and the puncture is scenarios/posture-flexion.yaml.
 tracking:
   calibration_error_mm: 0.5
   calibration_error_deg: 0.5
 ultrasound:
+  appearance: tissue-fit
   fat_thickness_mm: 15.0
   fat_sound_speed_m_s: 1450.0
   tissue_sound_speed_m_s: 1580.0

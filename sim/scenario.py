@@ -112,6 +112,8 @@ SPEC: dict[str, Key] = {
                                  "twin as built) or one fitted to real ultrasound (sim/ultrasound/appearances/: "
                                  "plus-fit, to the two PLUS recordings; spine-phantom-fit, to the spine phantom's "
                                  "alone, on tips 10 mm deep: set phantom.skin_depth_mm 10 with it; "
+                                 "tissue-fit, to real tissue (fascia, muscle) over bone, BoneUltrasound_L14, "
+                                 "the realistic scenario's; "
                                  "python -m experiments.fit_appearance)",
                                  choices=appearance_names()),
     # tracking (Vicon, three markers on the probe cuff)

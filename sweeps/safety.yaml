@@ -75,6 +75,7 @@ cases:
   realistic:  # scenarios/realistic.yaml: every error source of a real rig that the twin models, stacked
     tracking.calibration_error_mm: 0.5
     tracking.calibration_error_deg: 0.5
+    ultrasound.appearance: tissue-fit
     ultrasound.fat_thickness_mm: 15.0
     ultrasound.fat_sound_speed_m_s: 1450.0
     ultrasound.tissue_sound_speed_m_s: 1580.0

@@ -227,6 +227,41 @@ def test_the_phantom_matched_appearance_says_what_it_was_fitted_on():
     UltrasoundParams(**over)
 
 
+def test_the_tissue_appearance_is_fitted_to_the_real_tissue_and_the_realistic_twin_uses_it():
+    """tissue-fit: fitted to BoneUltrasound_L14 alone (real fascia and muscle over bone), on
+    kyoto-lp2a with its tips at the recording's bone depth (22 mm), both probe orientations; its
+    fascia lines and the tissue's texture fitted with the rest; it is the appearance of
+    scenarios/realistic.yaml and of the bench's realistic twin."""
+    import json
+
+    import yaml
+
+    from experiments.bench.twin import realistic_overrides
+    from lpguide.paths import REPO_ROOT
+    from sim.ultrasound import UltrasoundParams
+    from sim.ultrasound.appearance import APPEARANCE_DIR, BOUNDS, appearance_anatomy, appearance_overrides
+
+    doc = json.loads((APPEARANCE_DIR / "tissue-fit.json").read_text())
+    assert set(doc["fitted_to"]) == {"BoneUltrasound_L14"} and set(doc["fitted"]) == set(BOUNDS)
+    assert appearance_anatomy("tissue-fit") == {"tissue": {"skin_depth_mm": 22.0}}
+    assert "transverse" in doc["twin_frames"] and "sagittal" in doc["twin_frames"]
+    assert set(doc["statistics_after"]) == set(STATISTICS)
+    # a restart from a first fit's result (11.6 -> 4.8 from a point set by hand; README): 4.6,
+    # 11 of the 16 statistics within the recording's value +-15 %
+    assert doc["loss_after"] < doc["loss_before"] < 5.0
+    real = doc["statistics_real"]["BoneUltrasound_L14"]
+    inside = [k for k, v in doc["statistics_after"].items()
+              if target_range([real[k]])[0] <= v <= target_range([real[k]])[1]]
+    assert len(inside) >= 11, inside
+    over = appearance_overrides("tissue-fit")
+    assert over["layer_reflection"] > 0 and over["tissue_texture_db"] > 0  # real fascia and muscle
+    assert all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
+    UltrasoundParams(**over)
+    realistic = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
+    assert realistic["ultrasound"]["appearance"] == "tissue-fit"
+    assert {k: realistic_overrides()[k] for k in over} == over
+
+
 def test_an_appearance_file_may_only_set_appearance_settings(tmp_path, monkeypatch):
     import sim.ultrasound.appearance as A
 

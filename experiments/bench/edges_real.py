@@ -71,6 +71,9 @@ APPEARANCES = ("ideal", "plus-fit", "spine-phantom-fit")
 #: the gains and probe orientations of the recording and the fit; the anatomy is the appearance's)
 MATCHED = {
     "matched to SpinePhantomFreehand": ("SpinePhantomFreehand", "spine-phantom-fit", (60,), ("horizontal",)),
+    # one rounded bone under real tissue: the twin has no such bone, so its frames are the spine's
+    # at the recording's depth, both orientations as in the fit
+    "matched to BoneUltrasound_L14": ("BoneUltrasound_L14", "tissue-fit", (60,), ("horizontal", "vertical")),
 }
 
 
@@ -222,24 +225,31 @@ def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
 
 
 def markdown_table(real: dict, twin: dict) -> str:
-    """Per recording and variant: error mean / p95, recall and precision on its real frames, and
-    the same variant on each twin."""
+    """Per recording and variant: error mean / p95, recall and precision on its real frames, the
+    same variant on each twin appearance (:data:`APPEARANCES`), and on the twin matched to that
+    recording (:data:`MATCHED`; "-" when it has none)."""
     def f(x, d=2):
         return "-" if x is None or not np.isfinite(x) else f"{x:.{d}f}"
 
+    def cell(t: dict | None) -> str:
+        if t is None:
+            return "-"
+        return f"{f(t['edge_error_mm_mean'])} / {f(t['edge_recall'])} / {f(t['edge_precision'])}"
+
+    plain = [a for a in twin if a not in MATCHED]
+    matched_of = {rec: col for col, (rec, *_rest) in MATCHED.items() if col in twin}
     head = ("| recording | method | real: error mean / p95 (mm) | real: recall (clear echoes) | "
             "real: precision | real: axial offset (mm) | " + " | ".join(
-                f"twin {a}: error / recall / precision" for a in twin) + " |")
-    lines = [head, "|" + " --- |" * (6 + len(twin))]
+                f"twin {a}: error / recall / precision" for a in plain)
+            + " | twin matched to the recording: error / recall / precision |")
+    lines = [head, "|" + " --- |" * (7 + len(plain))]
     for name, per in real.items():
         for v, r in per.items():
             cells = [name, v, f"{f(r['edge_error_mm_mean'])} / {f(r['edge_error_mm_p95'])}",
                      f"{f(r['edge_recall'])} ({f(r['edge_recall_clear_echoes'])})",
                      f(r["edge_precision"]), f(r["signed_axial_offset_mm_median"])]
-            for a in twin:
-                t = twin[a][v]
-                cells.append(f"{f(t['edge_error_mm_mean'])} / {f(t['edge_recall'])} / "
-                             f"{f(t['edge_precision'])}")
+            cells += [cell(twin[a][v]) for a in plain]
+            cells.append(cell(twin[matched_of[name]][v]) if name in matched_of else "-")
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -72,20 +72,24 @@ def _sim_poses(ctx: Context, n: int) -> list[np.ndarray]:
                      float(rng.uniform(-3, 3))) for i in range(n)]
 
 
-#: the appearance of the realistic twin's frame rate (fitted to the real spine phantom)
-REALISTIC_APPEARANCE = "spine-phantom-fit"
+def realistic_appearance() -> str:
+    """The B-mode appearance of ``scenarios/realistic.yaml`` (read from the file)."""
+    import yaml
+
+    doc = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
+    return str((doc.get("ultrasound") or {}).get("appearance", "ideal"))
 
 
 def realistic_overrides() -> dict[str, Any]:
-    """Simulator settings of the realistic twin: :data:`REALISTIC_APPEARANCE`'s, plus the sound
-    speeds of ``scenarios/realistic.yaml`` (read from the file, so the two cannot drift)."""
+    """Simulator settings of the realistic twin: ``scenarios/realistic.yaml``'s appearance and
+    sound speeds (read from the file, so the two cannot drift)."""
     import yaml
 
     from sim.ultrasound.appearance import appearance_overrides
 
     doc = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
     us = {k: v for k, v in doc["ultrasound"].items() if "sound_speed" in k or k.startswith("fat_")}
-    return {**appearance_overrides(REALISTIC_APPEARANCE), **us}
+    return {**appearance_overrides(realistic_appearance()), **us}
 
 
 def _frames_per_s(sim, poses: list[np.ndarray]) -> tuple[float, dict[str, float]]:
@@ -154,7 +158,7 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     # the bone's attenuation) and scenarios/realistic.yaml's sound speeds (travel-time depths)
     real = sim.replace(**realistic_overrides())
     fps_real, real_ms = _frames_per_s(real, poses)
-    rows.append(Row("sim", f"frames/s realistic twin ({REALISTIC_APPEARANCE} + realistic.yaml sound speeds)",
+    rows.append(Row("sim", f"frames/s realistic twin ({realistic_appearance()} + realistic.yaml sound speeds)",
                     fps_real, "frames/s", "target", 60.0, higher_is_better=True, n=len(poses)))
     rows += [Row("sim", f"stage {k[len('physics_'):]} p50, realistic twin", v, "ms/frame", n=len(poses))
              for k, v in real_ms.items() if k.startswith("physics_")]
@@ -170,7 +174,7 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
                      "stages_ms_median": ms_slow},
         "identical_frames": identical,
         "frames_per_s_with_texture": fps_tex,
-        "realistic": {"appearance": REALISTIC_APPEARANCE, "overrides": realistic_overrides(),
+        "realistic": {"appearance": realistic_appearance(), "overrides": realistic_overrides(),
                       "frames_per_s": fps_real, "stages_ms_median": real_ms},
     }
     return rows, detail
