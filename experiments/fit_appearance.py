@@ -2,12 +2,12 @@
 
     .venv/bin/python -m experiments.fit_appearance [--name plus-fit] [--evaluations 150] [--quick]
         [--recordings NAME,...] [--start APPEARANCE] [--set KEY=V,...] [--fit KEY,...] [--skin-depth MM]
-        [--orientations horizontal,vertical] [--starts N]
+        [--orientations horizontal,vertical] [--starts N] [--dome]
 
 The twin's frames (kyoto-lp2a, :func:`experiments.bench.realism.twin_poses` over L2 and L3: 12
 frames, seed 0, the scenario defaults otherwise; ``--skin-depth`` puts the spinous tips at the
-depth of the recording's own, ``--orientations`` keeps the probe orientations it holds) are
-measured on the common grid like the real recordings (:mod:`sim.ultrasound.realism`; the
+depth of the recording's own, ``--orientations`` keeps the probe orientations it holds; or, with
+``--dome``, 12 frames across one rounded bone, :mod:`sim.phantom.dome`) are measured on the common grid like the real recordings (:mod:`sim.ultrasound.realism`; the
 surface statistics at the truth's bone surface and at the annotation's), and :func:`sim.ultrasound.appearance.fit_appearance`
 moves the appearance settings (:data:`~sim.ultrasound.appearance.FITTED`) until the statistics
 lie in the real range. The result goes to ``sim/ultrasound/appearances/NAME.json`` with its
@@ -43,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skin-depth", type=float, default=None, metavar="MM",
                     help="the twin's skin-to-spinous-tip depth, mm (default the phantom's, 20); "
                          "recorded in the file as the appearance's anatomy")
+    ap.add_argument("--dome", action="store_true",
+                    help="fit on 12 frames of one rounded bone under tissue instead of the spine "
+                         "(sim.phantom.dome: the anatomy of BoneUltrasound_L14, transverse); --skin-depth "
+                         "then only names the spine's anatomy the benches measure the appearance on")
     ap.add_argument("--orientations", default="horizontal,vertical", metavar="O,...",
                     help="probe orientations of the twin frames: horizontal (transverse), vertical (sagittal)")
     ap.add_argument("--set", default=None, metavar="KEY=V,...",
@@ -80,8 +84,15 @@ def main(argv: list[str] | None = None) -> int:
     if a.recordings:
         real = {r: real[r] for r in _items(a.recordings)}
     anatomy = {"tissue": {"skin_depth_mm": a.skin_depth}} if a.skin_depth is not None else {}
-    phantom = twin_phantom(a.quick, anatomy)
-    poses = twin_poses(phantom, levels=("L2", "L3"), orientations=orientations)
+    if a.dome:
+        from experiments.bench.edges import dome_poses
+        from sim.phantom.dome import dome_phantom
+
+        phantom = dome_phantom()
+        poses, _ = dome_poses(phantom, 12, 0)
+    else:
+        phantom = twin_phantom(a.quick, anatomy)
+        poses = twin_poses(phantom, levels=("L2", "L3"), orientations=orientations)
 
     def statistics_of(params: UltrasoundParams) -> dict:
         sim = UltrasoundSimulator(phantom, params)
@@ -101,10 +112,12 @@ def main(argv: list[str] | None = None) -> int:
         "fitted_to": {n: f"plus-spine-us/{f}" for n, (f, _) in REAL_RECORDINGS.items() if n in real},
         "started_from": a.start, "start_values": start_values, "fitted": list(keys), "anatomy": anatomy,
         "grid_mm": GRID_MM, "top_mm": TOP_MM,
-        "twin_frames": f"kyoto-lp2a{' (1 mm mesh)' if a.quick else ''}"
-                       f"{f', skin {a.skin_depth:g} mm' if a.skin_depth is not None else ''}, L2 and L3, "
-                       f"{' and '.join({'horizontal': 'transverse', 'vertical': 'sagittal'}[o] for o in orientations)}, "
-                       "3 offsets each, seed 0",
+        "twin_frames": ("bone-dome (sim.phantom.dome: one rounded bone, radius 18 mm, its top 22 mm "
+                        "under the skin), transverse, 12 seeded offsets, seed 0") if a.dome else
+                       (f"kyoto-lp2a{' (1 mm mesh)' if a.quick else ''}"
+                        f"{f', skin {a.skin_depth:g} mm' if a.skin_depth is not None else ''}, L2 and L3, "
+                        f"{' and '.join({'horizontal': 'transverse', 'vertical': 'sagittal'}[o] for o in orientations)}, "
+                        "3 offsets each, seed 0"),
         "loss_before": fit.loss_before, "loss_after": fit.loss_after, "evaluations": fit.evaluations,
         "statistics_real": real, "statistics_before": fit.stats_before, "statistics_after": fit.stats_after,
         "command": "python -m experiments.fit_appearance " + " ".join(argv if argv is not None else sys.argv[1:]),

@@ -228,10 +228,11 @@ def test_the_phantom_matched_appearance_says_what_it_was_fitted_on():
 
 
 def test_the_tissue_appearance_is_fitted_to_the_real_tissue_and_the_realistic_twin_uses_it():
-    """tissue-fit: fitted to BoneUltrasound_L14 alone (real fascia and muscle over bone), on
-    kyoto-lp2a with its tips at the recording's bone depth (22 mm), both probe orientations; its
-    fascia lines and the tissue's texture fitted with the rest; it is the appearance of
-    scenarios/realistic.yaml and of the bench's realistic twin."""
+    """tissue-fit: fitted to BoneUltrasound_L14 alone (real fascia and muscle over bone) on frames
+    of that recording's anatomy (one rounded bone, sim.phantom.dome), every setting fitted, the
+    fascia lines and the tissue's texture among them; measured on the spine with the recording's
+    bone depth (22 mm); it is the appearance of scenarios/realistic.yaml and of the bench's
+    realistic twin."""
     import json
 
     import yaml
@@ -243,16 +244,16 @@ def test_the_tissue_appearance_is_fitted_to_the_real_tissue_and_the_realistic_tw
 
     doc = json.loads((APPEARANCE_DIR / "tissue-fit.json").read_text())
     assert set(doc["fitted_to"]) == {"BoneUltrasound_L14"} and set(doc["fitted"]) == set(BOUNDS)
+    assert doc["twin_frames"].startswith("bone-dome") and "--dome" in doc["command"]
     assert appearance_anatomy("tissue-fit") == {"tissue": {"skin_depth_mm": 22.0}}
-    assert "transverse" in doc["twin_frames"] and "sagittal" in doc["twin_frames"]
     assert set(doc["statistics_after"]) == set(STATISTICS)
-    # a restart from a first fit's result (11.6 -> 4.8 from a point set by hand; README): 4.6,
-    # 11 of the 16 statistics within the recording's value +-15 %
-    assert doc["loss_after"] < doc["loss_before"] < 5.0
+    # from a first fit on the spine's frames (README): 4.4 -> 2.1 on the dome's, 10 of the 16
+    # statistics within the recording's value +-15 % and the darkest tenth at its edge
+    assert doc["loss_after"] < 0.6 * doc["loss_before"] and doc["loss_before"] < 5.0
     real = doc["statistics_real"]["BoneUltrasound_L14"]
     inside = [k for k, v in doc["statistics_after"].items()
               if target_range([real[k]])[0] <= v <= target_range([real[k]])[1]]
-    assert len(inside) >= 11, inside
+    assert len(inside) >= 10, inside
     over = appearance_overrides("tissue-fit")
     assert over["layer_reflection"] > 0 and over["tissue_texture_db"] > 0  # real fascia and muscle
     assert all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())
@@ -260,6 +261,27 @@ def test_the_tissue_appearance_is_fitted_to_the_real_tissue_and_the_realistic_tw
     realistic = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
     assert realistic["ultrasound"]["appearance"] == "tissue-fit"
     assert {k: realistic_overrides()[k] for k in over} == over
+
+
+def test_the_dome_is_the_tissue_recordings_anatomy():
+    """sim.phantom.dome: one bone cylinder (radius 18 mm) with its top 22 mm under the skin, as in
+    BoneUltrasound_L14; the probe across it sees an arc 2 x 18 mm wide at most, its top at 22 mm
+    less the probe's 1 mm press, and moving the probe moves the arc."""
+    from experiments.bench.edges import make_dome_frames
+    from sim.phantom.dome import dome_phantom
+
+    ph = dome_phantom()
+    assert ph.tissue.is_watertight and ph.bones["L3"].is_watertight and ph.dural_sac.is_watertight
+    frames, info = make_dome_frames(2, 3, "ideal")
+    for f, i in zip(frames, info):
+        rows, (su, sv) = f.bone_surface_px, f.pixel_spacing_mm
+        assert float(np.nanmin(rows)) * sv == pytest.approx(21.0, abs=0.5)
+        cols = np.flatnonzero(np.isfinite(rows))
+        assert (cols[-1] - cols[0]) * su <= 36.5
+        top_mm = (float(np.nanargmin(rows)) - (len(rows) - 1) / 2) * su  # from the image centre
+        assert top_mm == pytest.approx(-i["lateral_offset_mm"], abs=0.6)
+    with pytest.raises(ValueError, match="out of range"):
+        dome_phantom(radius_mm=0.5)
 
 
 def test_an_appearance_file_may_only_set_appearance_settings(tmp_path, monkeypatch):

@@ -61,6 +61,36 @@ def make_frames(n: int, seed: int, fine: bool, appearance: str = "ideal", gains=
     return frames, info
 
 
+def dome_poses(phantom, n: int, seed: int) -> tuple[list[np.ndarray], list[float]]:
+    """``n`` seeded probe poses across the bone of :func:`sim.phantom.dome.dome_phantom`
+    (transverse, up to 6 mm to either side of its top) and their lateral offsets, mm."""
+    from sim.ultrasound import probe_pose_over
+
+    rng = np.random.default_rng(seed)
+    lats = [float(rng.uniform(-6.0, 6.0)) for _ in range(n)]
+    return [probe_pose_over(phantom, "L3", "horizontal", lateral_offset_mm=x) for x in lats], lats
+
+
+def make_dome_frames(n: int, seed: int, appearance: str, gains=(60,)) -> tuple[list, list[dict]]:
+    """``n`` seeded twin frames of one rounded bone under tissue (:func:`sim.phantom.dome.dome_phantom`:
+    the anatomy of the real ``BoneUltrasound_L14`` recording), the probe across it
+    (:func:`dome_poses`), with the named ``appearance``; like :func:`make_frames`."""
+    from sim.phantom.dome import dome_phantom
+    from sim.ultrasound import UltrasoundParams, UltrasoundSimulator
+    from sim.ultrasound.appearance import appearance_overrides
+
+    ph = dome_phantom()
+    base = UltrasoundSimulator(ph, UltrasoundParams(seed=seed, **appearance_overrides(appearance)))
+    sims = {g: base.replace(gain=float(g)) for g in gains}
+    poses, lats = dome_poses(ph, n, seed)
+    frames, info = [], []
+    for i, (T, lat) in enumerate(zip(poses, lats)):
+        gain = gains[i % len(gains)]
+        frames.append(sims[gain].simulate(T, frame_index=i))
+        info.append({"orientation": "horizontal", "level": "dome", "gain": gain, "lateral_offset_mm": lat})
+    return frames, info
+
+
 def _aspect_resize(img: np.ndarray, spacing: tuple[float, float], width: int,
                    max_depth_mm: float | None = None) -> tuple[np.ndarray, float, float]:
     """Resize to square pixels of ``width`` columns; returns it and the (x, y) scale factors."""

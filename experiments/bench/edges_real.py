@@ -66,14 +66,16 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "canny": ("canny", {}),
     "threshold": ("threshold", {}),
 }
-APPEARANCES = ("ideal", "plus-fit", "spine-phantom-fit")
+APPEARANCES = ("ideal", "plus-fit", "spine-phantom-fit", "tissue-fit")
 #: twin frames made like a real recording: column name -> (the recording, its fitted appearance,
-#: the gains and probe orientations of the recording and the fit; the anatomy is the appearance's)
+#: the gains and probe orientations of the recording and the fit, the anatomy: ``appearance``
+#: for the one the appearance was fitted on, ``dome`` for one rounded bone,
+#: :func:`~experiments.bench.edges.make_dome_frames`)
 MATCHED = {
-    "matched to SpinePhantomFreehand": ("SpinePhantomFreehand", "spine-phantom-fit", (60,), ("horizontal",)),
-    # one rounded bone under real tissue: the twin has no such bone, so its frames are the spine's
-    # at the recording's depth, both orientations as in the fit
-    "matched to BoneUltrasound_L14": ("BoneUltrasound_L14", "tissue-fit", (60,), ("horizontal", "vertical")),
+    "matched to SpinePhantomFreehand": ("SpinePhantomFreehand", "spine-phantom-fit", (60,), ("horizontal",),
+                                        "appearance"),
+    # real tissue over one rounded bone: the spine's frames would compare anatomies, not appearances
+    "matched to BoneUltrasound_L14": ("BoneUltrasound_L14", "tissue-fit", (60,), ("horizontal",), "dome"),
 }
 
 
@@ -152,12 +154,16 @@ def repeatability(ann: BoneAnnotation, again: BoneAnnotation, spacing) -> dict:
     return {"frames": idx, **scores(second, first, spacing)}
 
 
-def twin_scores(n: int, seed: int, appearance: str, **how) -> tuple[dict, list]:
+def twin_scores(n: int, seed: int, appearance: str, anatomy: str = "appearance", **how) -> tuple[dict, list]:
     """Every variant on ``n`` seeded twin frames of ``appearance`` against the truth (``how``:
-    :func:`~experiments.bench.edges.make_frames`' gains and orientations)."""
-    from experiments.bench.edges import make_frames
+    :func:`~experiments.bench.edges.make_frames`' gains and orientations; ``anatomy`` ``dome``:
+    :func:`~experiments.bench.edges.make_dome_frames`' rounded bone, transverse, instead)."""
+    from experiments.bench.edges import make_dome_frames, make_frames
 
-    frames, _ = make_frames(n, seed, False, appearance, **how)
+    if anatomy == "dome":
+        frames, _ = make_dome_frames(n, seed, appearance, gains=how.get("gains", (60,)))
+    else:
+        frames, _ = make_frames(n, seed, False, appearance, **how)
     true = np.stack([f.bone_surface_px for f in frames])
     spacing = frames[0].pixel_spacing_mm
     out = {v: scores(detect([f.bmode for f in frames], spacing, v), true, spacing) for v in VARIANTS}
@@ -178,8 +184,9 @@ def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
     twin, twin_frames = {}, {}
     for a in APPEARANCES:
         twin[a], twin_frames[a] = twin_scores(n, ctx.seed + 1, a)
-    for col, (_, a, gains, orientations) in MATCHED.items():
-        twin[col], twin_frames[col] = twin_scores(n, ctx.seed + 1, a, gains=gains, orientations=orientations)
+    for col, (_, a, gains, orientations, anatomy) in MATCHED.items():
+        twin[col], twin_frames[col] = twin_scores(n, ctx.seed + 1, a, anatomy, gains=gains,
+                                                  orientations=orientations)
     rows = []
     for name, r_all in real.items():
         for v in VARIANTS:
@@ -212,8 +219,8 @@ def bench_edges_real(ctx: Context) -> tuple[list[Row], dict]:
         "dp_matched_twin_over_real_error": {
             col: twin[col]["dp"]["edge_error_mm_mean"] / real[rec]["dp"]["edge_error_mm_mean"]
             for col, (rec, *_rest) in MATCHED.items() if real[rec]["dp"]["edge_error_mm_mean"]},
-        "matched": {col: {"recording": rec, "appearance": a, "gains": list(g), "orientations": list(o)}
-                    for col, (rec, a, g, o) in MATCHED.items()},
+        "matched": {col: {"recording": rec, "appearance": a, "gains": list(g), "orientations": list(o),
+                          "anatomy": anat} for col, (rec, a, g, o, anat) in MATCHED.items()},
         "targets": {"real_error_mm_mean_max": 0.5, "real_recall_min": 0.9,
                     "twin_error_within_of_real": 0.3},
         "markdown": markdown_table(real, twin),
@@ -302,6 +309,8 @@ def _picture(anns, frames, found, twin_frames, path: Path) -> None:
             twin_tiles.append(_tile(f.bmode, f.pixel_spacing_mm, 300,
                                     [(f.bone_surface_px, green), (d, yellow)], f"twin {a}: dp"))
     rows_out.append(np.hstack(twin_tiles[:4]))
+    if len(twin_tiles) > 4:
+        rows_out.append(np.hstack(twin_tiles[4:]))
     w = max(r.shape[1] for r in rows_out)
     rows_out = [np.pad(r, ((0, 4), (0, w - r.shape[1]), (0, 0))) for r in rows_out]
     ok, buf = cv2.imencode(".jpg", np.vstack(rows_out), [cv2.IMWRITE_JPEG_QUALITY, 88])

@@ -169,6 +169,21 @@ def twin_recording(phantom, appearance: str = "ideal") -> tuple[Recording, objec
                      params.dynamic_range_db, [f.bone_surface_px for f in sims]), sim
 
 
+def dome_recording(appearance: str, n: int = 12) -> Recording:
+    """``n`` twin frames of one rounded bone under tissue with ``appearance``
+    (:func:`experiments.bench.edges.make_dome_frames`, seed 0, gain 60): the anatomy of the real
+    ``BoneUltrasound_L14`` recording, which the spine's frames do not share (its bone covers 41 %
+    of the columns, a spine's 7-15 %)."""
+    from experiments.bench.edges import make_dome_frames
+    from sim.ultrasound import UltrasoundParams
+    from sim.ultrasound.appearance import appearance_overrides
+
+    frames, _ = make_dome_frames(n, 0, appearance)
+    dynamic_range = UltrasoundParams(**appearance_overrides(appearance)).dynamic_range_db
+    return Recording(f"twin ({appearance}, dome)", [f.bmode for f in frames], frames[0].pixel_spacing_mm,
+                     dynamic_range, [f.bone_surface_px for f in frames])
+
+
 def realism_table(twins: dict[str, dict], real: dict[str, dict]) -> list[dict]:
     """One row per statistic: each twin's value (``twins``: appearance -> statistics), each real
     recording's, the target range and whether each twin lies inside it."""
@@ -219,6 +234,8 @@ def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
     for a in appearance_names():  # each on the anatomy it was fitted on
         anatomy = appearance_anatomy(a)
         twins[a], sims[a] = twin_recording(twin_phantom(ctx.quick, anatomy) if anatomy else phantom, a)
+    if "tissue-fit" in twins:  # and on the anatomy of its recording: one rounded bone under tissue
+        twins["tissue-fit, dome"] = dome_recording("tissue-fit")
     twin_stats = {a: t.statistics() for a, t in twins.items()}
     table = realism_table(twin_stats, real_stats)
     rows = [Row("realism", f"twin {a} {r['statistic']}", r["twin"][a], r["unit"],
