@@ -96,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def statistics_of(params: UltrasoundParams) -> dict:
         sim = UltrasoundSimulator(phantom, params)
-        frames = [sim.simulate(T) for T in poses]
+        # each frame its own electronic-noise realisation, as in a recorded sequence: the speckle
+        # statistics of frames that share one differ by up to a fifth between realisations
+        frames = [sim.simulate(T, frame_index=i) for i, T in enumerate(poses)]
         return Recording("twin", [f.bmode for f in frames], params.pixel_spacing_mm, params.dynamic_range_db,
                          [f.bone_surface_px for f in frames]).statistics()
 

@@ -240,20 +240,25 @@ def test_the_tissue_appearance_is_fitted_to_the_real_tissue_and_the_realistic_tw
     from experiments.bench.twin import realistic_overrides
     from lpguide.paths import REPO_ROOT
     from sim.ultrasound import UltrasoundParams
-    from sim.ultrasound.appearance import APPEARANCE_DIR, BOUNDS, appearance_anatomy, appearance_overrides
+    from sim.ultrasound.appearance import (
+        APPEARANCE_DIR,
+        BOUNDS,
+        appearance_anatomy,
+        appearance_overrides,
+    )
 
     doc = json.loads((APPEARANCE_DIR / "tissue-fit.json").read_text())
     assert set(doc["fitted_to"]) == {"BoneUltrasound_L14"} and set(doc["fitted"]) == set(BOUNDS)
     assert doc["twin_frames"].startswith("bone-dome") and "--dome" in doc["command"]
     assert appearance_anatomy("tissue-fit") == {"tissue": {"skin_depth_mm": 22.0}}
     assert set(doc["statistics_after"]) == set(STATISTICS)
-    # from a first fit on the spine's frames (README): 4.4 -> 2.1 on the dome's, 10 of the 16
-    # statistics within the recording's value +-15 % and the darkest tenth at its edge
+    # the last of four fits (README): 3.0 -> 1.5, 11 of the 16 statistics within the recording's
+    # value +-15 %
     assert doc["loss_after"] < 0.6 * doc["loss_before"] and doc["loss_before"] < 5.0
     real = doc["statistics_real"]["BoneUltrasound_L14"]
     inside = [k for k, v in doc["statistics_after"].items()
               if target_range([real[k]])[0] <= v <= target_range([real[k]])[1]]
-    assert len(inside) >= 10, inside
+    assert len(inside) >= 11, inside
     over = appearance_overrides("tissue-fit")
     assert over["layer_reflection"] > 0 and over["tissue_texture_db"] > 0  # real fascia and muscle
     assert all(BOUNDS[k][0] <= v <= BOUNDS[k][1] for k, v in over.items())

@@ -164,7 +164,7 @@ def twin_recording(phantom, appearance: str = "ideal") -> tuple[Recording, objec
 
     params = UltrasoundParams(seed=0, **appearance_overrides(appearance))
     sim = UltrasoundSimulator(phantom, params)
-    sims = [sim.simulate(T) for T in twin_poses(phantom)]
+    sims = [sim.simulate(T, frame_index=i) for i, T in enumerate(twin_poses(phantom))]
     return Recording(f"twin ({appearance})", [f.bmode for f in sims], params.pixel_spacing_mm,
                      params.dynamic_range_db, [f.bone_surface_px for f in sims]), sim
 
