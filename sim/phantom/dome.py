@@ -7,8 +7,9 @@ radius. The twin's lumbar phantoms have nothing like it (their bone is a spine: 
 processes, interspinous gaps, laminae 30-40 mm down), so a detector's error on twin frames of the
 spine is not a prediction of its error on this recording. :func:`dome_phantom` is that anatomy:
 a bone cylinder along ``mri`` z (the probe held across it, transverse, sees the arc) in a tissue
-block whose top face is the skin. It is for the benches that compare the twin with this
-recording (``lpguide bench --only edges-real``); it has no spine, so no canal, dural sac or
+block whose top face is the skin. It is for fitting the twin's appearance to this recording
+(``python -m experiments.fit_appearance --dome``) and for the benches that compare the twin
+with it (``lpguide bench --only edges-real,realism``); it has no spine, so no canal, dural sac or
 interspinous target of its own: its one landmark is the bone's top, named ``L3`` so that
 :func:`sim.ultrasound.probe_pose_over` can place the probe over it.
 """
