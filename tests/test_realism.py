@@ -396,3 +396,16 @@ def test_twin_frames_are_made_like_a_recording_on_its_appearances_anatomy():
         return min(float(np.nanmin(f.bone_surface_px)) * f.pixel_spacing_mm[1] for f in fr)
 
     assert shallowest_mm(default) - shallowest_mm(frames) == pytest.approx(10.0, abs=1.5)
+
+
+def test_the_histogram_picture_draws_every_curve():
+    """docs/us_real_vs_sim.jpg's histograms: one curve and label per recording, however many
+    (five colours had dropped the sixth and seventh twin silently)."""
+    from experiments.bench.realism import draw_hist
+
+    hists = [np.eye(256)[40 + 25 * k] * 100 + 1 for k in range(7)]
+    img = draw_hist(hists, [f"r{k}" for k in range(7)], (2000, 220))
+    colours = {tuple(int(c) for c in px) for px in img.reshape(-1, 3)}
+    palette = [(80, 200, 255), (120, 255, 120), (255, 160, 60), (255, 90, 255), (90, 90, 255),
+               (60, 255, 255), (210, 210, 210)]
+    assert all(c in colours for c in palette)

@@ -259,7 +259,9 @@ def bench_realism(ctx: Context) -> tuple[list[Row], dict]:
 def draw_hist(hists: list[np.ndarray], labels: list[str], size=(600, 220)) -> np.ndarray:
     w, h = size
     img = np.full((h, w, 3), 24, np.uint8)
-    colors = [(80, 200, 255), (120, 255, 120), (255, 160, 60), (255, 90, 255), (90, 90, 255)]
+    palette = [(80, 200, 255), (120, 255, 120), (255, 160, 60), (255, 90, 255), (90, 90, 255),
+               (60, 255, 255), (210, 210, 210), (255, 255, 120)]
+    colors = [palette[k % len(palette)] for k in range(len(hists))]  # one per curve, however many
     top = max(float(hh[1:255].max()) for hh in hists) * 1.1
     for hh, col, lab, k in zip(hists, colors, labels, range(len(hists))):
         pts = np.stack([np.arange(256) * (w - 20) / 255 + 10,
