@@ -72,24 +72,28 @@ def _sim_poses(ctx: Context, n: int) -> list[np.ndarray]:
                      float(rng.uniform(-3, 3))) for i in range(n)]
 
 
-def realistic_appearance() -> str:
-    """The B-mode appearance of ``scenarios/realistic.yaml`` (read from the file)."""
+def _realistic_ultrasound() -> dict[str, Any]:
+    """The ``ultrasound`` section of ``scenarios/realistic.yaml`` (read from the file, so the
+    benches and the scenario cannot drift)."""
     import yaml
 
     doc = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
-    return str((doc.get("ultrasound") or {}).get("appearance", "ideal"))
+    return dict(doc.get("ultrasound") or {})
+
+
+def realistic_appearance() -> str:
+    """The B-mode appearance of ``scenarios/realistic.yaml``."""
+    return str(_realistic_ultrasound().get("appearance", "ideal"))
 
 
 def realistic_overrides() -> dict[str, Any]:
     """Simulator settings of the realistic twin: ``scenarios/realistic.yaml``'s appearance and
-    sound speeds (read from the file, so the two cannot drift)."""
-    import yaml
-
+    sound speeds."""
     from sim.ultrasound.appearance import appearance_overrides
 
-    doc = yaml.safe_load((REPO_ROOT / "scenarios" / "realistic.yaml").read_text())
-    us = {k: v for k, v in doc["ultrasound"].items() if "sound_speed" in k or k.startswith("fat_")}
-    return {**appearance_overrides(realistic_appearance()), **us}
+    us = _realistic_ultrasound()
+    speeds = {k: v for k, v in us.items() if "sound_speed" in k or k.startswith("fat_")}
+    return {**appearance_overrides(str(us.get("appearance", "ideal"))), **speeds}
 
 
 def _frames_per_s(sim, poses: list[np.ndarray]) -> tuple[float, dict[str, float]]:

@@ -25,11 +25,6 @@ from sim.phantom.model import Phantom
 __all__ = ["dome_phantom"]
 
 
-def _box(lo, hi) -> trimesh.Trimesh:
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    return trimesh.creation.box(extents=hi - lo, transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
-
-
 def dome_phantom(radius_mm: float = 18.0, depth_mm: float = 22.0, length_mm: float = 80.0) -> Phantom:
     """A bone cylinder of ``radius_mm`` along ``mri`` z, its top ``depth_mm`` under the skin (the
     plane y = 0, the tissue below it to y = -150 mm, 120 mm wide and ``length_mm`` long).
@@ -41,11 +36,11 @@ def dome_phantom(radius_mm: float = 18.0, depth_mm: float = 22.0, length_mm: flo
         raise ValueError(f"dome_phantom: radius {radius_mm} mm (2-60) or depth {depth_mm} mm (3-80) out of range")
     bone = trimesh.creation.cylinder(radius=radius_mm, height=length_mm, sections=256)  # axis z
     bone.apply_translation([0.0, -depth_mm - radius_mm, 0.0])
-    tissue = _box([-60.0, -150.0, -length_mm / 2 - 20], [60.0, 0.0, length_mm / 2 + 20])
+    tissue = trimesh.creation.box(bounds=[[-60.0, -150.0, -length_mm / 2 - 20], [60.0, 0.0, length_mm / 2 + 20]])
     top = tissue.faces[np.isclose(tissue.triangles_center[:, 1], 0.0)]
     skin = trimesh.Trimesh(tissue.vertices, top, process=True)
     sac_y = -depth_mm - 2 * radius_mm - 20.0
-    sac = _box([-1.0, sac_y - 1.0, -1.0], [1.0, sac_y + 1.0, 1.0])
+    sac = trimesh.creation.box(bounds=[[-1.0, sac_y - 1.0, -1.0], [1.0, sac_y + 1.0, 1.0]])
     top_point = np.array([0.0, -depth_mm, 0.0])
     landmarks = Landmarks(spinous_tips={"L3": top_point}, alignment_centres={"L3": top_point},
                           midline_points=np.array([[0.0, -depth_mm - radius_mm, z] for z in (-30.0, 30.0)]))
