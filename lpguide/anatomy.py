@@ -19,10 +19,12 @@ Definitions (written down here once):
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+from numpy.typing import ArrayLike
 from scipy.interpolate import make_interp_spline
 
 from lpguide.geometry.raycast import MeshScene, fibonacci_directions
@@ -227,6 +229,40 @@ def alignment_centre(scene: MeshScene, label_index: int, mesh: trimesh.Trimesh, 
         return mesh.centroid.astype(float)
     hits = origins[mine] - POSTERIOR * t[mine, None]
     return hits.mean(axis=0)
+
+
+def skin_contact_points(points: Mapping[str, ArrayLike], skin: trimesh.Trimesh | MeshScene,
+                        direction: ArrayLike = POSTERIOR) -> dict[str, np.ndarray]:
+    """Where the skin lies straight ``direction`` (default posterior) of each point (mm).
+
+    The counterpart, in the MRI, of a landmark capture taken as the centre of the probe's face
+    (``landmark_capture: skin-contact``): the operator holds the probe on the skin over the
+    level, so the face's centre sits on the skin above the level's alignment centre. A point
+    whose ray meets no skin (a skin segmentation that stops short) is left out.
+
+    Parameters
+    ----------
+    points : mapping label -> (3,) array_like
+        Points inside the body, ``mri`` frame, mm (the alignment centres).
+    skin : trimesh.Trimesh or MeshScene
+        The MRI's skin surface, ``mri`` frame, mm.
+    direction : (3,) array_like
+        Direction of the rays, toward the probe (``mri`` +y: posterior).
+
+    Returns
+    -------
+    dict label -> (3,) ndarray
+        The first skin hit of each point's ray, mm.
+    """
+    labels = list(points)
+    if not labels:
+        return {}
+    scene = skin if isinstance(skin, MeshScene) else MeshScene(skin)
+    d = np.asarray(direction, float).reshape(3)
+    d = d / np.linalg.norm(d)
+    origins = np.array([np.asarray(points[k], float).reshape(3) for k in labels])
+    t, _ = scene.first_hit(origins, np.tile(d, (len(labels), 1)))
+    return {k: origins[i] + t[i] * d for i, k in enumerate(labels) if np.isfinite(t[i])}
 
 
 def free_cone(

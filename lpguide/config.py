@@ -3,7 +3,8 @@
 Every number the pipeline decides with lives here or in a section declared with
 :func:`lpguide.settings.setting` (its documentation and allowed range):
 
-- ``edge_method``, ``registration``, ``local_optimisation``: the methods;
+- ``edge_method``, ``registration``, ``local_optimisation``: the methods; ``landmark_capture``:
+  what a landmark capture measures;
 - ``icp`` (:class:`IcpSettings`): the registration's correspondence distance, fitness fallback,
   surface sampling;
 - ``sweep`` (:class:`SweepChecks`): how much of the registration sweep must be usable;
@@ -29,12 +30,13 @@ from typing import Any
 from lpguide.errors import UsageError
 from lpguide.settings import check_settings, setting
 
-__all__ = ["ErrorModel", "GateThresholds", "IcpSettings", "IntegrityLimits", "LOCAL_MODES", "Local6DofConfig", "PipelineConfig",
+__all__ = ["ErrorModel", "GateThresholds", "IcpSettings", "IntegrityLimits", "LANDMARK_CAPTURES", "LOCAL_MODES", "Local6DofConfig", "PipelineConfig",
            "SweepChecks", "TrackingLimits", "load_pipeline_config", "pipeline_schema"]
 
 LOCAL_MODES = ("off", "in-plane", "6dof")
 EDGE_METHODS = ("dp", "dp-contrast", "thesis", "thesis_loop", "canny", "threshold")
 REGISTRATION_VARIANTS = ("robust", "thesis", "landmark-free")
+LANDMARK_CAPTURES = ("skin-contact", "bone-centroid")
 
 
 @dataclass(frozen=True)
@@ -316,6 +318,12 @@ class PipelineConfig:
     registration: str = setting("robust", "registration variant (thesis: landmarks + point-to-point "
                                           "ICP; robust: + roll search, point-to-plane Tukey ICP on the "
                                           "visible surface)", choices=REGISTRATION_VARIANTS)
+    landmark_capture: str = setting(
+        "skin-contact", "what a landmark capture measures (skin-contact: the centre of the probe's "
+                        "face, matched to the MRI's skin straight posterior of the alignment centre; "
+                        "bone-centroid: the centroid of the capture frames' bone edges, matched to "
+                        "the alignment centre: the thesis' way, off by the bone the detector misses)",
+        choices=LANDMARK_CAPTURES)
     local_optimisation: str = setting("6dof", "per-frame refinement (in-plane: the thesis' Algorithm 1, "
                                               "carried; 6dof: a filter over a window of frames in 6 DoF, "
                                               "plus each frame's in-plane view)", choices=LOCAL_MODES)

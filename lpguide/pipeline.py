@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from lpguide.anatomy import skin_contact_points
 from lpguide.calibration import world_T_image
 from lpguide.config import ErrorModel, PipelineConfig
 from lpguide.dataset import open_dataset
@@ -83,7 +84,7 @@ from lpguide.integrity.tracking import (
     reason_group,
 )
 from lpguide.io_utils import atomic_output_dir, check_output_dir, dumps_json
-from lpguide.landmarks import Landmarks
+from lpguide.landmarks import Landmarks, level_sort_key
 from lpguide.pointcloud import accumulate, frame_edges, save_pcd
 from lpguide.progress import progress
 from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
@@ -645,15 +646,41 @@ class DynamicGuidance:
         return problem, verified, checks
 
 
-def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray,
-                       reasons: tuple[str, ...]) -> tuple[dict, list[str]]:
-    """Each level's captured landmark (centroid of its frames' bone points) and what was lost."""
+def _mri_capture_points(landmarks: Landmarks, skin: trimesh.Trimesh, kind: str) -> tuple[dict, list[str]]:
+    """The MRI points (``mri``, mm) that the landmark captures of ``kind`` measure, and the levels
+    that have none: the skin straight posterior of each alignment centre (``"skin-contact"``,
+    :func:`lpguide.anatomy.skin_contact_points`), or the alignment centres themselves."""
+    centres = landmarks.alignment_centres
+    if kind != "skin-contact":
+        return dict(centres), []
+    on_skin = skin_contact_points(centres, skin)
+    return on_skin, [k for k in centres if k not in on_skin]
+
+
+def _landmark_captures(protocol, edges_by_row: dict, usable: np.ndarray, reasons: tuple[str, ...],
+                       kind: str, probetip_T_image: np.ndarray) -> tuple[dict, list[str]]:
+    """Each level's captured landmark (``world``, mm) and what was lost.
+
+    ``kind`` (``pipeline.landmark_capture``): ``"skin-contact"``, the mean over the level's frames
+    of the centre of the probe's face (``world_T_probetip``'s origin: on the skin, whatever the
+    image shows); ``"bone-centroid"``, the centroid of its frames' bone points (the thesis' way,
+    which needs the bone found, and moves with the parts of it the detector misses).
+    """
     us_landmarks, warnings = {}, []
+    image_T_probetip = invert(np.asarray(probetip_T_image, float))
     for level, rows in protocol.landmark_frames.items():
-        good = [r for r in rows if usable[r] and r in edges_by_row and len(edges_by_row[r].points_world)]
-        if good:
-            us_landmarks[level] = np.vstack([edges_by_row[r].points_world for r in good]).mean(axis=0)
-            continue
+        if kind == "skin-contact":
+            good = [r for r in rows if usable[r] and r in edges_by_row
+                    and np.isfinite(edges_by_row[r].world_T_image).all()]
+            if good:
+                us_landmarks[level] = np.mean([(edges_by_row[r].world_T_image @ image_T_probetip)[:3, 3]
+                                               for r in good], axis=0)
+                continue
+        else:
+            good = [r for r in rows if usable[r] and r in edges_by_row and len(edges_by_row[r].points_world)]
+            if good:
+                us_landmarks[level] = np.vstack([edges_by_row[r].points_world for r in good]).mean(axis=0)
+                continue
         why = sorted({reason_group(reasons[r]) for r in rows if not usable[r]}) or ["no bone edges found"]
         warnings.append(f"landmark capture {level} lost: none of its {len(rows)} frame(s) usable "
                         f"({'; '.join(why)})")
@@ -741,11 +768,15 @@ class _FrameLog:
         self._mask_path.unlink(missing_ok=True)
 
 
-def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, reg_poses, sweep, config):
-    """(problems, warnings, anatomy report, alternatives report or None) of one registration."""
+def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, mri_landmarks, reg_poses,
+                 sweep, config):
+    """(problems, warnings, anatomy report, alternatives report or None) of one registration.
+
+    ``mri_landmarks``: the MRI points the landmark captures ``us_landmarks`` measure (level ->
+    (3,), ``mri`` frame, mm; :func:`_mri_capture_points`)."""
     lim = config.integrity
     anatomy = check_registration(world_T_mri, reg_poses, plaus, landmarks_us=us_landmarks,
-                                 landmarks_mri=landmarks.alignment_centres, sweep=sweep)
+                                 landmarks_mri=mri_landmarks, sweep=sweep)
     problems, warnings = list(anatomy.problems), list(anatomy.warnings)
     offset, _ = surface_offset_mm(cloud, visible[0], visible[1], world_T_mri, config.icp.max_corr_mm)
     anatomy.details["surface_offset_mm"] = offset
@@ -759,7 +790,7 @@ def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, re
         r = lim.alternative_roll_deg
         alt = registration_alternatives(
             cloud, visible[0], visible[1], world_T_mri, targets, landmarks_us=us_landmarks,
-            landmarks_mri=landmarks.alignment_centres, rolls_deg=(-r, r, 180.0),
+            landmarks_mri=mri_landmarks, rolls_deg=(-r, r, 180.0),
             max_corr_mm=config.icp.max_corr_mm, score_mm=lim.alternative_score_mm,
             margin=lim.alternative_margin, min_separation_mm=lim.min_separation_mm)
         if alt.problem:
@@ -769,7 +800,8 @@ def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, re
 
 def verify_registration(reg: RegistrationResult, cloud: np.ndarray, visible: tuple, skin: trimesh.Trimesh,
                         landmarks: Landmarks, us_landmarks: dict, reg_poses: np.ndarray,
-                        sweep: dict | None, calib, config: PipelineConfig) -> tuple[RegistrationResult, dict]:
+                        sweep: dict | None, calib, config: PipelineConfig,
+                        mri_landmarks: dict | None = None) -> tuple[RegistrationResult, dict]:
     """The registration's integrity checks, independent of its fit: the anatomy under the sweep's
     probe (:func:`lpguide.integrity.anatomy.check_registration`) and the alternative hypotheses
     (:func:`lpguide.registration.alternatives.registration_alternatives`).
@@ -780,12 +812,17 @@ def verify_registration(reg: RegistrationResult, cloud: np.ndarray, visible: tup
     the thesis variant, a reproduction, is only checked (``integrity.take_better_alternative``
     false: none is). A registration that still fails is never displayed.
 
+    ``mri_landmarks`` are the MRI points the captures ``us_landmarks`` measure (default: the
+    alignment centres, as ``landmark_capture: bone-centroid`` captures them).
+
     Returns the registration kept and ``{"ok", "problem": why it must not be displayed ("" if
     none), "anatomy", "alternatives", "corrected": the hypothesis taken or None, "warnings"}``
     (JSON-ready).
     """
     plaus = FramePlausibility(skin, face_image_mm(calib), config.integrity)
-    args = (cloud, visible, plaus, landmarks, us_landmarks, reg_poses, sweep, config)
+    if mri_landmarks is None:
+        mri_landmarks = landmarks.alignment_centres if landmarks is not None else {}
+    args = (cloud, visible, plaus, landmarks, us_landmarks, mri_landmarks, reg_poses, sweep, config)
     problems, warnings, anatomy, alt = _verify_once(reg.world_T_mri, *args)
     corrected = None
     if alt is not None and alt.better is not None and config.registration != "thesis" \
@@ -925,12 +962,17 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         edges = frame_edges(ds, reg_rows, detector, tracking.reasons)
         cloud = accumulate(edges)
         us_landmarks, lm_warnings = _landmark_captures(protocol, {e.index: e for e in edges}, usable,
-                                                       tracking.reasons)
+                                                       tracking.reasons, config.landmark_capture,
+                                                       calib.probetip_T_image)
         warnings += lm_warnings
         if len(cloud) < config.sweep.min_points:
             raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
         t_edges = time.perf_counter() - t0
-        mri_lm = landmarks.alignment_centres
+        mri_lm, lost = _mri_capture_points(landmarks, skin, config.landmark_capture)
+        for level in sorted(set(lost) & set(us_landmarks), key=level_sort_key):
+            warnings.append(f"landmark capture {level} not used: the MRI's skin has no point straight "
+                            "posterior of its alignment centre")
+            del us_landmarks[level]
         visible = posterior_visible_cloud(mesh, spacing_mm=config.icp.surface_spacing_mm)
         reg = register(cloud, mesh if config.registration == "thesis" else visible, us_landmarks or None,
                        mri_lm if us_landmarks else None, variant=config.registration,
@@ -939,7 +981,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         t_reg = time.perf_counter() - t0
         reg_poses = np.array([world_T_image(ds.positions_mm[i], calib) for i in reg_usable])
         reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
-                                             reg_poses, protocol.registration_sweep, calib, config)
+                                             reg_poses, protocol.registration_sweep, calib, config,
+                                             mri_landmarks=mri_lm)
         warnings += integrity["warnings"]
         if sweep_jump and not integrity["problem"]:
             integrity = {**integrity, "problem": sweep_jump}

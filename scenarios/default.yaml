@@ -73,6 +73,7 @@ faults:
 pipeline:
   edge_method: auto  # bone edge method (auto = dp)
   registration: robust  # registration variant (thesis: landmarks + point-to-point ICP; robust: + roll search, point-to-plane Tukey ICP on the visible surface)
+  landmark_capture: skin-contact  # what a landmark capture measures (skin-contact: the centre of the probe's face, matched to the MRI's skin straight posterior of the alignment centre; bone-centroid: the centroid of the capture frames' bone edges, matched to the alignment centre: the thesis' way, off by the bone the detector misses)
   local_optimisation: 6dof  # per-frame refinement (in-plane: the thesis' Algorithm 1, carried; 6dof: a filter over a window of frames in 6 DoF, plus each frame's in-plane view)
   mri_contrast: auto  # where the MRI's bone surface is: auto (measured: lpguide.mri.segment.bone_contrast), bright (the iso-surface at the threshold: bone bright to its surface) or cortex (the outer boundary of the dark shell around bright marrow, a T1-weighted MRI)
   icp:
