@@ -27,8 +27,11 @@ Three variants (see :func:`register`):
 ``"landmark-free"``
     :func:`landmark_free_init` then the robust ICP; needs no landmark capture.
 
-Note on the landmarks: the four or five alignment centres lie almost on a line along the spine
-(they differ by a few mm of lordosis only), so Kabsch fixes translation and the direction of the
+Note on the landmarks: the pairs given are whatever the captures measure (the pipeline's
+``landmark_capture``: the probe's face on the skin with the MRI's skin above each alignment
+centre, or the centroid of a capture's bone edges with the alignment centre itself). Either way
+the four or five points lie almost on a line along the spine (they differ by a few mm of lordosis
+only), so Kabsch fixes translation and the direction of the
 spine axis well, but the roll about that axis poorly: with 2-3 mm capture noise it is off by tens
 of degrees (even flipped by 180 deg). The thesis' point-to-point ICP converges only from about
 +-45 deg of roll error and then fails with a low fitness. :func:`register_landmarks` reports the
