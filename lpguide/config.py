@@ -157,6 +157,12 @@ class IntegrityLimits:
                                            "skin, mm", lo=0.5, hi=500)
     max_cranial_angle_deg: float = setting(45.0, "largest angle between the captured and the registered "
                                                  "cranial direction, deg", lo=1, hi=180)
+    max_landmark_rms_mm: float = setting(15.0, "largest RMS distance of the landmark captures from their "
+                                               "registered MRI points, mm: past it the registration and "
+                                               "the captures name different places (measured on the twin, "
+                                               "captures on the skin: up to 5.4 mm with every error source, "
+                                               "7.5-9.7 mm with the spine flexed 8 deg per level, 42-57 mm "
+                                               "for registrations a level off)", lo=1, hi=500)
     alternatives: bool = setting(True, "refine and score alternative hypotheses (rolls, flip, one-level "
                                        "shifts) of the registration")
     take_better_alternative: bool = setting(True, "a robust registration takes a distinct hypothesis the "

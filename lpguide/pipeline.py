@@ -92,6 +92,7 @@ from lpguide.registration.alternatives import registration_alternatives
 from lpguide.registration.icp import fit_quality, icp
 from lpguide.registration.in_plane import virtual_probe_rows
 from lpguide.registration.per_vertebra import register_per_vertebra
+from lpguide.registration.register import landmark_residuals_mm
 from lpguide.registration.repeatability import SplitSweep, split_sweep
 from lpguide.registration.result import RegistrationResult
 from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
@@ -778,6 +779,16 @@ def _verify_once(world_T_mri, cloud, visible, plaus, landmarks, us_landmarks, mr
     anatomy = check_registration(world_T_mri, reg_poses, plaus, landmarks_us=us_landmarks,
                                  landmarks_mri=mri_landmarks, sweep=sweep)
     problems, warnings = list(anatomy.problems), list(anatomy.warnings)
+    # the captures name their levels and, taken on the skin, do not depend on the image: a
+    # registration far from all of them has put the spine somewhere they say it is not
+    resid = list(landmark_residuals_mm(world_T_mri, us_landmarks, mri_landmarks).values())
+    if len(resid) >= 2:
+        rms = float(np.sqrt(np.mean(np.square(resid))))
+        anatomy.details["landmark_rms_mm"] = rms
+        if rms > lim.max_landmark_rms_mm:
+            problems.append(f"registration lies {rms:.0f} mm (RMS) from the landmark captures (limit "
+                            f"{lim.max_landmark_rms_mm:g} mm): the sweep's fit and the captures name "
+                            "different places")
     offset, _ = surface_offset_mm(cloud, visible[0], visible[1], world_T_mri, config.icp.max_corr_mm)
     anatomy.details["surface_offset_mm"] = offset
     if np.isfinite(offset) and abs(offset) > lim.max_surface_offset_mm:

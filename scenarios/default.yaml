@@ -118,6 +118,7 @@ pipeline:
     max_probe_tilt_deg: 60.0  # largest angle between the probe's beam (reversed) and the registered spine's posterior, deg
     max_skin_gap_mm: 10.0  # largest distance from the probe face to the registered MRI skin, mm
     max_cranial_angle_deg: 45.0  # largest angle between the captured and the registered cranial direction, deg
+    max_landmark_rms_mm: 15.0  # largest RMS distance of the landmark captures from their registered MRI points, mm: past it the registration and the captures name different places (measured on the twin, captures on the skin: up to 5.4 mm with every error source, 7.5-9.7 mm with the spine flexed 8 deg per level, 42-57 mm for registrations a level off)
     alternatives: true  # refine and score alternative hypotheses (rolls, flip, one-level shifts) of the registration
     take_better_alternative: true  # a robust registration takes a distinct hypothesis the landmarks do not rule out when it fits clearly better, and is verified again
     alternative_roll_deg: 20.0  # roll (each way) of the rolled hypotheses, deg

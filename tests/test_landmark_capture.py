@@ -85,3 +85,26 @@ def test_a_capture_without_a_usable_pose_is_lost_with_its_reason():
                                         np.zeros(1, bool), ("marker m2 occluded",), "skin-contact",
                                         CALIB.probetip_T_image)
     assert caps == {} and warnings[0].startswith("landmark capture L3 lost: none of its 1 frame(s) usable")
+
+
+@pytest.mark.parametrize(("shift_mm", "refused"), [(3.0, False), (14.0, False), (40.0, True)])
+def test_a_registration_far_from_the_landmark_captures_is_refused(monkeypatch, shift_mm, refused):
+    """`integrity.max_landmark_rms_mm` (15 mm): the captures all `shift_mm` from their registered
+    MRI points (a registration one level off puts them 35-60 mm away)."""
+    import lpguide.pipeline as P
+    from lpguide.config import IntegrityLimits, PipelineConfig
+
+    clean = SimpleNamespace(problems=[], warnings=[], details={})
+    monkeypatch.setattr(P, "check_registration", lambda *a, **k: clean)
+    monkeypatch.setattr(P, "surface_offset_mm", lambda *a, **k: (0.0, None))
+    mri = {"L1": [0.0, 80.0, 70.0], "L2": [0.0, 80.0, 35.0], "L3": [0.0, 80.0, 0.0], "L4": [0.0, 80.0, -35.0]}
+    us = {k: np.add(v, [0.0, 0.0, shift_mm]) for k, v in mri.items()}  # world = mri here
+    config = PipelineConfig(integrity=IntegrityLimits(alternatives=False))
+    problems, _, anatomy, alt = P._verify_once(np.eye(4), np.zeros((0, 3)), (np.zeros((0, 3)), None), None,
+                                               SimpleNamespace(interspinous_targets={}), us, mri, None, None,
+                                               config)
+    assert anatomy.details["landmark_rms_mm"] == pytest.approx(shift_mm)
+    assert alt is None
+    assert bool(problems) == refused
+    if refused:
+        assert problems[0].startswith("registration lies 40 mm (RMS) from the landmark captures (limit 15 mm)")
