@@ -147,16 +147,46 @@ def planning_paths(mri_dir: str | Path) -> tuple[Path, Path]:
     return series, lm_path
 
 
+def _series_without_landmarks(mri_dir: str | Path) -> bool:
+    """A folder holding a DICOM series (itself or as ``mri/``) and no ``landmarks.json`` beside it."""
+    d = Path(mri_dir)
+    if not d.is_dir():
+        return False
+    series = d / "mri" if (d / "mri").is_dir() else d
+    has_dicom = any(p.suffix.lower() == ".dcm" for p in series.iterdir())
+    return has_dicom and not (d / "landmarks.json").is_file() and not (series.parent / "landmarks.json").is_file()
+
+
 def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
     """Bone and skin surfaces and landmarks from a folder with ``mri/`` (DICOM) + ``landmarks.json``
-    (see :func:`planning_paths`); ``contrast``: where the bone surface is
-    (:func:`lpguide.mri.segment.bone_surface_mesh`, ``pipeline.mri_contrast``)."""
+    (see :func:`planning_paths`), or from a plan folder (``lpguide plan``,
+    :func:`lpguide.planning.load_plan`); ``contrast``: where the bone surface is
+    (:func:`lpguide.mri.segment.bone_surface_mesh`, ``pipeline.mri_contrast``; a plan's is already made).
+    A DICOM series without ``landmarks.json`` is planned here (:mod:`lpguide.planning`, the bone's
+    contrast measured), and refused when the plan has a warning (it needs a clinician's review)."""
     from lpguide.mri.dicom_io import read_dicom_series
     from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto
+    from lpguide.planning import is_plan, load_plan
 
+    t0 = time.perf_counter()
+    if is_plan(mri_dir):  # ``lpguide plan``'s folder: its surfaces and landmarks, nothing segmented again
+        mesh, skin, landmarks, doc = load_plan(mri_dir)
+        return mesh, skin, landmarks, {"plan": str(mri_dir), "plan_source": doc.get("source"),
+                                       "plan_warnings": list(doc.get("warnings") or []),
+                                       "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
+    if _series_without_landmarks(mri_dir):  # a patient's MRI alone: planned here, as lpguide plan would
+        from lpguide.planning import make_plan, read_planning_source
+
+        plan = make_plan(read_planning_source(mri_dir))
+        if plan.warnings:
+            raise InputError(mri_dir, f"the automatic plan needs a review ({plan.warnings[0]}): run lpguide plan, "
+                                      "review it in 3D Slicer and give the plan folder")
+        mesh = trimesh.util.concatenate(list(plan.source.bones.values()))
+        return mesh, plan.source.skin, plan.landmarks, {
+            "plan": "made from the MRI (no landmarks.json)", "plan_source": str(mri_dir), "plan_warnings": [],
+            "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
     series, lm_path = planning_paths(mri_dir)
     landmarks = Landmarks.load(lm_path)
-    t0 = time.perf_counter()
     vol = read_dicom_series(series)
     thr = bone_threshold_auto(vol)
     stats: dict = {}
@@ -965,6 +995,7 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
 
     with atomic_output_dir(out, "results", inputs=[dataset, mri_dir]) as tmp:
         mesh, skin, landmarks, mri_info = load_mri(mri_dir, config.mri_contrast)
+        warnings += [f"plan: {w}" for w in mri_info.get("plan_warnings", [])]
 
         def detector(img, sp):
             return detect_edges(img, sp, method=config.edge_method).points_uv
@@ -999,8 +1030,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             integrity = {**integrity, "problem": sweep_jump}
         from lpguide.mri.segment import contrast_contradiction
 
-        seg_problem = contrast_contradiction(mri_info["contrast"], mri_info.get("contrast_measure"),
-                                             mri_info["contrast_source"])
+        seg_problem = "" if "plan" in mri_info else contrast_contradiction(  # a plan was segmented by then
+            mri_info["contrast"], mri_info.get("contrast_measure"), mri_info["contrast_source"])
         if seg_problem:  # the MRI's own intensities refuse its segmentation, whatever the fit
             integrity = {**integrity, "ok": False, "problem": "; ".join(
                 p for p in (integrity["problem"], seg_problem) if p)}

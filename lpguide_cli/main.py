@@ -13,7 +13,7 @@ from pathlib import Path
 
 from lpguide import __version__
 from lpguide.config import EDGE_METHODS, LOCAL_MODES, REGISTRATION_VARIANTS
-from lpguide.errors import LpguideError
+from lpguide.errors import LpguideError, UsageError
 from lpguide.io_utils import dumps_json
 from sim.mri_params import THESIS_VOXEL_MM
 
@@ -127,11 +127,39 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("dataset", type=Path)
     ex.add_argument("--out", required=True, type=Path, help="output .igs.mha or .seq.nrrd file")
 
+    pl = sub.add_parser("plan", help="plan from a patient's own data: landmarks, targets, entry points, for 3D Slicer",
+                        description="Read the planning source (a DICOM series, a NIfTI or NRRD image or label "
+                                    "map, a 3D Slicer segmentation .seg.nrrd, or vertebra meshes: STL/PLY/OBJ, one "
+                                    "file or one per level), compute the landmarks, the interspinous targets, their "
+                                    "midline paths, bone-free cones and entry points, and write a plan folder "
+                                    "(models, Slicer point lists, plan.json, landmarks.json) that 3D Slicer and "
+                                    "'lpguide process --plan PLAN' read.")
+    pl.add_argument("source", type=Path, help="DICOM folder, .nii/.nii.gz/.nrrd/.seg.nrrd, or a mesh file / folder "
+                                              "of L1.stl ...")
+    pl.add_argument("--out", required=True, type=Path, help="the plan folder")
+    pl.add_argument("--labels-map", type=Path, default=None, metavar="LABELS",
+                    help="a label map or Slicer segmentation of the vertebrae beside the image SOURCE (the "
+                         "image then gives the skin)")
+    pl.add_argument("--labels", default=None, metavar="V=LEVEL,...",
+                    help="what a label map's values are, e.g. 5=L3,6=L4 (default: TotalSegmentator's numbers)")
+    pl.add_argument("--landmarks", type=Path, action="append", default=[], metavar="MRK_JSON",
+                    help="a 3D Slicer point list (.mrk.json) whose landmarks (L3: spinous tip, 'L3 centre', "
+                         "L3/L4: target) replace the computed ones; may be given more than once")
+    pl.add_argument("--levels", type=_levels, default=None, help="names of the vertebra parts head to foot, e.g. L2,L3,L4,L5")
+    pl.add_argument("--first-level", default=None, help="name of the topmost part; the others follow")
+    pl.add_argument("--units", default="auto", choices=("auto", "mm", "m"), help="meshes' units (default: from their size)")
+    pl.add_argument("--space", default="auto", metavar="CODE",
+                    help="meshes' coordinate system: LPS, RAS or where +x,+y,+z point (e.g. ALS); default the "
+                         "file's SPACE= header, else LPS")
+
     pr = sub.add_parser("process", help="run the guidance pipeline on a dataset",
                         description="Bone edges -> ultrasound cloud -> registration to the MRI bone -> per-frame "
                                     "local optimisation. Writes us_cloud.pcd, registration.json, estimates.npz.")
     pr.add_argument("dataset", type=Path)
-    pr.add_argument("--mri", required=True, type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom")
+    planning = pr.add_mutually_exclusive_group(required=True)
+    planning.add_argument("--mri", type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom "
+                                                 "(without landmarks.json the MRI is planned as lpguide plan would)")
+    planning.add_argument("--plan", type=Path, dest="mri", help="a plan folder (lpguide plan)")
     pr.add_argument("--out", required=True, type=Path)
     pr.add_argument("--config", type=Path, default=None, metavar="YAML",
                     help="pipeline settings: a scenario file (its pipeline section) or a mapping of the "
@@ -220,6 +248,31 @@ def cmd_phantom_build(args: argparse.Namespace) -> int:
     print(f"phantom {summary['phantom']} ({', '.join(summary['levels'])}) written to {args.out}")
     for k, v in (summary.get("target_cone_half_angle_deg") or {}).items():
         print(f"  target {k:6s} bone-free cone half-angle {v:5.1f} deg")
+    return 0
+
+
+def _label_values(text: str | None) -> dict[int, str] | None:
+    if text is None:
+        return None
+    out = {}
+    for item in text.split(","):
+        v, _, name = item.partition("=")
+        try:
+            out[int(v)] = name.strip()
+        except ValueError:
+            raise UsageError(f"--labels: {item!r} is not VALUE=LEVEL (e.g. 29=L3)") from None
+    return out
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from lpguide.planning import format_plan, make_plan, read_planning_source, write_plan
+
+    inp = read_planning_source(args.source, units=args.units, space=args.space, levels=args.levels,
+                               first_level=args.first_level, labels=_label_values(args.labels),
+                               labels_path=args.labels_map)
+    plan = make_plan(inp, args.landmarks)
+    out = write_plan(plan, args.out)
+    print(format_plan(plan, out))
     return 0
 
 
@@ -412,6 +465,7 @@ COMMANDS = {
     ("phantom", "list"): cmd_phantom_list,
     ("phantom", "build"): cmd_phantom_build,
     ("mri", "segment"): cmd_mri_segment,
+    ("plan", None): cmd_plan,
     ("simulate", None): cmd_simulate,
     ("record", None): cmd_record,
     ("inspect", None): cmd_inspect,

@@ -13,7 +13,7 @@ import trimesh
 
 from lpguide.errors import InputError
 
-__all__ = ["load_mesh"]
+__all__ = ["closed_part", "load_mesh"]
 
 
 def load_mesh(path: str | Path) -> trimesh.Trimesh:
@@ -32,3 +32,22 @@ def load_mesh(path: str | Path) -> trimesh.Trimesh:
         return trimesh.load(path, force="mesh", process=False)
     except Exception as err:  # a corrupt file: name it
         raise InputError(path, f"cannot read the mesh ({type(err).__name__}: {err})") from None
+
+
+def closed_part(mesh: trimesh.Trimesh, where: str | Path) -> trimesh.Trimesh:
+    """A copy of a bone part with its vertices merged, outward oriented and closed (small holes
+    filled); a one-line :class:`InputError` naming ``where`` when it cannot be closed (ray casting
+    inside/outside and the landmarks need a closed surface)."""
+    import numpy as np
+
+    m = trimesh.Trimesh(np.asarray(mesh.vertices, float), np.asarray(mesh.faces), process=True)
+    m.merge_vertices()
+    if not m.is_watertight:
+        trimesh.repair.fill_holes(m)
+    if not m.is_watertight:
+        raise InputError(where, "the mesh is not closed (holes or non-manifold edges): a bone part must be "
+                                "a closed surface")
+    trimesh.repair.fix_normals(m)
+    if m.volume < 0:
+        m.invert()
+    return m

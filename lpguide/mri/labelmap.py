@@ -19,7 +19,7 @@ from skimage.measure import marching_cubes
 
 from lpguide.errors import InputError
 
-__all__ = ["TOTALSEG_VERTEBRAE", "LPS_T_RAS", "read_labelmap", "labelmap_to_meshes"]
+__all__ = ["TOTALSEG_VERTEBRAE", "LPS_T_RAS", "labelmap_to_meshes", "mask_mesh", "nifti_volume", "read_labelmap"]
 
 #: TotalSegmentator label values of the lower spine.
 TOTALSEG_VERTEBRAE: dict[int, str] = {
@@ -30,22 +30,27 @@ TOTALSEG_VERTEBRAE: dict[int, str] = {
 LPS_T_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
-def read_labelmap(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a NIfTI label map: ``(labels [i, j, k] int array, mri_T_voxel (4, 4) LPS mm)``."""
-    path = Path(path)
+def _load_nifti(path: Path, voxels, expected: str):
+    """``(image, voxels(image))`` of a NIfTI file; a one-line :class:`InputError` naming it otherwise."""
     if not path.exists():
         raise InputError(path, "no such file")
     if not path.is_file():
-        raise InputError(path, "not a file (expected a NIfTI label map)")
+        raise InputError(path, f"not a file (expected {expected})")
     try:
         img = nib.load(str(path))
         if not isinstance(img, nib.Nifti1Image | nib.Nifti2Image):
             raise InputError(path, f"not a NIfTI file ({type(img).__name__})")
-        data = np.asarray(img.dataobj)
+        return img, voxels(img)
     except InputError:
         raise
     except Exception as err:  # noqa: BLE001 - nibabel raises many kinds on bad files
         raise InputError(path, f"not a readable NIfTI file ({err.__class__.__name__}: {err})") from None
+
+
+def read_labelmap(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a NIfTI label map: ``(labels [i, j, k] int array, mri_T_voxel (4, 4) LPS mm)``."""
+    path = Path(path)
+    img, data = _load_nifti(path, lambda im: np.asarray(im.dataobj), "a NIfTI label map")
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
     if data.ndim != 3:
@@ -56,6 +61,33 @@ def read_labelmap(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(path, "not a label map (non-integer voxel values)")
         data = rounded.astype(np.int32)
     return data, LPS_T_RAS @ img.affine
+
+
+def nifti_volume(path: str | Path):
+    """A NIfTI image as a :class:`lpguide.mri.volume.Volume` (``mri`` frame: the file's RAS affine
+    turned into LPS; intensities with the file's scaling applied)."""
+    from lpguide.mri.volume import Volume
+
+    path = Path(path)
+    img, data = _load_nifti(path, lambda im: np.asarray(im.get_fdata(dtype=np.float32)), "a NIfTI image")
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise InputError(path, f"expected a 3-D volume, got shape {data.shape}")
+    affine = LPS_T_RAS @ img.affine
+    if abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise InputError(path, "the affine is singular (no voxel size)")
+    return Volume(np.ascontiguousarray(data.transpose(2, 1, 0)), affine,
+                  {"source": str(path), "format": "NIfTI"})
+
+
+def mask_mesh(mask: np.ndarray, mri_T_voxel: np.ndarray) -> trimesh.Trimesh | None:
+    """Smooth watertight mesh (LPS mm) of a binary mask indexed ``[i, j, k]`` (its largest part),
+    smoothed and resampled for its voxel size: a coarse map (3 mm) is smoothed by 0.8 voxel and
+    resampled 3 times finer, a fine one (under 1 mm) by 0.8 voxel without resampling. None if empty."""
+    step = float(np.linalg.norm(np.asarray(mri_T_voxel, float)[:3, :3], axis=0).max())
+    upsample = int(np.clip(round(step / 0.75), 1, 3))
+    return _label_mesh(mask, mri_T_voxel, upsample, 0.8 * step)
 
 
 def _label_mesh(mask: np.ndarray, mri_T_voxel: np.ndarray, upsample: int,

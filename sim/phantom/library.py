@@ -28,6 +28,7 @@ import yaml
 
 from lpguide.anatomy import compute_landmarks, dural_sac_mesh, estimate_canal, spinous_tip
 from lpguide.errors import InputError, UsageError
+from lpguide.geometry.mesh_io import closed_part
 from lpguide.paths import PHANTOMS_DIR, shared_data_dir
 from sim.phantom.model import Phantom
 from sim.phantom.tissue import TissueParams, tissue_block
@@ -48,20 +49,6 @@ def load_params(name: str) -> dict:
         raise InputError(path, "no such phantom parameter file") from None
     except yaml.YAMLError as err:
         raise InputError(path, f"not valid YAML ({err.__class__.__name__})") from None
-
-
-def _clean_part(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
-    """Merge vertices, orient outward and insist on a watertight part."""
-    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, float), np.asarray(mesh.faces), process=True)
-    mesh.merge_vertices()
-    if not mesh.is_watertight:
-        trimesh.repair.fill_holes(mesh)
-    if not mesh.is_watertight:
-        raise InputError(source, "mesh part is not watertight (holes or non-manifold edges)")
-    trimesh.repair.fix_normals(mesh)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
 
 
 def _center(bones: dict[str, trimesh.Trimesh], ref: str) -> dict[str, trimesh.Trimesh]:
@@ -85,7 +72,7 @@ def visible_human_bones(params: dict) -> dict[str, trimesh.Trimesh]:
         except (OSError, ValueError) as err:
             raise InputError(path, f"cannot read mesh ({err})") from None
         v = np.asarray(m.vertices, float) * float(params.get("scale_to_mm", 1000.0))
-        bones[k] = _clean_part(trimesh.Trimesh(v @ REALDATA_MRI_R_SRC.T, m.faces, process=False), str(path))
+        bones[k] = closed_part(trimesh.Trimesh(v @ REALDATA_MRI_R_SRC.T, m.faces, process=False), str(path))
     return _center(bones, "L3")
 
 
@@ -117,7 +104,7 @@ def _label_components(mesh: trimesh.Trimesh, levels: list[str] | None, source: s
     levels = list(levels) if levels else ["L1", "L2", "L3", "L4", "L5", "S1"][: len(parts)]
     if len(levels) != len(parts):
         raise InputError(source, f"{len(parts)} vertebra parts found but {len(levels)} level names given ({','.join(levels)})")
-    bones = {k: _clean_part(p, f"{source} part {k}") for k, p in zip(levels, parts)}
+    bones = {k: closed_part(p, f"{source} part {k}") for k, p in zip(levels, parts)}
     return _center(bones, ref) if center else bones
 
 
@@ -141,7 +128,7 @@ def totalseg_ct_bones(params: dict) -> dict[str, trimesh.Trimesh]:
 
     path = shared_data_dir() / params.get("source", "totalsegmentator-ct/example_ct_totalseg_labels.nii.gz")
     meshes = labelmap_to_meshes(path, labels=params.get("levels", ["L1", "L2", "L3", "L4", "L5", "S1"]))
-    bones = {k: _clean_part(m, f"{path} label {k}") for k, m in meshes.items()}
+    bones = {k: closed_part(m, f"{path} label {k}") for k, m in meshes.items()}
     return _center(bones, "L3")
 
 
