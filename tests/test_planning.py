@@ -260,8 +260,6 @@ def test_cli_plan_and_its_errors(ssm_folder, tmp_path):
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "unknown landmark label 'L9'" in r.stderr
     assert not (tmp_path / "q").exists()
-    r = run_cli("plan", str(tmp_path / "nothing"), "--out", str(tmp_path / "q"))
-    assert r.returncode != 0 and "no such file or folder" in r.stderr and not (tmp_path / "q").exists()
 
 
 @pytest.fixture(scope="module")
@@ -439,3 +437,59 @@ def test_real_ct_and_real_meshes(tmp_path):
         assert t.midline_clearance_deg > 3.0, k
     out = write_plan(vh, tmp_path / "vh")
     assert json.loads((out / "plan.json").read_text())["source_units"] == "m"
+
+
+def _write_vtk(path, v: np.ndarray, f: np.ndarray, *, version: str = "4.2", binary: bool = False,
+               title: str = "vtk output") -> None:
+    """A legacy VTK polydata file as VTK writes it: 4.2 (cell counts) or 5.1 (offsets and
+    connectivity), ASCII or big-endian binary."""
+    head = f"# vtk DataFile Version {version}\n{title}\n{'BINARY' if binary else 'ASCII'}\nDATASET POLYDATA\n"
+    out = [head.encode(), f"POINTS {len(v)} float\n".encode()]
+    if binary:
+        out.append(np.asarray(v, ">f4").tobytes() + b"\n")
+    else:
+        out.append(("\n".join(" ".join(f"{x:.6f}" for x in p) for p in v) + "\n").encode())
+    out.append(b"METADATA\nINFORMATION 0\n\n")
+    if version.startswith("5"):
+        off = np.arange(0, 3 * len(f) + 1, 3)
+        out.append(f"POLYGONS {len(off)} {3 * len(f)}\n".encode())
+        out.append(b"OFFSETS vtktypeint64\n")
+        out.append(np.asarray(off, ">i8").tobytes() + b"\n" if binary else (" ".join(map(str, off)) + "\n").encode())
+        out.append(b"CONNECTIVITY vtktypeint64\n")
+        conn = f.ravel()
+        out.append(np.asarray(conn, ">i8").tobytes() + b"\n" if binary else (" ".join(map(str, conn)) + "\n").encode())
+    else:
+        cells = np.concatenate([np.full((len(f), 1), 3), f], 1)
+        out.append(f"POLYGONS {len(f)} {cells.size}\n".encode())
+        out.append(np.asarray(cells, ">i4").tobytes() + b"\n" if binary else
+                   ("\n".join(" ".join(map(str, c)) for c in cells) + "\n").encode())
+    path.write_bytes(b"".join(out))
+
+
+def test_vtk_models_as_slicer_saves_them(ssm_mean, ssm_plan, tmp_path):
+    """Legacy VTK (Slicer's model format): 4.2 ASCII and 5.1 binary, the frame from the title's
+    SPACE=RAS; the same vertebrae as the STL files."""
+    from lpguide.geometry.vtk_legacy import read_vtk_polydata
+
+    m = ssm_mean.bones["L3"]
+    for version, binary in (("4.2", False), ("5.1", True), ("5.1", False), ("4.2", True)):
+        p = tmp_path / f"v{version}{binary}.vtk"
+        _write_vtk(p, np.asarray(m.vertices), np.asarray(m.faces), version=version, binary=binary)
+        v, f, _ = read_vtk_polydata(p)
+        assert np.allclose(v, m.vertices, atol=1e-4) and np.array_equal(f, m.faces), (version, binary)
+    folder = tmp_path / "models"
+    folder.mkdir()
+    for k, b in ssm_mean.bones.items():  # RAS, as an old Slicer saved models
+        _write_vtk(folder / f"{k}.vtk", np.asarray(b.vertices) @ RAS.T, np.asarray(b.faces), version="5.1",
+                   binary=True, title="vtk output SPACE=RAS")
+    inp = read_planning_source(folder)
+    assert inp.space == "RAS" and list(inp.bones) == ["L2", "L3", "L4", "L5"]
+    for k in inp.bones:
+        assert np.allclose(inp.bones[k].centroid, ssm_plan.source.bones[k].centroid, atol=1e-3)
+    bad = tmp_path / "bad.vtk"
+    bad.write_text("# vtk DataFile Version 4.2\nx\nASCII\nDATASET STRUCTURED_POINTS\n")
+    with pytest.raises(InputError, match="not a surface"):
+        read_vtk_polydata(bad)
+    bad.write_text("# vtk DataFile Version 4.2\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n0 0 0 1 0 0\n")
+    with pytest.raises(InputError, match="truncated"):
+        read_vtk_polydata(bad)

@@ -16,9 +16,10 @@
   ``L3 vertebra``, ``vertebrae_L3``; ``sacrum`` is S1) is that vertebra, the others (skin, ...)
   are left out. An image with ``labels_path`` beside it gives the bones from the label map or
   segmentation and the skin from the image;
-- **meshes** (STL, PLY, OBJ): one file whose connected parts are the vertebrae, or a folder with
-  one file per vertebra named by its level (``L3.stl``). The coordinate system is read from the
-  ``SPACE=LPS`` / ``SPACE=RAS`` comment 3D Slicer writes in the file's header (Slicer writes
+- **meshes** (STL, PLY, OBJ, legacy VTK: :mod:`lpguide.geometry.vtk_legacy`): one file whose
+  connected parts are the vertebrae, or a folder with one file per vertebra named by its level
+  (``L3.stl``). The coordinate system is read from the ``SPACE=LPS`` / ``SPACE=RAS`` comment 3D
+  Slicer writes in the file's header (Slicer writes
   LPS since 4.11 and assumes LPS when a file says nothing; so does this), or given as ``space``:
   ``LPS``, ``RAS`` or any three-letter code of where the file's +x, +y, +z point (the Visible
   Human meshes in the shared data are ``ALS``: +x anterior, +y left, +z superior). Units are
@@ -51,7 +52,7 @@ from lpguide.landmarks import LEVELS
 
 __all__ = ["MESH_SUFFIXES", "PlanningInput", "axes_matrix", "name_levels", "read_planning_source"]
 
-MESH_SUFFIXES = (".stl", ".ply", ".obj")
+MESH_SUFFIXES = (".stl", ".ply", ".obj", ".vtk")
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
 NRRD_SUFFIXES = (".nrrd",)  # also 3D Slicer's .seg.nrrd
 #: a lumbar vertebra's largest extent (mm): between these it is millimetres, 1000 times smaller metres
@@ -199,6 +200,11 @@ def _split(mesh: trimesh.Trimesh, where: str) -> list[trimesh.Trimesh]:
 
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:
+    if path.suffix.lower() == ".vtk":  # 3D Slicer's own model format (legacy VTK polydata)
+        from lpguide.geometry.vtk_legacy import read_vtk_polydata
+
+        v, f, _ = read_vtk_polydata(path)
+        return trimesh.Trimesh(v, f, process=False)
     try:
         m = trimesh.load(path, force="mesh", process=False)
     except Exception as err:  # noqa: BLE001 - trimesh raises many kinds on a corrupt file
@@ -465,7 +471,7 @@ def source_kind(path: Path) -> str:
         if name.endswith(NIFTI_SUFFIXES + NRRD_SUFFIXES):
             return "volume"
         raise InputError(path, "not a planning source: expected a DICOM folder, a NIfTI or NRRD volume or label "
-                               "map (.nii, .nii.gz, .nrrd, .seg.nrrd) or meshes (.stl, .ply, .obj)")
+                               "map (.nii, .nii.gz, .nrrd, .seg.nrrd) or meshes (.stl, .ply, .obj, .vtk)")
     if any(p.suffix.lower() in MESH_SUFFIXES for p in path.iterdir()):
         return "meshes"
     return "volume"
