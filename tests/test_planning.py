@@ -493,3 +493,26 @@ def test_vtk_models_as_slicer_saves_them(ssm_mean, ssm_plan, tmp_path):
     bad.write_text("# vtk DataFile Version 4.2\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n0 0 0 1 0 0\n")
     with pytest.raises(InputError, match="truncated"):
         read_vtk_polydata(bad)
+
+
+def test_a_t1_mri_its_vertebrae_touching(ssm_mean):
+    """A T1-weighted MRI (marrow bright in a dark cortex, the real MRI's contrast) of ssm-mean at
+    0.6 mm, where the cortices of neighbouring vertebrae touch: told apart on the bone's voxels,
+    cortex included; the landmarks near the true ones. A part taller than a vertebra is refused."""
+    import os
+
+    from lpguide.planning.sources import _check_patient_frame
+    from sim.mri import mri_series_cached
+
+    series = mri_series_cached(ssm_mean, os.environ["LPGUIDE_CACHE"], spacing=(0.6, 0.6, 1.0), appearance="t1",
+                               progress=False)
+    inp = read_planning_source(series, first_level="L2")
+    assert "cortex contrast" in inp.notes[0] and "told apart" in inp.notes[0]
+    plan = make_plan(inp)
+    truth = ssm_mean.landmarks
+    assert max(_dist(plan.landmarks.spinous_tips, truth.spinous_tips).values()) < 1.5
+    assert max(_dist(plan.landmarks.alignment_centres, truth.alignment_centres).values()) < 1.0
+    assert set(plan.landmarks.interspinous_targets) == {"L2/L3", "L3/L4", "L4/L5"} and not plan.warnings
+    two = trimesh.util.concatenate([ssm_mean.bones["L3"], ssm_mean.bones["L4"]])
+    with pytest.raises(InputError, match="part L3 is .* more than one vertebra"):
+        _check_patient_frame({"L2": ssm_mean.bones["L2"], "L3": two}, "x")

@@ -348,6 +348,7 @@ def bone_surface_mesh(
     stats: dict | None = None,
     contrast: str = "auto",
     cortex_max_mm: float = 2.0,
+    mask_out: list | None = None,
 ) -> trimesh.Trimesh:
     """Bone surface (LPS mm) by marching cubes.
 
@@ -375,6 +376,8 @@ def bone_surface_mesh(
         and the contrast used (with ``"cortex"``, the cortex's level and threshold).
     contrast : ``"auto"``, ``"bright"`` or ``"cortex"``.
     cortex_max_mm : how far outside the marrow the cortex may reach (``"cortex"``), mm.
+    mask_out : if a list is given, it receives ``(mask, crop)``: the bone's voxels (``[k, j, i]``,
+        the cortex included) on the crop of the volume (slices) the surface was made on.
 
     Returns
     -------
@@ -414,6 +417,8 @@ def bone_surface_mesh(
         crop = _crop_box(kept, (2, 2, 2))
         src, kept_c, level = field[crop], kept[crop], threshold
     del field, kept
+    if mask_out is not None:
+        mask_out.append((kept_c if contrast == "cortex" else kept_c & (src > level), crop))
     mesh, mstats = _mesh_at_level(src, kept_c, level, [c.start for c in crop], volume, min_island_mm3)
     if stats is not None:
         stats.update({"threshold": threshold, "islands_removed": n_removed, **mstats, **info})

@@ -157,8 +157,20 @@ def name_levels(parts: list[trimesh.Trimesh], where: str, levels: Sequence[str] 
                             "is not larger than the others); give --levels or --first-level")
 
 
+#: a thoracolumbar vertebra's height head to foot, processes included, is at most this (41-62 mm on
+#: the real meshes here; two of them together 77-96 mm): a taller part holds more than one
+MAX_VERTEBRA_HEIGHT_MM = 70.0
+
+
 def _check_patient_frame(bones: Mapping[str, trimesh.Trimesh], where: str) -> None:
-    """Vertebrae stacked along z and spinous processes toward +y: the frame is LPS."""
+    """Vertebrae stacked along z and spinous processes toward +y: the frame is LPS; and no lumbar
+    part taller than a vertebra (touching vertebrae left together)."""
+    for k, m in bones.items():
+        h = float(m.extents[2])
+        if k != "S1" and h > MAX_VERTEBRA_HEIGHT_MM:
+            raise InputError(where, f"part {k} is {h:.0f} mm head to foot, more than one vertebra (at most "
+                                    f"{MAX_VERTEBRA_HEIGHT_MM:.0f}): touching vertebrae were not told apart; plan "
+                                    "from a label map of the vertebrae")
     if len(bones) >= 2:
         c = np.array([m.centroid for m in bones.values()])
         span = c.max(axis=0) - c.min(axis=0)
@@ -418,22 +430,25 @@ def _skin(vol) -> trimesh.Trimesh:
 
 def _segment_image(vol, where: Path, *, levels, first_level) -> tuple[dict, trimesh.Trimesh, str, str]:
     from lpguide.mri.labelmap import mask_mesh
-    from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto, segment_bone
+    from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto
 
     thr = bone_threshold_auto(vol)
     stats: dict = {}
-    mesh = bone_surface_mesh(vol, threshold=thr, stats=stats)
+    masks: list = []
+    mesh = bone_surface_mesh(vol, threshold=thr, stats=stats, mask_out=masks)
     seg = f"bone segmented at {thr:.0f} ({stats.get('contrast')} contrast)"
     parts = _split(mesh, str(where))
-    if stats.get("contrast") != "cortex":  # the bright class is the bone itself: its mask is the bone
-        mask, _ = segment_bone(vol, thr)
-        labels, n, depth = touching_vertebrae(mask, tuple(float(x) for x in vol.spacing[::-1]))
-        del mask
-        if np.isfinite(depth):  # some vertebrae touched: mesh each from its own voxels
-            ijk = labels.transpose(2, 1, 0)
-            parts = [m for m in (mask_mesh(ijk == i, vol.mri_T_voxel) for i in range(1, n + 1)) if m is not None]
-            seg += (f"; {len(parts)} vertebrae told apart where they touched (their cores deeper than "
-                    f"{depth:.0f} mm, a watershed between them)")
+    mask, crop = masks[0]
+    del masks
+    labels, n, depth = touching_vertebrae(mask, tuple(float(x) for x in vol.spacing[::-1]))
+    del mask
+    if np.isfinite(depth):  # some vertebrae touched: mesh each from its own voxels
+        T = np.array(vol.mri_T_voxel, float)
+        T[:3, 3] += T[:3, :3] @ np.array([crop[2].start, crop[1].start, crop[0].start], float)
+        ijk = labels.transpose(2, 1, 0)
+        parts = [m for m in (mask_mesh(ijk == i, T) for i in range(1, n + 1)) if m is not None]
+        seg += (f"; {len(parts)} vertebrae told apart where they touched (their cores deeper than "
+                f"{depth:.0f} mm, a watershed between them)")
     bones, naming = name_levels(parts, str(where), levels, first_level)
     bones = {k: _clean(m, f"{where} part {k}") for k, m in bones.items()}
     return bones, _skin(vol), naming, seg
