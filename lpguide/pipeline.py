@@ -147,14 +147,18 @@ def planning_paths(mri_dir: str | Path) -> tuple[Path, Path]:
     return series, lm_path
 
 
-def _series_without_landmarks(mri_dir: str | Path) -> bool:
-    """A folder holding a DICOM series (itself or as ``mri/``) and no ``landmarks.json`` beside it."""
+def _without_landmarks(mri_dir: str | Path) -> bool:
+    """Planning data without the project's ``landmarks.json``: any planning source of
+    :func:`lpguide.planning.read_planning_source` (a file: a NIfTI or NRRD volume or label map, a
+    Slicer segmentation, a mesh; a folder: a DICOM series or meshes) with no ``landmarks.json``
+    beside it. A missing path is not (it is reported as missing, as before)."""
     d = Path(mri_dir)
+    if d.is_file():
+        return True
     if not d.is_dir():
         return False
     series = d / "mri" if (d / "mri").is_dir() else d
-    has_dicom = any(p.suffix.lower() == ".dcm" for p in series.iterdir())
-    return has_dicom and not (d / "landmarks.json").is_file() and not (series.parent / "landmarks.json").is_file()
+    return not (d / "landmarks.json").is_file() and not (series.parent / "landmarks.json").is_file()
 
 
 def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trimesh, trimesh.Trimesh, Landmarks, dict]:
@@ -162,8 +166,9 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
     (see :func:`planning_paths`), or from a plan folder (``lpguide plan``,
     :func:`lpguide.planning.load_plan`); ``contrast``: where the bone surface is
     (:func:`lpguide.mri.segment.bone_surface_mesh`, ``pipeline.mri_contrast``; a plan's is already made).
-    A DICOM series without ``landmarks.json`` is planned here (:mod:`lpguide.planning`, the bone's
-    contrast measured), and refused when the plan has a warning (it needs a clinician's review)."""
+    Planning data without ``landmarks.json`` (a DICOM series, or any source ``lpguide plan`` reads)
+    is planned here (:mod:`lpguide.planning`, the bone's contrast measured), and refused when the
+    plan has a warning (it needs a clinician's review) or no skin."""
     from lpguide.mri.dicom_io import read_dicom_series
     from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto
     from lpguide.planning import is_plan, load_plan
@@ -174,13 +179,16 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
         return mesh, skin, landmarks, {"plan": str(mri_dir), "plan_source": doc.get("source"),
                                        "plan_warnings": list(doc.get("warnings") or []),
                                        "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
-    if _series_without_landmarks(mri_dir):  # a patient's MRI alone: planned here, as lpguide plan would
+    if _without_landmarks(mri_dir):  # a patient's planning data alone: planned here, as lpguide plan would
         from lpguide.planning import make_plan, read_planning_source
 
         plan = make_plan(read_planning_source(mri_dir))
         if plan.warnings:
             raise InputError(mri_dir, f"the automatic plan needs a review ({plan.warnings[0]}): run lpguide plan, "
                                       "review it in 3D Slicer and give the plan folder")
+        if plan.source.skin is None:
+            raise InputError(mri_dir, "has no skin surface (a label map or meshes alone): give the image, or plan it "
+                                      "with lpguide plan IMAGE --labels-map LABELS")
         mesh = trimesh.util.concatenate(list(plan.source.bones.values()))
         return mesh, plan.source.skin, plan.landmarks, {
             "plan": "made from the MRI (no landmarks.json)", "plan_source": str(mri_dir), "plan_warnings": [],
@@ -1030,7 +1038,8 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             integrity = {**integrity, "problem": sweep_jump}
         from lpguide.mri.segment import contrast_contradiction
 
-        seg_problem = "" if "plan" in mri_info else contrast_contradiction(  # a plan was segmented by then
+        # (a plan's bone came from labels, meshes, or the MRI with its contrast measured: nothing to contradict)
+        seg_problem = "" if "plan" in mri_info else contrast_contradiction(
             mri_info["contrast"], mri_info.get("contrast_measure"), mri_info["contrast_source"])
         if seg_problem:  # the MRI's own intensities refuse its segmentation, whatever the fit
             integrity = {**integrity, "ok": False, "problem": "; ".join(

@@ -157,8 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "local optimisation. Writes us_cloud.pcd, registration.json, estimates.npz.")
     pr.add_argument("dataset", type=Path)
     planning = pr.add_mutually_exclusive_group(required=True)
-    planning.add_argument("--mri", type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom "
-                                                 "(without landmarks.json the MRI is planned as lpguide plan would)")
+    planning.add_argument("--mri", type=Path, help="folder with mri/ (DICOM) and landmarks.json, e.g. DATASET/phantom; "
+                                                 "without landmarks.json, or any source lpguide plan reads, it is "
+                                                 "planned as lpguide plan would")
     planning.add_argument("--plan", type=Path, dest="mri", help="a plan folder (lpguide plan)")
     pr.add_argument("--out", required=True, type=Path)
     pr.add_argument("--config", type=Path, default=None, metavar="YAML",

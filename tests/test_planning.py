@@ -325,12 +325,12 @@ def test_an_mri_without_landmarks_is_planned_and_an_unsure_plan_refused(small_ru
     import shutil
 
     import lpguide.planning as planning
-    from lpguide.pipeline import _series_without_landmarks, load_mri
+    from lpguide.pipeline import _without_landmarks, load_mri
 
     _, run = small_run
     mri = tmp_path / "patient"
     shutil.copytree(run / "dataset" / "phantom" / "mri", mri / "mri")
-    assert _series_without_landmarks(mri) and not _series_without_landmarks(run / "dataset" / "phantom")
+    assert _without_landmarks(mri) and not _without_landmarks(run / "dataset" / "phantom")
     real = planning.make_plan
 
     def unsure(inp, markups=()):
@@ -345,6 +345,17 @@ def test_an_mri_without_landmarks_is_planned_and_an_unsure_plan_refused(small_ru
     monkeypatch.setattr(planning, "make_plan", real)
     bone, skin, lm, info = load_mri(mri)
     assert info["plan"].startswith("made from the MRI") and set(lm.interspinous_targets) == {"L2/L3", "L3/L4", "L4/L5"}
+
+
+def test_process_takes_any_planning_source_with_a_skin(ssm_labels):
+    """``process --mri`` takes a planning source directly; a label map alone has no skin for the
+    skin checks and captures: refused in one line, with the remedy."""
+    from lpguide.pipeline import _without_landmarks, load_mri
+
+    path, _ = ssm_labels
+    assert _without_landmarks(path) and not _without_landmarks(path.parent / "missing.nii.gz")
+    with pytest.raises(InputError, match="no skin surface.*--labels-map"):
+        load_mri(path)
 
 
 def test_nrrd_label_map_and_slicer_segmentation(ssm_labels, tmp_path):

@@ -229,6 +229,8 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
 def _read_meshes(path: Path, *, units: str, space: str, levels, first_level) -> PlanningInput:
     """Meshes: one file (its connected parts) or a folder of one file per level."""
     if path.is_dir():
+        if levels or first_level:
+            raise UsageError("--levels / --first-level: a folder of meshes is named by its file names")
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in MESH_SUFFIXES and not p.name.startswith("."))
         named = {p.stem.split(".")[0].upper(): p for p in files}
         per_level = {k: v for k, v in named.items() if k in LEVELS}
@@ -273,8 +275,6 @@ def _read_meshes(path: Path, *, units: str, space: str, levels, first_level) -> 
             bones[k] = _clean(mm, str(per_level[k]))
         bones = dict(sorted(bones.items(), key=lambda kv: LEVELS.index(kv[0])))
         naming = "levels from the file names"
-        if levels or first_level:
-            raise UsageError("--levels / --first-level: a folder of meshes is named by its file names")
     _check_patient_frame(bones, str(path))
     return PlanningInput(path, "meshes", bones, None,
                          [f"meshes: {len(bones)} vertebrae ({', '.join(bones)}), {naming}",
