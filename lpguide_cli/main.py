@@ -129,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plan", help="plan from a patient's own data: landmarks, targets, entry points, for 3D Slicer",
                         description="Read the planning source (a DICOM series, a NIfTI or NRRD image or label "
-                                    "map, a 3D Slicer segmentation .seg.nrrd, or vertebra meshes: STL/PLY/OBJ/VTK, one "
+                                    "map, a 3D Slicer segmentation .seg.nrrd, or vertebra meshes: STL/PLY/OBJ/VTK/VTP, one "
                                     "file or one per level), compute the landmarks, the interspinous targets, their "
                                     "midline paths, bone-free cones and entry points, and write a plan folder "
                                     "(models, Slicer point lists, plan.json, landmarks.json) that 3D Slicer and "

@@ -527,3 +527,29 @@ def test_a_t1_mri_its_vertebrae_touching(ssm_mean):
     two = trimesh.util.concatenate([ssm_mean.bones["L3"], ssm_mean.bones["L4"]])
     with pytest.raises(InputError, match="part L3 is .* more than one vertebra"):
         _check_patient_frame({"L2": ssm_mean.bones["L2"], "L3": two}, "x")
+
+
+def test_vtk_files_written_by_vtk_itself():
+    """Files VTK 9.7 wrote (``tests/data/vtk/make_files.py``): legacy 4.2 and 5.1, ASCII and binary;
+    XML in every data mode (ASCII, inline base64, appended raw and base64, uncompressed and zlib,
+    UInt32 and UInt64 headers, big-endian), and as 3D Slicer saves a .vtp (its frame in a field-data
+    array SPACE). Each reads as the sphere VTK made; quads are fanned into triangles."""
+    from lpguide.geometry.vtk_legacy import read_vtk_polydata
+    from lpguide.geometry.vtk_xml import read_vtp
+    from lpguide.paths import REPO_ROOT
+    from lpguide.planning.sources import _header_space
+
+    folder = REPO_ROOT / "tests" / "data" / "vtk"
+    truth = json.loads((folder / "sphere.json").read_text())
+    P, T = np.array(truth["points"]), np.array(truth["triangles"])
+    files = sorted(folder.glob("*.vt?"))
+    assert len(files) == 15
+    for f in files:
+        v, t, space = read_vtp(f) if f.suffix == ".vtp" else read_vtk_polydata(f)
+        if f.stem.startswith("plane"):
+            assert len(v) == 9 and len(t) == 8, f.name  # 4 quads
+            continue
+        assert np.allclose(v, P) and np.array_equal(t, T), f.name
+    assert _header_space(folder / "slicer_ras_appended_zlib.vtp") == "RAS"
+    assert _header_space(folder / "slicer_ras_ascii.vtp") == "RAS"
+    assert _header_space(folder / "sphere_binary_51.vtk") == "RAS" and _header_space(folder / "sphere_ascii.vtp") is None

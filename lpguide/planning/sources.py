@@ -16,7 +16,7 @@
   ``L3 vertebra``, ``vertebrae_L3``; ``sacrum`` is S1) is that vertebra, the others (skin, ...)
   are left out. An image with ``labels_path`` beside it gives the bones from the label map or
   segmentation and the skin from the image;
-- **meshes** (STL, PLY, OBJ, legacy VTK: :mod:`lpguide.geometry.vtk_legacy`): one file whose
+- **meshes** (STL, PLY, OBJ, VTK: :mod:`lpguide.geometry.vtk_legacy`, :mod:`lpguide.geometry.vtk_xml`): one file whose
   connected parts are the vertebrae, or a folder with one file per vertebra named by its level
   (``L3.stl``). The coordinate system is read from the ``SPACE=LPS`` / ``SPACE=RAS`` comment 3D
   Slicer writes in the file's header (Slicer writes
@@ -52,7 +52,7 @@ from lpguide.landmarks import LEVELS
 
 __all__ = ["MESH_SUFFIXES", "PlanningInput", "axes_matrix", "name_levels", "read_planning_source"]
 
-MESH_SUFFIXES = (".stl", ".ply", ".obj", ".vtk")
+MESH_SUFFIXES = (".stl", ".ply", ".obj", ".vtk", ".vtp")
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
 NRRD_SUFFIXES = (".nrrd",)  # also 3D Slicer's .seg.nrrd
 #: a lumbar vertebra's largest extent (mm): between these it is millimetres, 1000 times smaller metres
@@ -95,7 +95,13 @@ def axes_matrix(code: str, where: str = "space") -> np.ndarray:
 
 def _header_space(path: Path) -> str | None:
     """The ``SPACE=...`` 3D Slicer writes in a mesh file's header (STL's first 80 bytes or first
-    line, a comment of OBJ and PLY), or None."""
+    line, a comment of OBJ and PLY, legacy VTK's title line; an XML VTK file's field-data array
+    ``SPACE``), or None."""
+    if path.suffix.lower() == ".vtp":
+        from lpguide.geometry.vtk_xml import read_vtp
+
+        space = read_vtp(path)[2]
+        return space if space in ("LPS", "RAS") else None
     try:
         with path.open("rb") as f:
             head = f.read(4096)
@@ -216,6 +222,11 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
         from lpguide.geometry.vtk_legacy import read_vtk_polydata
 
         v, f, _ = read_vtk_polydata(path)
+        return trimesh.Trimesh(v, f, process=False)
+    if path.suffix.lower() == ".vtp":  # and its XML one
+        from lpguide.geometry.vtk_xml import read_vtp
+
+        v, f, _ = read_vtp(path)
         return trimesh.Trimesh(v, f, process=False)
     try:
         m = trimesh.load(path, force="mesh", process=False)
@@ -486,7 +497,7 @@ def source_kind(path: Path) -> str:
         if name.endswith(NIFTI_SUFFIXES + NRRD_SUFFIXES):
             return "volume"
         raise InputError(path, "not a planning source: expected a DICOM folder, a NIfTI or NRRD volume or label "
-                               "map (.nii, .nii.gz, .nrrd, .seg.nrrd) or meshes (.stl, .ply, .obj, .vtk)")
+                               "map (.nii, .nii.gz, .nrrd, .seg.nrrd) or meshes (.stl, .ply, .obj, .vtk, .vtp)")
     if any(p.suffix.lower() in MESH_SUFFIXES for p in path.iterdir()):
         return "meshes"
     return "volume"
