@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from lpguide.errors import InputError, UsageError
+from lpguide.geometry.mesh_io import write_stl
 from lpguide.geometry.raycast import MeshScene
 from lpguide.landmarks import Landmarks
 from lpguide.planning import (
@@ -22,7 +23,6 @@ from lpguide.planning import (
     write_plan,
 )
 from lpguide.planning.markups import apply_markups
-from lpguide.planning.plan import write_stl
 from lpguide.planning.sources import axes_matrix
 from tests.conftest import run_cli
 

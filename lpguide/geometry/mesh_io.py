@@ -13,7 +13,7 @@ import trimesh
 
 from lpguide.errors import InputError
 
-__all__ = ["closed_part", "load_mesh"]
+__all__ = ["closed_part", "load_mesh", "write_stl"]
 
 
 def load_mesh(path: str | Path) -> trimesh.Trimesh:
@@ -51,3 +51,21 @@ def closed_part(mesh: trimesh.Trimesh, where: str | Path) -> trimesh.Trimesh:
     if m.volume < 0:
         m.invert()
     return m
+
+
+def write_stl(mesh: trimesh.Trimesh, path: str | Path, space: str = "LPS") -> Path:
+    """A binary STL, written whole or not at all, whose 80-byte header says ``SPACE=LPS`` (how 3D
+    Slicer marks a model's frame; the ``mri`` frame is LPS)."""
+    import numpy as np
+
+    from lpguide.io_utils import atomic_write
+
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.faces, np.int64)
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    rec = np.zeros(len(f), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["n"], rec["v"] = n, tri
+    header = f"lpguide SPACE={space}".encode().ljust(80, b" ")
+    return atomic_write(path, header + np.uint32(len(f)).tobytes() + rec.tobytes())

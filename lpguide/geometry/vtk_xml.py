@@ -61,6 +61,14 @@ class _Reader:
             pos += int(s)
         return b"".join(out)
 
+    def _b64_head(self, text: str) -> tuple[np.ndarray, int]:
+        """A compressed array's header, base64-encoded apart from its blocks at the start of
+        ``text``: ``(header values, its length in base64 characters)``."""
+        hs = self.header.itemsize
+        nb = int(np.frombuffer(base64.b64decode(text[: _b64len(3 * hs)])[:hs], self.header)[0])
+        hlen = _b64len((3 + nb) * hs)
+        return np.frombuffer(base64.b64decode(text[:hlen])[: (3 + nb) * hs], self.header), hlen
+
     def _binary(self, text: str) -> bytes:
         """An inline base64 array's bytes."""
         text = "".join(text.split())
@@ -70,10 +78,7 @@ class _Reader:
                 raw = base64.b64decode(text)
                 n = int(np.frombuffer(raw[:hs], self.header)[0])
                 return raw[hs : hs + n]
-            first = base64.b64decode(text[: _b64len(3 * hs)])
-            nb = int(np.frombuffer(first[:hs], self.header)[0])
-            hlen = _b64len((3 + nb) * hs)
-            head = np.frombuffer(base64.b64decode(text[:hlen])[: (3 + nb) * hs], self.header)
+            head, hlen = self._b64_head(text)
             return self._blocks(head, base64.b64decode(text[hlen:]))
         except (binascii.Error, ValueError, IndexError):
             raise InputError(self.path, "VTK binary data is not valid base64 of a VTK array") from None
@@ -93,11 +98,8 @@ class _Reader:
                     if len(raw) >= hs + n:  # header and data encoded together
                         return raw[hs : hs + n]
                     return base64.b64decode(text[_b64len(hs) : _b64len(hs) + _b64len(n)])[:n]
-                first = base64.b64decode(text[: _b64len(3 * hs)])
-                nb = int(np.frombuffer(first[:hs], self.header)[0])
-                hlen = _b64len((3 + nb) * hs)
-                head = np.frombuffer(base64.b64decode(text[:hlen])[: (3 + nb) * hs], self.header)
-                total = int(head[3 : 3 + nb].sum())
+                head, hlen = self._b64_head(text)
+                total = int(head[3 : 3 + int(head[0])].sum())
                 return self._blocks(head, base64.b64decode(text[hlen : hlen + _b64len(total)]))
             if not self.zlib:
                 n = int(np.frombuffer(a[offset : offset + hs], self.header)[0])

@@ -516,10 +516,11 @@ def mesh_to_point_cloud(
 
 
 def write_mesh_stl(mesh: trimesh.Trimesh, path: str | Path) -> Path:
-    """Write a binary STL (mm, the mesh's frame)."""
-    path = Path(path)
-    mesh.export(path, file_type="stl")
-    return path
+    """Write a binary STL (mm, the ``mri`` frame, marked ``SPACE=LPS`` for 3D Slicer:
+    :func:`lpguide.geometry.mesh_io.write_stl`)."""
+    from lpguide.geometry.mesh_io import write_stl
+
+    return write_stl(mesh, path)
 
 
 def write_point_cloud_pcd(pcd: o3d.geometry.PointCloud, path: str | Path) -> Path:

@@ -44,6 +44,7 @@ from lpguide.anatomy import (
     sorted_levels,
 )
 from lpguide.errors import InputError
+from lpguide.geometry.mesh_io import write_stl
 from lpguide.geometry.raycast import MeshScene
 from lpguide.io_utils import atomic_output_dir, atomic_write, check_output_dir, dumps_json
 from lpguide.landmarks import Landmarks
@@ -51,7 +52,7 @@ from lpguide.planning.markups import apply_markups, write_markups
 from lpguide.planning.sources import PlanningInput
 
 __all__ = ["PLAN_KIND", "Plan", "TargetPlan", "format_plan", "is_plan", "load_plan", "make_plan",
-           "write_plan", "write_stl"]
+           "write_plan"]
 
 PLAN_KIND = "plan"
 #: a spinous tip farther than this from the median of the tips' lateral positions: no spinous process
@@ -220,19 +221,6 @@ def make_plan(inp: PlanningInput, markups: Iterable[str | Path] = ()) -> Plan:
                                 f"{abs(v[0] - mid):.0f} mm to the side): its parts may belong to a neighbour; check "
                                 "the vertebrae in 3D Slicer (or plan from a label map)")
     return Plan(inp, sac, lm, targets, notes, warnings)
-
-
-def write_stl(mesh: trimesh.Trimesh, path: str | Path, space: str = "LPS") -> Path:
-    """A binary STL whose 80-byte header says ``SPACE=LPS`` (how 3D Slicer marks a model's frame)."""
-    v = np.asarray(mesh.vertices, np.float32)
-    f = np.asarray(mesh.faces, np.int64)
-    tri = v[f]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    rec = np.zeros(len(f), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
-    rec["n"], rec["v"] = n, tri
-    header = f"lpguide plan SPACE={space}".encode().ljust(80, b" ")
-    return atomic_write(path, header + np.uint32(len(f)).tobytes() + rec.tobytes())
 
 
 def write_plan(plan: Plan, out: str | Path) -> Path:

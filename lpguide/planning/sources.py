@@ -534,8 +534,12 @@ def read_planning_source(path: str | Path, *, units: str = "auto", space: str = 
         vol, what = None, "Slicer segmentation"
     else:
         vol, what = _read_volume(path)
-    if vol is None or (what in ("NIfTI", "NRRD") and _is_label_map(vol.array)):
-        data, mri_T_voxel, labels, how = _read_label_file(path, labels)
+    label_map = vol is None or (what in ("NIfTI", "NRRD") and _is_label_map(vol.array))
+    if label_map:
+        if vol is None:  # a Slicer segmentation
+            data, mri_T_voxel, labels, how = _read_label_file(path, labels)
+        else:  # the voxels already read, as labels
+            data, mri_T_voxel, how = np.rint(vol.array).astype(np.int32).transpose(2, 1, 0), vol.mri_T_voxel, ""
         bones, how = _labels_to_bones(data, mri_T_voxel, path, labels, how)
         _check_patient_frame(bones, str(path))
         return PlanningInput(path, "label map", bones, None,
