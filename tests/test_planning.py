@@ -47,6 +47,7 @@ def ssm_plan(ssm_folder):
     return make_plan(read_planning_source(ssm_folder))
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_mesh_folder_gives_the_twins_landmarks(ssm_mean, ssm_plan):
     """Per-level STL files in LPS: the levels from the names, the tips and centres exactly the
     twin's (the same anatomy), a target in each interspinous gap."""
@@ -68,6 +69,7 @@ def test_mesh_folder_gives_the_twins_landmarks(ssm_mean, ssm_plan):
     assert any("LPS (no SPACE" in n or "SPACE=LPS" in n for n in ssm_plan.notes)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_one_mesh_in_metres_and_ras_reads_the_same(ssm_mean, ssm_plan, tmp_path):
     """One merged OBJ in metres, in RAS, with Slicer's SPACE=RAS comment: the units found from the
     size, the frame from the header, the levels from --first-level; the same landmarks."""
@@ -89,6 +91,7 @@ def test_one_mesh_in_metres_and_ras_reads_the_same(ssm_mean, ssm_plan, tmp_path)
         read_planning_source(path)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_any_axes_code(ssm_mean, ssm_plan, tmp_path):
     """A file whose axes are none of LPS/RAS (the Visible Human files: +x anterior, +y left,
     +z superior) reads with --space ALS."""
@@ -129,6 +132,7 @@ def ssm_labels(ssm_mean, tmp_path_factory):
     return path, read_planning_source(path)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_label_map_nifti(ssm_mean, ssm_labels, tmp_path):
     """A NIfTI label map (RAS, numbered as TotalSegmentator numbers): one vertebra per label, the
     landmarks within a voxel or two of the meshes' own; no skin, no entry points."""
@@ -152,6 +156,7 @@ def test_label_map_nifti(ssm_mean, ssm_labels, tmp_path):
         read_planning_source(other)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_slicer_round_trip_moves_the_target(ssm_plan, tmp_path):
     """Export the plan, edit one target in its Slicer point list (saved as Slicer may: RAS), import
     it with --landmarks: that target moves to the edited point and gets its own cone; the others
@@ -188,6 +193,7 @@ def test_slicer_round_trip_moves_the_target(ssm_plan, tmp_path):
     assert again.targets["L3/L4"].half_angle_deg != pytest.approx(ssm_plan.targets["L3/L4"].half_angle_deg, abs=1e-6)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_markups_errors(ssm_plan, tmp_path):
     lm = ssm_plan.landmarks
     bad = tmp_path / "bad.mrk.json"
@@ -223,6 +229,7 @@ def test_markups_errors(ssm_plan, tmp_path):
     assert np.allclose(lm.spinous_tips["L4"], ssm_plan.landmarks.spinous_tips["L4"])  # the input is not changed
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_source_errors(ssm_mean, ssm_folder, tmp_path):
     with pytest.raises(InputError, match="no such file or folder"):
         read_planning_source(tmp_path / "missing.stl")
@@ -247,6 +254,7 @@ def test_source_errors(ssm_mean, ssm_folder, tmp_path):
         read_planning_source(merged, levels=["L1", "L2"])
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_cli_plan_and_its_errors(ssm_folder, tmp_path):
     """``lpguide plan`` writes the folder and prints the targets; a bad source is one line, exit
     non-zero, no folder left behind."""
@@ -268,6 +276,7 @@ def small_mri_input(small_run):
     return read_planning_source(small_run[1] / "dataset" / "phantom" / "mri", first_level="L2")
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_plan_from_the_mri_feeds_the_pipeline(small_run, small_mri_input, tmp_path):
     """The twin's MRI (DICOM) planned by ``lpguide plan``: its landmarks near the truth, and
     ``process --mri PLAN`` registers with them as it does with the twin's own landmarks."""
@@ -318,6 +327,7 @@ def test_touching_vertebrae_are_told_apart():
     assert n == 2 and not np.isfinite(depth)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_an_mri_without_landmarks_is_planned_and_an_unsure_plan_refused(small_run, small_mri_input, tmp_path,
                                                                         monkeypatch):
     """``process --mri`` on a DICOM series without landmarks.json plans it (lpguide.planning), and
@@ -347,6 +357,7 @@ def test_an_mri_without_landmarks_is_planned_and_an_unsure_plan_refused(small_ru
     assert info["plan"].startswith("made from the MRI") and set(lm.interspinous_targets) == {"L2/L3", "L3/L4", "L4/L5"}
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_process_takes_any_planning_source_with_a_skin(ssm_labels):
     """``process --mri`` takes a planning source directly; a label map alone has no skin for the
     skin checks and captures: refused in one line, with the remedy."""
@@ -358,6 +369,7 @@ def test_process_takes_any_planning_source_with_a_skin(ssm_labels):
         load_mri(path)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_nrrd_label_map_and_slicer_segmentation(ssm_labels, tmp_path):
     """The same label map as NRRD (RAS, gzip) and as a Slicer .seg.nrrd whose segments are named
     (one not a vertebra, two layers): the same vertebrae as the NIfTI gives."""
@@ -477,6 +489,7 @@ def _write_vtk(path, v: np.ndarray, f: np.ndarray, *, version: str = "4.2", bina
     path.write_bytes(b"".join(out))
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_vtk_models_as_slicer_saves_them(ssm_mean, ssm_plan, tmp_path):
     """Legacy VTK (Slicer's model format): 4.2 ASCII and 5.1 binary, the frame from the title's
     SPACE=RAS; the same vertebrae as the STL files."""
@@ -506,6 +519,7 @@ def test_vtk_models_as_slicer_saves_them(ssm_mean, ssm_plan, tmp_path):
         read_vtk_polydata(bad)
 
 
+@pytest.mark.shared_data  # ssm-mean, the real SSM shape, is in ../shared/data
 def test_a_t1_mri_its_vertebrae_touching(ssm_mean):
     """A T1-weighted MRI (marrow bright in a dark cortex, the real MRI's contrast) of ssm-mean at
     0.6 mm, where the cortices of neighbouring vertebrae touch: told apart on the bone's voxels,
