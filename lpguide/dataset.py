@@ -362,6 +362,22 @@ class Dataset:
         return img
 
 
+@dataclass(frozen=True, eq=False)
+class MemoryDataset(Dataset):
+    """A :class:`Dataset` whose images are held in memory (a live session's registration sweep,
+    :mod:`lpguide.live`): ``images`` holds one array per row, (H, W) gray B-mode or (H, W, 3)
+    BGR; ``path`` names where it would be recorded, for messages. Everything that reads a
+    :class:`Dataset` reads it the same way."""
+
+    images: tuple = ()
+
+    def image_path(self, i: int) -> Path:
+        return self.path / f"(frame {int(self.frame[i])}, in memory)"
+
+    def load_image(self, i: int) -> np.ndarray:
+        return self.images[i]
+
+
 def _read_session(path: Path) -> dict:
     p = path / SESSION_JSON
     try:

@@ -95,7 +95,13 @@ from lpguide.registration.per_vertebra import register_per_vertebra
 from lpguide.registration.register import landmark_residuals_mm
 from lpguide.registration.repeatability import SplitSweep, split_sweep
 from lpguide.registration.result import RegistrationResult
-from lpguide.session import bmode_image, session_calibration, session_layout, session_protocol
+from lpguide.session import (
+    Protocol,
+    bmode_image,
+    session_calibration,
+    session_layout,
+    session_protocol,
+)
 
 
 def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
@@ -940,21 +946,33 @@ def _withheld_summary(status: np.ndarray, reasons: list[str]) -> dict[str, int]:
     return counts
 
 
-def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
-            config: PipelineConfig | None = None, *, show_progress: bool = True) -> dict:
-    """Run the pipeline on ``dataset`` with the MRI in ``mri_dir``; write the results into ``out``.
+@dataclass
+class PreparedSession:
+    """A dataset checked for the pipeline (:func:`prepare_session`): everything about it that is
+    known before any image is read."""
 
-    Everything that can be checked is checked before the work starts: the settings, the output
-    folder (never an existing folder that is not a previous ``process`` output, never inside or
-    around an input), ``session.json`` (layout, calibration, protocol), the planning files, and
-    every frame's tracking (:func:`~lpguide.integrity.check_dataset_tracking`): frames that fail
-    are left out of the registration and withheld from guidance, with the reason. The summary
-    (returned, and ``registration.json``) lists every warning; ``warnings`` is empty only for a
-    clean dataset.
-    """
-    config = config or PipelineConfig()
-    out = check_output_dir(out, "results", inputs=[dataset, mri_dir])
-    ds = open_dataset(dataset)
+    ds: object  # the Dataset, with a patient reference: the probe relative to it
+    ds_world: object  # the Dataset as recorded (world)
+    reference: object | None  # lpguide.integrity.reference.PatientReference, or None
+    probe_idx: list  # the probe's marker columns in ds_world
+    ref_idx: list  # the reference's marker columns in ds_world ([] without one)
+    layout: object  # the screen layout (None: B-mode frames)
+    calib: object  # the probe calibration
+    protocol: Protocol
+    tracking: object  # lpguide.integrity.tracking.TrackingReport
+    reg_rows: list
+    dyn_rows: list
+    reg_usable: list
+    sweep_jump: str  # the reference jumped during the sweep ('' if not)
+    warnings: list
+
+
+def prepare_session(dataset, config: PipelineConfig, *, measure_rows: str = "registration") -> PreparedSession:
+    """Check a dataset for :func:`register_session` (cheap: no image is read): the patient
+    reference, ``session.json`` (layout, calibration, protocol) and every frame's tracking, whose
+    limits are measured on the registration sweep's rows (as a live session can); too few usable
+    registration frames is an error."""
+    ds = open_dataset(dataset) if isinstance(dataset, (str, Path)) else dataset
     # with a patient reference the probe is tracked relative to it: every pose below is in the
     # reference's frame, and the registration is reference_T_mri
     reference = patient_reference(ds, config.tracking)
@@ -966,14 +984,14 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
     layout = session_layout(ds)
     calib = session_calibration(ds)
     protocol = session_protocol(ds)
-    planning_paths(mri_dir)
     warnings = list(ds.warnings) + list(protocol.warnings)
     if not protocol.declared:
         warnings.append("session.json has no protocol: every frame is taken as a registration frame")
     reg_rows, dyn_rows = protocol.registration_rows, protocol.dynamic_rows
     if not reg_rows:
         raise InputError(ds.path / "session.json", "no registration frames: nothing to register the MRI to")
-    tracking = check_dataset_tracking(ds, calib, config.tracking)
+    tracking = check_dataset_tracking(ds, calib, config.tracking,
+                                      measure_rows=reg_rows if measure_rows == "registration" else None)
     warnings += tracking.warnings
     sweep_jump = ""
     if reference is not None:
@@ -1000,110 +1018,180 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         lost = tracking.groups(reg_rows)
         warnings.append(f"registration sweep: {len(reg_rows) - len(reg_usable)} of {len(reg_rows)} frames "
                         f"unusable ({', '.join(f'{v} {k}' for k, v in lost.items())})")
+    return PreparedSession(ds, ds_world, reference, probe_idx, ref_idx, layout, calib, protocol, tracking,
+                           reg_rows, dyn_rows, reg_usable, sweep_jump, warnings)
 
+
+@dataclass
+class SessionRegistration:
+    """The registration of a session's sweep (:func:`register_session`) and the per-frame
+    guidance built on it."""
+
+    guide: DynamicGuidance
+    summary: dict  # registration.json's fields about the registration
+    cloud: np.ndarray  # the ultrasound bone cloud, world (or the reference's frame)
+    guide_mesh: trimesh.Trimesh  # the bone the guidance draws with (deformed per vertebra or not)
+    skin: trimesh.Trimesh
+    world_T_mri: np.ndarray  # the registration in world (with a reference: as at the sweep's end)
+    warnings: list
+
+
+def register_session(prep: PreparedSession, mri, config: PipelineConfig) -> SessionRegistration:
+    """Register the MRI to the session's registration sweep and build the per-frame guidance.
+
+    ``mri``: :func:`load_mri`'s ``(bone, skin, landmarks, info)``. Reads the sweep's images;
+    the dynamic frames are left to the caller (:meth:`DynamicGuidance.frame_markers`, as
+    :func:`process` and the live session do)."""
+    ds, calib, protocol, tracking = prep.ds, prep.calib, prep.protocol, prep.tracking
+    reg_rows, reg_usable, reference = prep.reg_rows, prep.reg_usable, prep.reference
+    usable = tracking.usable
+    warnings = list(prep.warnings)
+    mesh, skin, landmarks, mri_info = mri
+    warnings += [f"plan: {w}" for w in mri_info.get("plan_warnings", [])]
+
+    def detector(img, sp):
+        return detect_edges(img, sp, method=config.edge_method).points_uv
+
+    t0 = time.perf_counter()
+    edges = frame_edges(ds, reg_rows, detector, tracking.reasons)
+    cloud = accumulate(edges)
+    us_landmarks, lm_warnings = _landmark_captures(protocol, {e.index: e for e in edges}, usable,
+                                                   tracking.reasons, config.landmark_capture,
+                                                   calib.probetip_T_image)
+    warnings += lm_warnings
+    if len(cloud) < config.sweep.min_points:
+        raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
+    t_edges = time.perf_counter() - t0
+    mri_lm, lost = _mri_capture_points(landmarks, skin, config.landmark_capture)
+    for level in sorted(set(lost) & set(us_landmarks), key=level_sort_key):
+        warnings.append(f"landmark capture {level} not used: the MRI's skin has no point straight "
+                        "posterior of its alignment centre")
+        del us_landmarks[level]
+    visible = posterior_visible_cloud(mesh, spacing_mm=config.icp.surface_spacing_mm)
+    reg = register(cloud, mesh if config.registration == "thesis" else visible, us_landmarks or None,
+                   mri_lm if us_landmarks else None, variant=config.registration,
+                   spacing_mm=config.icp.surface_spacing_mm, max_corr_mm=config.icp.max_corr_mm,
+                   min_fitness=config.icp.min_fitness)
+    t_reg = time.perf_counter() - t0
+    reg_poses = np.array([world_T_image(ds.positions_mm[i], calib) for i in reg_usable])
+    reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
+                                         reg_poses, protocol.registration_sweep, calib, config,
+                                         mri_landmarks=mri_lm)
+    warnings += integrity["warnings"]
+    if prep.sweep_jump and not integrity["problem"]:
+        integrity = {**integrity, "problem": prep.sweep_jump}
+    from lpguide.mri.segment import contrast_contradiction
+
+    # (a plan's bone came from labels, meshes, or the MRI with its contrast measured: nothing to contradict)
+    seg_problem = "" if "plan" in mri_info else contrast_contradiction(
+        mri_info["contrast"], mri_info.get("contrast_measure"), mri_info["contrast_source"])
+    if seg_problem:  # the MRI's own intensities refuse its segmentation, whatever the fit
+        integrity = {**integrity, "ok": False, "problem": "; ".join(
+            p for p in (integrity["problem"], seg_problem) if p)}
+        warnings.append(f"registration not trusted, guidance withheld on every frame: {seg_problem}")
+    t_verify = time.perf_counter() - t0 - t_reg
+    # the spine's shape at the puncture: each vertebra refined on its own; when that moves a
+    # target beyond per_vertebra_apply_mm the guidance draws with the MRI deformed into it
+    per_vertebra, t1 = None, time.perf_counter()
+    guide_mesh, guide_targets = mesh, landmarks.interspinous_targets
+    guide_fit = (reg.fitness, reg.inlier_rmse_mm)  # the gate checks the fit of the model drawn
+    if config.icp.per_vertebra and config.registration != "thesis":
+        pv = register_per_vertebra(
+            cloud, visible[0], visible[1], reg.world_T_mri, landmarks.alignment_centres,
+            landmarks.interspinous_targets, max_corr_mm=config.icp.max_corr_mm,
+            min_points=config.icp.per_vertebra_min_points)
+        corr = pv.correction_mm(landmarks.interspinous_targets)
+        applied = bool(corr) and max(corr.values()) > config.icp.per_vertebra_apply_mm
+        if applied:  # not a fault of the data: the patient's spine, recorded as such
+            guide_mesh, guide_targets = pv.deform(mesh, landmarks.interspinous_targets)
+            deformed = posterior_visible_cloud(guide_mesh, spacing_mm=config.icp.surface_spacing_mm)
+            guide_fit = fit_quality(cloud, deformed[0], reg.world_T_mri, config.icp.max_corr_mm)
+        per_vertebra = {**pv.to_dict(), "correction_mm": {k: round(v, 3) for k, v in corr.items()},
+                        "applied": applied, "fitness": guide_fit[0], "inlier_rmse_mm": guide_fit[1],
+                        "seconds": round(time.perf_counter() - t1, 3)}
+    resid = reg.history.get("landmark_residuals_mm") or {}
+    for level in reg.history.get("landmark_outliers") or []:
+        warnings.append(f"landmark capture {level} lies {resid[level]:.1f} mm from its MRI landmark "
+                        "after registration (captured over the wrong level?)")
+    if reg.history.get("init_error"):
+        got = ", ".join(sorted(us_landmarks)) or "none"
+        why = (f"only {got} usable, 3 levels needed" if len(us_landmarks) < 3
+               else reg.history["init_error"])
+        warnings.append(f"landmark alignment not possible ({why}): the landmark-free "
+                        "initialisation was used")
+
+    split = None
+    if config.error_model.split_sweep and len(landmarks.interspinous_targets):
+        # on the rigid model even when the guidance draws with the deformed one: a model with
+        # a pose per vertebra absorbs the very motion the halves' difference is to show
+        pivot = np.array(list(landmarks.interspinous_targets.values())).mean(0)
+        split = split_sweep([e.points_world for e in edges], ds.image_time_s[reg_rows], visible[0],
+                            visible[1], reg.world_T_mri, pivot, max_corr_mm=config.icp.max_corr_mm)
+    # a deformation found from a one-way sweep may be the patient's motion during it, not a
+    # posture change: each target's move is then part of its error
+    target_sigma = (per_vertebra["correction_mm"] if per_vertebra and per_vertebra["applied"]
+                    and config.error_model.deformation_sigma else None)
+    guide = DynamicGuidance(reg.world_T_mri, *guide_fit, guide_mesh, skin,
+                            guide_targets, calib, config,
+                            registration_frames=len(reg_usable), tracking=tracking.guard,
+                            registration_problem=integrity["problem"],
+                            t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
+                            marker_sigma_mm=None if tracking.distance_noise_mm is None
+                            else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split,
+                            target_sigma_mm=target_sigma,
+                            reference=None if reference is None else reference.guard,
+                            reference_pose=None if reference is None
+                            else reference.world_T_reference[max(reg_usable)])
+    # the registration in world: as the patient reference was at the sweep's last frame
+    T_world, ref_summary = reg.world_T_mri, None
+    if reference is not None:
+        row = max(reg_usable)  # the sweep's last usable frame: its reference pose is usable
+        T_world = reference.world_T_reference[row] @ reg.world_T_mri
+        ref_summary = {**reference.to_dict(), "row": int(row), "reference_T_mri": reg.world_T_mri}
+    summary = {
+        "world_T_mri": T_world, "patient_reference": ref_summary,
+        "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
+        "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
+        "verify_s": round(t_verify, 3), "integrity": integrity, "per_vertebra": per_vertebra,
+        "sweep_split": None if split is None else split.to_dict(),
+        "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),
+        "n_frames_registration": len(reg_rows), "n_frames_registration_used": len(reg_usable),
+        "mri_segmentation": mri_info, "tracking": tracking.to_dict(),
+    }
+    return SessionRegistration(guide, summary, cloud, guide_mesh, skin, T_world, warnings)
+
+
+def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
+            config: PipelineConfig | None = None, *, show_progress: bool = True) -> dict:
+    """Run the pipeline on ``dataset`` with the MRI in ``mri_dir``; write the results into ``out``.
+
+    Everything that can be checked is checked before the work starts: the settings, the output
+    folder (never an existing folder that is not a previous ``process`` output, never inside or
+    around an input), ``session.json`` (layout, calibration, protocol), the planning files, and
+    every frame's tracking (:func:`~lpguide.integrity.check_dataset_tracking`): frames that fail
+    are left out of the registration and withheld from guidance, with the reason. The summary
+    (returned, and ``registration.json``) lists every warning; ``warnings`` is empty only for a
+    clean dataset.
+
+    The stages are :func:`prepare_session`, :func:`register_session` and one
+    :meth:`DynamicGuidance.frame_markers` per dynamic frame, the same calls a live session makes
+    (:mod:`lpguide.live`), so that a recorded live session processed here gets its statuses again.
+    """
+    config = config or PipelineConfig()
+    out = check_output_dir(out, "results", inputs=[dataset, mri_dir])
+    prep = prepare_session(dataset, config)
+    planning_paths(mri_dir)
+    ds, ds_world, calib = prep.ds, prep.ds_world, prep.calib
+    probe_idx, ref_idx, dyn_rows = prep.probe_idx, prep.ref_idx, prep.dyn_rows
     with atomic_output_dir(out, "results", inputs=[dataset, mri_dir]) as tmp:
-        mesh, skin, landmarks, mri_info = load_mri(mri_dir, config.mri_contrast)
-        warnings += [f"plan: {w}" for w in mri_info.get("plan_warnings", [])]
-
-        def detector(img, sp):
-            return detect_edges(img, sp, method=config.edge_method).points_uv
-
-        t0 = time.perf_counter()
-        edges = frame_edges(ds, reg_rows, detector, tracking.reasons)
-        cloud = accumulate(edges)
-        us_landmarks, lm_warnings = _landmark_captures(protocol, {e.index: e for e in edges}, usable,
-                                                       tracking.reasons, config.landmark_capture,
-                                                       calib.probetip_T_image)
-        warnings += lm_warnings
-        if len(cloud) < config.sweep.min_points:
-            raise InputError(ds.path, f"only {len(cloud)} bone points found in the registration sweep")
-        t_edges = time.perf_counter() - t0
-        mri_lm, lost = _mri_capture_points(landmarks, skin, config.landmark_capture)
-        for level in sorted(set(lost) & set(us_landmarks), key=level_sort_key):
-            warnings.append(f"landmark capture {level} not used: the MRI's skin has no point straight "
-                            "posterior of its alignment centre")
-            del us_landmarks[level]
-        visible = posterior_visible_cloud(mesh, spacing_mm=config.icp.surface_spacing_mm)
-        reg = register(cloud, mesh if config.registration == "thesis" else visible, us_landmarks or None,
-                       mri_lm if us_landmarks else None, variant=config.registration,
-                       spacing_mm=config.icp.surface_spacing_mm, max_corr_mm=config.icp.max_corr_mm,
-                       min_fitness=config.icp.min_fitness)
-        t_reg = time.perf_counter() - t0
-        reg_poses = np.array([world_T_image(ds.positions_mm[i], calib) for i in reg_usable])
-        reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
-                                             reg_poses, protocol.registration_sweep, calib, config,
-                                             mri_landmarks=mri_lm)
-        warnings += integrity["warnings"]
-        if sweep_jump and not integrity["problem"]:
-            integrity = {**integrity, "problem": sweep_jump}
-        from lpguide.mri.segment import contrast_contradiction
-
-        # (a plan's bone came from labels, meshes, or the MRI with its contrast measured: nothing to contradict)
-        seg_problem = "" if "plan" in mri_info else contrast_contradiction(
-            mri_info["contrast"], mri_info.get("contrast_measure"), mri_info["contrast_source"])
-        if seg_problem:  # the MRI's own intensities refuse its segmentation, whatever the fit
-            integrity = {**integrity, "ok": False, "problem": "; ".join(
-                p for p in (integrity["problem"], seg_problem) if p)}
-            warnings.append(f"registration not trusted, guidance withheld on every frame: {seg_problem}")
-        t_verify = time.perf_counter() - t0 - t_reg
-        # the spine's shape at the puncture: each vertebra refined on its own; when that moves a
-        # target beyond per_vertebra_apply_mm the guidance draws with the MRI deformed into it
-        per_vertebra, t1 = None, time.perf_counter()
-        guide_mesh, guide_targets = mesh, landmarks.interspinous_targets
-        guide_fit = (reg.fitness, reg.inlier_rmse_mm)  # the gate checks the fit of the model drawn
-        if config.icp.per_vertebra and config.registration != "thesis":
-            pv = register_per_vertebra(
-                cloud, visible[0], visible[1], reg.world_T_mri, landmarks.alignment_centres,
-                landmarks.interspinous_targets, max_corr_mm=config.icp.max_corr_mm,
-                min_points=config.icp.per_vertebra_min_points)
-            corr = pv.correction_mm(landmarks.interspinous_targets)
-            applied = bool(corr) and max(corr.values()) > config.icp.per_vertebra_apply_mm
-            if applied:  # not a fault of the data: the patient's spine, recorded as such
-                guide_mesh, guide_targets = pv.deform(mesh, landmarks.interspinous_targets)
-                deformed = posterior_visible_cloud(guide_mesh, spacing_mm=config.icp.surface_spacing_mm)
-                guide_fit = fit_quality(cloud, deformed[0], reg.world_T_mri, config.icp.max_corr_mm)
-            per_vertebra = {**pv.to_dict(), "correction_mm": {k: round(v, 3) for k, v in corr.items()},
-                            "applied": applied, "fitness": guide_fit[0], "inlier_rmse_mm": guide_fit[1],
-                            "seconds": round(time.perf_counter() - t1, 3)}
-        resid = reg.history.get("landmark_residuals_mm") or {}
-        for level in reg.history.get("landmark_outliers") or []:
-            warnings.append(f"landmark capture {level} lies {resid[level]:.1f} mm from its MRI landmark "
-                            "after registration (captured over the wrong level?)")
-        if reg.history.get("init_error"):
-            got = ", ".join(sorted(us_landmarks)) or "none"
-            why = (f"only {got} usable, 3 levels needed" if len(us_landmarks) < 3
-                   else reg.history["init_error"])
-            warnings.append(f"landmark alignment not possible ({why}): the landmark-free "
-                            "initialisation was used")
-
-        split = None
-        if config.error_model.split_sweep and len(landmarks.interspinous_targets):
-            # on the rigid model even when the guidance draws with the deformed one: a model with
-            # a pose per vertebra absorbs the very motion the halves' difference is to show
-            pivot = np.array(list(landmarks.interspinous_targets.values())).mean(0)
-            split = split_sweep([e.points_world for e in edges], ds.image_time_s[reg_rows], visible[0],
-                                visible[1], reg.world_T_mri, pivot, max_corr_mm=config.icp.max_corr_mm)
-        # a deformation found from a one-way sweep may be the patient's motion during it, not a
-        # posture change: each target's move is then part of its error
-        target_sigma = (per_vertebra["correction_mm"] if per_vertebra and per_vertebra["applied"]
-                        and config.error_model.deformation_sigma else None)
-        guide = DynamicGuidance(reg.world_T_mri, *guide_fit, guide_mesh, skin,
-                                guide_targets, calib, config,
-                                registration_frames=len(reg_usable), tracking=tracking.guard,
-                                registration_problem=integrity["problem"],
-                                t_registration_s=float(np.mean(ds.image_time_s[reg_usable])),
-                                marker_sigma_mm=None if tracking.distance_noise_mm is None
-                                else tracking.distance_noise_mm / np.sqrt(2.0), sweep_split=split,
-                                target_sigma_mm=target_sigma,
-                                reference=None if reference is None else reference.guard,
-                                reference_pose=None if reference is None
-                                else reference.world_T_reference[max(reg_usable)])
+        sr = register_session(prep, load_mri(mri_dir, config.mri_contrast), config)
+        guide, warnings = sr.guide, sr.warnings
         n = len(dyn_rows)
-        log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1], reference is not None)
+        log = _FrameLog(tmp, n, calib.image_size_px[0], calib.image_size_px[1], prep.reference is not None)
         it = progress(range(n), desc="dynamic frames", unit="frame") if show_progress else range(n)
         for j in it:
             i = dyn_rows[j]
-            img = bmode_image(ds, i, layout, calib.image_size_px)
+            img = bmode_image(ds, i, prep.layout, calib.image_size_px)
             f = guide.frame_markers(img, ds_world.positions_mm[i, probe_idx], ds.occluded[i],
                                     float(ds.image_time_s[i]),
                                     float(ds.pose_time_s[i]) if ds.has_pose[i] else None,
@@ -1115,15 +1203,9 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
         if stretch is not None and (warning := stretch.pop("warning")):
             warnings.append(warning)
 
-        # the registration in world: as the patient reference was at the sweep's last frame
-        T_world, ref_summary = reg.world_T_mri, None
-        if reference is not None:
-            row = max(reg_usable)  # the sweep's last usable frame: its reference pose is usable
-            T_world = reference.world_T_reference[row] @ reg.world_T_mri
-            ref_summary = {**reference.to_dict(), "row": int(row), "reference_T_mri": reg.world_T_mri}
-        save_pcd(cloud, tmp / "us_cloud.pcd")  # in the frame of reference_T_mri when there is one
-        guide_mesh.export(tmp / "mri_bone.stl")  # the bone the guidance drew with
-        skin.export(tmp / "mri_skin.stl")
+        save_pcd(sr.cloud, tmp / "us_cloud.pcd")  # in the frame of reference_T_mri when there is one
+        sr.guide_mesh.export(tmp / "mri_bone.stl")  # the bone the guidance drew with
+        sr.skin.export(tmp / "mri_skin.stl")
         (tmp / "safe_regions.json").write_text(
             dumps_json({k: r.summary() for k, r in guide.regions.items()}))
         save_regions(guide.regions, tmp / "safe_regions.npz")  # exact, for scoring and replays
@@ -1131,19 +1213,13 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             # relative to this folder, so that a run stays readable when moved as a whole
             "dataset": os.path.relpath(Path(dataset).resolve(), out),
             "mri": os.path.relpath(Path(mri_dir).resolve(), out), "config": config.to_dict(),
-            "world_T_mri": T_world, "patient_reference": ref_summary,
-            "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
-            "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
-            "verify_s": round(t_verify, 3), "integrity": integrity, "per_vertebra": per_vertebra,
-            "sweep_split": None if split is None else split.to_dict(),
-            "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),
-            "n_frames_registration": len(reg_rows), "n_frames_registration_used": len(reg_usable),
-            "n_frames_dynamic": n, "n_frames_updated": int(log.updated.sum()), "mri_segmentation": mri_info,
+            **sr.summary,
+            "n_frames_dynamic": n, "n_frames_updated": int(log.updated.sum()),
             "n_frames_withheld": int((log.status != "valid").sum()), "withheld_by_reason": withheld,
-            "tracking": tracking.to_dict(), "depth_stretch": stretch, "warnings": warnings,
+            "depth_stretch": stretch, "warnings": warnings,
         }
         (tmp / "registration.json").write_text(dumps_json(summary))
         log.save(tmp / "estimates.npz", dynamic_rows=np.array(dyn_rows, int),
-                 registration_rows=np.array(reg_rows, int), world_T_mri_registration=T_world,
+                 registration_rows=np.array(prep.reg_rows, int), world_T_mri_registration=sr.world_T_mri,
                  eroded=np.array(config.error_model.erode), levels=np.array(guide.levels, dtype=str))
     return summary

@@ -32,6 +32,7 @@ from lpguide.hardware.types import ScreenFrame, TrackerSample
 
 __all__ = [
     "PAIRING_RULES",
+    "average_markers",
     "format_inspection",
     "inspect_dataset",
     "inspect_plus",
@@ -143,21 +144,27 @@ class _PoseMerger:
             return
 
     def averaged(self, sample: TrackerSample, idx: list[int], t_s: float) -> TrackerSample:
-        """``sample`` with the markers ``idx`` replaced by their mean over the samples of the last
-        ``keep_s`` seconds up to ``t_s`` (each marker over the samples that saw it; occluded when
-        none did)."""
-        win = [r for r in self.recent if t_s - self.keep_s <= r.timestamp_s <= t_s] or [sample]
-        pos = np.array(sample.positions_mm, float)
-        occ = np.array(sample.occluded, bool)
-        stack = np.stack([np.asarray(r.positions_mm, float)[idx] for r in win])
-        seen = ~np.stack([np.asarray(r.occluded, bool)[idx] for r in win]) & np.isfinite(stack).all(axis=2)
-        n = seen.sum(axis=0)
-        mean = np.where(seen[..., None], stack, 0.0).sum(axis=0) / np.maximum(n, 1)[:, None]
-        pos[idx] = np.where((n > 0)[:, None], mean, np.nan)
-        occ[idx] = n == 0
-        return TrackerSample(frame_number=sample.frame_number, timestamp_s=sample.timestamp_s,
-                             marker_names=sample.marker_names, positions_mm=pos, occluded=occ,
-                             transforms=sample.transforms)
+        """:func:`average_markers` over the samples kept (the last ``keep_s`` seconds)."""
+        return average_markers(sample, self.recent, idx, t_s, self.keep_s)
+
+
+def average_markers(sample: TrackerSample, recent, idx: list[int], t_s: float, keep_s: float) -> TrackerSample:
+    """``sample`` with the markers ``idx`` replaced by their mean over the samples of ``recent``
+    in the last ``keep_s`` seconds up to ``t_s`` (each marker over the samples that saw it;
+    occluded when none did): the patient reference's markers, as :func:`record` and a live
+    session (:mod:`lpguide.live`) pair them."""
+    win = [r for r in recent if t_s - keep_s <= r.timestamp_s <= t_s] or [sample]
+    pos = np.array(sample.positions_mm, float)
+    occ = np.array(sample.occluded, bool)
+    stack = np.stack([np.asarray(r.positions_mm, float)[idx] for r in win])
+    seen = ~np.stack([np.asarray(r.occluded, bool)[idx] for r in win]) & np.isfinite(stack).all(axis=2)
+    n = seen.sum(axis=0)
+    mean = np.where(seen[..., None], stack, 0.0).sum(axis=0) / np.maximum(n, 1)[:, None]
+    pos[idx] = np.where((n > 0)[:, None], mean, np.nan)
+    occ[idx] = n == 0
+    return TrackerSample(frame_number=sample.frame_number, timestamp_s=sample.timestamp_s,
+                         marker_names=sample.marker_names, positions_mm=pos, occluded=occ,
+                         transforms=sample.transforms)
 
 
 def _session_dict(

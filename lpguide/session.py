@@ -8,7 +8,9 @@ never a ``KeyError`` from deep inside the pipeline.
   captured screen (:data:`lpguide.hardware.screen_layout.LOGIQ_E9`); no layout means the frames
   are B-mode images already.
 - ``calibration``: :class:`lpguide.calibration.ProbeCalibration`.
-- ``protocol``: ``phase`` (one of ``"registration"`` / ``"dynamic"`` per row, in row order),
+- ``protocol``: ``phase`` (one of ``"registration"`` / ``"dynamic"`` / ``"idle"`` per row, in
+  row order; ``idle``: a frame a live session showed without using it, e.g. while it registered,
+  :mod:`lpguide.live.recording`; the pipeline leaves it out),
   ``landmark_frames`` (level -> row indices of that level's landmark capture, registration rows),
   ``registration_sweep`` (optional: ``{"from": "L1", "to": "L5"}``, the levels the registration
   sweep started and ended over; the integrity checks compare it with the registered spine).
@@ -29,7 +31,7 @@ from lpguide.hardware.screen_layout import LOGIQ_E9, ScreenLayout, crop_bmode
 __all__ = ["PHASES", "Protocol", "bmode_image", "session_calibration", "session_layout",
            "session_protocol"]
 
-PHASES = ("registration", "dynamic")
+PHASES = ("registration", "dynamic", "idle")
 LAYOUTS = {"LOGIQ_E9": LOGIQ_E9}
 
 
@@ -135,7 +137,10 @@ def session_protocol(ds: Dataset) -> Protocol:
         if p not in PHASES:
             raise InputError(where, f"protocol.phase[{k}] = {p!r}: expected one of "
                                     f"{', '.join(map(repr, PHASES))}")
-    cut_short = any("incomplete last row" in w or "without a row" in w for w in ds.warnings)
+    # a recording killed mid-frame (an image without its row), or before it closed (no
+    # "summary": a live recording writes the protocol before each frame's commit)
+    cut_short = (any("incomplete last row" in w or "without a row" in w for w in ds.warnings)
+                 or "summary" not in ds.session)
     if len(phase) != n:
         if len(phase) > n and cut_short:
             warnings.append(f"protocol.phase has {len(phase)} entries for {n} frames (the recording "

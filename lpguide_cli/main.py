@@ -176,6 +176,38 @@ def build_parser() -> argparse.ArgumentParser:
                     help="largest image time minus pose time, ms (default: one tracker period + the "
                          "stated latency + 2 ms)")
 
+    lv = sub.add_parser(
+        "live", help="live guidance: the pipeline on a live stream, to 3D Slicer (OpenIGTLink) and a browser",
+        description="Run the pipeline on frames and poses as they come: the registration sweep, the "
+                    "registration, then guidance on every new frame (the newest first; a stale frame is "
+                    "skipped), published to 3D Slicer over OpenIGTLink (Image, Overlay, ProbeToReference, "
+                    "ImageToReference, MriToReference, Status, MriBone, SafePaths) and to a browser view. "
+                    "Sources as in 'lpguide record': the twin (sim:SCENARIO, its protocol drives the session), "
+                    "a replay (replay:DATASET or a PLUS file) or the rig. Ctrl-C ends it cleanly.")
+    lv.add_argument("--frames", required=True, help="rig[:DEVICE] | sim[:SCENARIO.yaml] | replay:PATH")
+    lv.add_argument("--poses", required=True, help="rig[:HOST[:PORT]] | sim[:SCENARIO.yaml] | replay:PATH")
+    lplan = lv.add_mutually_exclusive_group()
+    lplan.add_argument("--mri", type=Path, default=None,
+                       help="planning data as for 'lpguide process --mri' (default: the twin's phantom MRI, or "
+                            "a replayed dataset's phantom/)")
+    lplan.add_argument("--plan", type=Path, dest="mri", help="a plan folder (lpguide plan)")
+    lv.add_argument("--config", type=Path, default=None, metavar="YAML", help="pipeline settings, as for process")
+    lv.add_argument("--igtl-port", type=int, default=None, metavar="PORT",
+                    help="serve OpenIGTLink on PORT (18944: PLUS's and Slicer's default); none: no server")
+    lv.add_argument("--igtl-host", default="127.0.0.1", metavar="ADDR",
+                    help="address to listen on (default 127.0.0.1, this machine only; 0.0.0.0: every interface)")
+    lv.add_argument("--http-port", type=int, default=None, metavar="PORT", help="serve the browser view on PORT (localhost)")
+    lv.add_argument("--record", type=Path, default=None, metavar="OUT",
+                    help="record the session into the new dataset folder OUT (frames, poses, live.csv)")
+    lv.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
+                    help="pace of the twin or a replay, frames/s (default: their own rate; the data keep their clock)")
+    lv.add_argument("--duration", type=_positive_float, default=None, metavar="S", help="stop after S seconds")
+    lv.add_argument("--max-age", type=_positive_float, default=100.0, metavar="MS",
+                    help="skip a frame older than this when the pipeline gets to it (default 100 ms)")
+    lv.add_argument("--calibration", type=Path, default=None, help="probe calibration file (rig, PLUS replays)")
+    lv.add_argument("--reference", default=None, metavar="SUBJECT:M1,M2,M3", help="rig only: the patient reference")
+    lv.add_argument("--depth-in", type=int, default=5, choices=(4, 5, 6), help="rig: the console's depth setting, inches (default 5)")
+
     rn = sub.add_parser("run", help="simulate a scenario, process it and score it against the truth",
                         description="simulate SCENARIO into OUT/dataset, process it into OUT/results and write "
                                     "OUT/metrics.json (scored against the truth sidecar) and OUT/report.html.")
@@ -376,6 +408,38 @@ def cmd_process(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_live(args: argparse.Namespace) -> int:
+    import threading
+
+    from lpguide.config import load_pipeline_config
+    from lpguide.io_utils import check_output_dir
+    from lpguide.live.app import run_session
+    from lpguide.live.report import format_live_summary
+    from lpguide_cli.live import live_inputs, terminal_controls
+    from lpguide_cli.sources import source_paths
+
+    cfg = load_pipeline_config(args.config, {})
+    if args.record is not None:
+        check_output_dir(args.record, "recording", inputs=source_paths(args.frames, args.poses)
+                         + [p for p in (args.mri, args.calibration) if p is not None])
+    inputs = live_inputs(args, cfg)
+    cleanup = inputs.pop("cleanup")
+    stop = threading.Event()
+    try:
+        summary = run_session(**inputs, config=cfg, igtl_port=args.igtl_port, igtl_host=args.igtl_host,
+                              http_port=args.http_port, record=args.record, duration_s=args.duration,
+                              max_age_s=args.max_age / 1e3, stop=stop,
+                              on_session=lambda s: terminal_controls(s, stop) if not inputs["auto_accept"] else None,
+                              log=lambda m: print(f"lpguide live: {m}", file=sys.stderr, flush=True))
+    finally:
+        cleanup()
+    print(format_live_summary(summary))
+    if args.record is not None:
+        print(f"  recorded: {args.record} ({summary['recorded_frames']} frames; "
+              f"lpguide process {args.record} --mri ... reproduces the statuses)")
+    return 130 if summary["stopped_by"] == "interrupt" else 0
+
+
 def print_run_warnings(out: Path) -> None:
     """The warnings ``process`` raised in a run (stderr), so that a run is never shown as clean
     when its dataset was not."""
@@ -472,6 +536,7 @@ COMMANDS = {
     ("inspect", None): cmd_inspect,
     ("export-plus", None): cmd_export_plus,
     ("process", None): cmd_process,
+    ("live", None): cmd_live,
     ("run", None): cmd_run,
     ("scenario", "defaults"): cmd_scenario_defaults,
     ("scenario", "check"): cmd_scenario_check,

@@ -36,20 +36,27 @@ def source_paths(*specs: str) -> list[Path]:
     return paths
 
 
-_SIM_CACHE: dict[str, tuple] = {}
+_SIM_CACHE: dict[str, object] = {}
 
 
-def _sim_pair(scenario_path: str | None):
-    """The twin's frame and pose sources for one scenario (built once, shared by both flags)."""
+def sim_run(scenario_path: str | None):
+    """The twin's run for a scenario (sim.session.SimRun: its sources, session and phantom),
+    built once and shared by ``--frames sim:...`` and ``--poses sim:...``."""
     from lpguide.paths import SCENARIOS_DIR
 
     key = str(scenario_path or SCENARIOS_DIR / "default.yaml")
     if key not in _SIM_CACHE:
         from sim.scenario import load_scenario
-        from sim.session import sim_sources
+        from sim.session import build_sim_run
 
-        _SIM_CACHE[key] = sim_sources(load_scenario(key))
+        _SIM_CACHE[key] = build_sim_run(load_scenario(key), show_progress=False)
     return _SIM_CACHE[key]
+
+
+def _sim_pair(scenario_path: str | None):
+    """The twin's frame and pose sources for one scenario (built once, shared by both flags)."""
+    run = sim_run(scenario_path)
+    return run.frames, run.poses
 
 
 def frame_source(spec: str):

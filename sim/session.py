@@ -290,8 +290,6 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
 
     Returns a summary: frame counts, seeds, timings (s) and the recorder's summary.
     """
-    from sim.phantom.export import export_phantom
-
     t0 = time.perf_counter()
     inputs = scenario_inputs(scenario)
     check_output_dir(out, DATASET_KIND, inputs=inputs)  # before the work, not after it
@@ -311,16 +309,8 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
         (tmp / "dataset.partial").rmdir()
         for name in scenario["faults"]["tracking"]:  # as a faulty rig or export would leave them
             inject(tmp, name)
-        timings = export_phantom(run.phantom, tmp / "phantom", voxel=scenario["mri"]["voxel_mm"],
-                                 mri_seed=scenario["seed"],
-                                 mri_params={"noise_sigma": scenario["mri"]["noise_sigma"],
-                                             "bias_field": scenario["mri"]["bias_field"],
-                                             **_mri_appearance(scenario["mri"])},
-                                 with_mri=with_mri)
         write_truth(tmp / "truth", run)
-        move_truth_out_of_planning(tmp / "phantom", tmp / "truth")
-        mark_planning_landmarks(tmp / "phantom" / "landmarks.json", float(scenario["mri"]["landmark_error_mm"]),
-                                run.seeds["planning"], tmp / "truth" / "planning_error.json")
+        timings = export_planning(run, tmp / "phantom", tmp / "truth", with_mri=with_mri)
         phase = run.session["protocol"]["phase"]
         summary = {"n_frames": rec["n_frames"], "n_frames_registration": phase.count("registration"),
                    "n_frames_dynamic": phase.count("dynamic"),
@@ -330,6 +320,27 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
                    **timings, "total_s": round(time.perf_counter() - t0, 2)}
         (tmp / "truth" / "summary.json").write_text(json.dumps(summary, indent=2, default=to_jsonable) + "\n")
     return summary
+
+
+def export_planning(run: SimRun, planning: Path, truth: Path, *, with_mri: bool = True) -> dict:
+    """The planning data of a run as a clinician would get it: the phantom's MRI (DICOM) and its
+    planning landmarks (with the scenario's marking error) in ``planning``; what only the twin
+    knows (true meshes and landmarks, the marking error) in ``truth/phantom`` (``truth`` is made
+    when missing). Returns the export's timings (s)."""
+    from sim.phantom.export import export_phantom
+
+    scenario = run.scenario
+    timings = export_phantom(run.phantom, planning, voxel=scenario["mri"]["voxel_mm"],
+                             mri_seed=scenario["seed"],
+                             mri_params={"noise_sigma": scenario["mri"]["noise_sigma"],
+                                         "bias_field": scenario["mri"]["bias_field"],
+                                         **_mri_appearance(scenario["mri"])},
+                             with_mri=with_mri)
+    truth.mkdir(parents=True, exist_ok=True)
+    move_truth_out_of_planning(planning, truth)
+    mark_planning_landmarks(planning / "landmarks.json", float(scenario["mri"]["landmark_error_mm"]),
+                            run.seeds["planning"], truth / "planning_error.json")
+    return timings
 
 
 def _mri_appearance(mri: dict) -> dict:

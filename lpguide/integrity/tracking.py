@@ -216,9 +216,10 @@ def _robust_noise(residual: np.ndarray) -> float | None:
     return 1.4826 * mad / math.sqrt(2.0)
 
 
-def _tracker_period_ms(ds) -> float | None:
-    """Median pose-time step per tracker frame number, ms (the cameras' period)."""
-    posed = np.flatnonzero(ds.tracker_frame >= 0)
+def _tracker_period_ms(ds, rows: np.ndarray | None = None) -> float | None:
+    """Median pose-time step per tracker frame number, ms (the cameras' period), over ``rows``
+    ((N,) bool; default all)."""
+    posed = np.flatnonzero((ds.tracker_frame >= 0) & (True if rows is None else rows))
     if len(posed) < 2:
         return None
     tf = ds.tracker_frame[posed].astype(float)
@@ -259,9 +260,14 @@ def marker_tolerance(noise_mm: float | None, limits: TrackingLimits) -> float:
                          limits.max_marker_tolerance_mm))
 
 
-def check_dataset_tracking(ds, calib: ProbeCalibration,
-                           limits: TrackingLimits | None = None) -> TrackingReport:
+def check_dataset_tracking(ds, calib: ProbeCalibration, limits: TrackingLimits | None = None,
+                           measure_rows=None) -> TrackingReport:
     """Check every row's tracked pose of a :class:`~lpguide.dataset.Dataset`.
+
+    The tracker's noise and period, which set the limits, are measured on ``measure_rows``
+    (default: every row). :func:`lpguide.pipeline.process` measures them on the registration
+    sweep, as a live session can (it has seen nothing later when it registers), so that a
+    recorded live session processed again gets the limits it had live.
 
     Raises
     ------
@@ -284,10 +290,14 @@ def check_dataset_tracking(ds, calib: ProbeCalibration,
         scale = float(np.median(d.sum(axis=1)) / ref.sum())
         if abs(math.log(scale)) > math.log(1.0 + limits.max_scale_error):
             raise _units_error(scale, ref, np.median(d, axis=0), csv)
-    noise = _robust_noise(d - ref) if len(d) else None
+    rows = np.zeros(len(ds), bool)
+    rows[np.arange(len(ds)) if measure_rows is None else np.asarray(measure_rows, int)] = True
+    vis_m = vis & rows
+    d_m = triad_distances(ds.positions_mm[vis_m]) if vis_m.any() else np.zeros((0, 3))
+    noise = _robust_noise(d_m - ref) if len(d_m) else None
     tol = marker_tolerance(noise, limits)
     warnings: list[str] = []
-    period = _tracker_period_ms(ds)
+    period = _tracker_period_ms(ds, rows)
     if period is None:
         rate = _stated(ds, "rate_hz")
         period = 1e3 / rate if rate else None

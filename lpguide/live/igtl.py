@@ -1,0 +1,279 @@
+"""The live session to 3D Slicer (SlicerIGT's OpenIGTLinkIF) over OpenIGTLink, PLUS's way.
+
+Messages (OpenIGTLink v1 headers; device names as PLUS and SlicerIGT use them), per frame:
+
+=====================  ==========  ==========================================================
+device                 type        content
+=====================  ==========  ==========================================================
+``Image``              IMAGE       the B-mode crop, uint8 gray, 1 x H x W; its matrix is
+                                   ``ImageToReference`` with the pixel spacing (mm per pixel)
+``Overlay``            IMAGE       the guidance overlay as drawn, RGB, same matrix
+``ProbeToReference``   TRANSFORM   the probe tip's tracked pose
+``ImageToReference``   TRANSFORM   the image's pose (pixel (0, 0) at its origin, mm)
+``MriToReference``     TRANSFORM   the registration this frame used, from the MRI as 3D Slicer
+                                   loads it (RAS) to the reference; absent before registration
+``Status``             STRING      JSON: state, status (valid / withheld), reason, the predicted
+                                   error bound (mm) when there is one, frame, latency (ms)
+=====================  ==========  ==========================================================
+
+and once per registration (and to each client as it connects):
+
+- ``MriBone`` POLYDATA: the bone the guidance draws with, in the MRI's RAS frame (put it under
+  ``MriToReference``);
+- ``SafePaths`` POLYDATA: every bone-free needle path of every level, a line from the target to
+  its skin entry, in the same frame.
+
+``Reference`` is the tracker's frame (``world``), or the patient reference's when the session
+tracks one. Transforms are sent as they are (3D Slicer's scene is RAS; the tracker's frame has
+no anatomical axes, so its coordinates are shown as they come); the MRI is the exception: its
+own frame is DICOM's LPS, and ``MriToReference = reference_T_mri @ diag(-1, -1, 1)`` so that
+the volume and models 3D Slicer loads in RAS land where the pipeline put them. Images carry the
+RAS flag, so OpenIGTLinkIF uses their matrix as it is, like the transforms.
+
+The server is this module's own (a thread per client, each sent only the newest message of
+each device, so a slow client never delays the pipeline or the others); the messages are packed
+by pyigtl (``pip install pyigtl``), the Python OpenIGTLink library, imported when the server
+starts. Tests receive them with pyigtl's client.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import cv2
+import numpy as np
+
+from lpguide.errors import LpguideError, MissingDependencyError
+
+__all__ = ["DEFAULT_PORT", "IgtlServer", "LPS_TO_RAS", "frame_messages", "model_messages"]
+
+DEFAULT_PORT = 18944  # OpenIGTLink's registered port, PLUS's default
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])  # its own inverse
+
+
+def _pyigtl():
+    try:
+        import pyigtl
+    except ImportError:
+        raise MissingDependencyError("OpenIGTLink needs pyigtl: pip install pyigtl") from None
+    return pyigtl
+
+
+def image_matrix(world_T_image: np.ndarray, spacing_mm) -> np.ndarray:
+    """IJK (pixel column, row, slice) to reference, mm: the image's pose times its pixel spacing."""
+    su, sv = (float(s) for s in spacing_mm)
+    return np.asarray(world_T_image, float) @ np.diag([su, sv, 1.0, 1.0])
+
+
+def frame_messages(out, spacing_mm, *, latency_ms: float | None = None, timestamp: float | None = None,
+                   extra_status: dict | None = None) -> list:
+    """The per-frame messages (module docstring) of one :class:`~lpguide.live.session.LiveOutput`."""
+    igtl = _pyigtl()
+    ts = time.time() if timestamp is None else float(timestamp)
+    msgs = []
+    has_pose = out.world_T_image is not None and np.isfinite(out.world_T_image).all()
+    M = image_matrix(out.world_T_image if has_pose else np.eye(4), spacing_mm)
+    msgs.append(igtl.ImageMessage(out.bmode[None], ijk_to_world_matrix=M, world_coordinate_system="ras",
+                                  timestamp=ts, device_name="Image"))
+    rgb = cv2.cvtColor(out.overlay, cv2.COLOR_BGR2RGB)
+    msgs.append(igtl.ImageMessage(rgb[None], ijk_to_world_matrix=M, world_coordinate_system="ras",
+                                  timestamp=ts, device_name="Overlay"))
+    if out.world_T_probe is not None and np.isfinite(out.world_T_probe).all():
+        msgs.append(igtl.TransformMessage(np.asarray(out.world_T_probe, float), timestamp=ts,
+                                          device_name="ProbeToReference"))
+    if has_pose:
+        msgs.append(igtl.TransformMessage(np.asarray(out.world_T_image, float), timestamp=ts,
+                                          device_name="ImageToReference"))
+    if out.world_T_mri is not None:
+        msgs.append(igtl.TransformMessage(np.asarray(out.world_T_mri, float) @ LPS_TO_RAS, timestamp=ts,
+                                          device_name="MriToReference"))
+    status = {"state": out.state, "status": out.status, "reason": out.reason,
+              "predicted_error_mm": None if out.predicted_error_mm is None else round(out.predicted_error_mm, 3),
+              "frame": out.index, "pose": bool(has_pose),
+              "latency_ms": None if latency_ms is None else round(float(latency_ms), 2), **(extra_status or {})}
+    msgs.append(igtl.StringMessage(json.dumps(status), timestamp=ts, device_name="Status"))
+    return msgs
+
+
+def _polydata(points: np.ndarray, cells: np.ndarray, n_cells: int, kind: str, device: str):
+    """A POLYDATA message of points and one cell kind (``polygons`` or ``lines``), packed with
+    numpy (pyigtl's own packing walks the cells in Python: seconds for a bone mesh)."""
+    igtl = _pyigtl()
+
+    class _Packed(igtl.PolyDataMessage):
+        def _pack_content(self):
+            counts = [len(points), 0, 0, 0, 0, 0, 0, 0, 0, 0]
+            slot = {"lines": 3, "polygons": 5}[kind]
+            counts[slot], counts[slot + 1] = n_cells, 4 * len(cells)
+            return (np.array(counts, ">u4").tobytes() + np.ascontiguousarray(points, ">f4").tobytes()
+                    + np.ascontiguousarray(cells, ">u4").tobytes())
+
+    return _Packed(points=points, device_name=device)
+
+
+def model_messages(bone, regions: dict) -> list:
+    """``MriBone`` (triangles) and ``SafePaths`` (lines) in the MRI's RAS frame (module docstring)."""
+    flip = np.array([-1.0, -1.0, 1.0])
+    pts = np.asarray(bone.vertices, float) * flip
+    faces = np.asarray(bone.faces, np.uint32)
+    polys = np.column_stack([np.full(len(faces), 3, np.uint32), faces]).ravel()
+    msgs = [_polydata(pts, polys, len(faces), "polygons", "MriBone")]
+    seg_pts, n = [], 0
+    for r in regions.values():
+        ends = np.asarray(r.ends, float)[np.asarray(r.safe, bool)]
+        if len(ends):
+            tgt = np.repeat(np.asarray(r.target, float)[None], len(ends), axis=0)
+            seg_pts.append(np.stack([tgt, ends], axis=1).reshape(-1, 3) * flip)
+            n += len(ends)
+    if n:
+        k = np.arange(n, dtype=np.uint32) * 2
+        lines = np.column_stack([np.full(n, 2, np.uint32), k, k + 1]).ravel()
+        msgs.append(_polydata(np.vstack(seg_pts), lines, n, "lines", "SafePaths"))
+    return msgs
+
+
+class _Client:
+    """One connected client: the newest packed message of each device, sent by its own thread."""
+
+    def __init__(self, sock: socket.socket, addr, on_close):
+        self.sock, self.addr, self._on_close = sock, addr, on_close
+        self._pending: dict[str, bytes] = {}
+        self._order: list[str] = []
+        self._cv = threading.Condition()
+        self._closed = False
+        self.n_sent = self.n_superseded = 0
+        threading.Thread(target=self._send_loop, name="igtl-send", daemon=True).start()
+        threading.Thread(target=self._drain, name="igtl-recv", daemon=True).start()
+
+    def post(self, device: str, data: bytes) -> None:
+        with self._cv:
+            if device in self._pending:
+                self.n_superseded += 1
+            else:
+                self._order.append(device)
+            self._pending[device] = data
+            self._cv.notify()
+
+    def _send_loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._pending and not self._closed:
+                    self._cv.wait(0.5)
+                if self._closed:
+                    return
+                device = self._order.pop(0)
+                data = self._pending.pop(device)
+            try:
+                self.sock.sendall(data)
+                self.n_sent += 1
+            except OSError:
+                self.close()
+                return
+
+    def _drain(self) -> None:
+        """Read and drop what the client sends (Slicer may send its own messages): a client that
+        is never read from would fill the socket and stall."""
+        try:
+            while self.sock.recv(65536):
+                pass
+        except OSError:
+            pass
+        self.close()
+
+    def close(self) -> None:
+        with self._cv:
+            if self._closed:
+                return
+            self._closed = True
+            self._cv.notify_all()
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+        self._on_close(self)
+
+
+class IgtlServer:
+    """An OpenIGTLink server: :meth:`publish` sends a frame's messages to every client.
+
+    ``host``: ``127.0.0.1`` by default (this machine only); ``0.0.0.0`` for a Slicer on
+    another machine. Port 0 picks a free port (:attr:`port` tells which).
+    """
+
+    def __init__(self, port: int = DEFAULT_PORT, host: str = "127.0.0.1"):
+        _pyigtl()
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._sock.bind((host, int(port)))
+        except OSError as err:
+            self._sock.close()
+            raise LpguideError(f"--igtl-port {port}: cannot listen on {host}:{port} ({err.strerror})") from None
+        self._sock.listen(4)
+        self.host, self.port = host, self._sock.getsockname()[1]
+        self._clients: list[_Client] = []
+        self._lock = threading.Lock()
+        self._models: list[tuple[str, bytes]] = []  # sent to every client as it connects
+        self._stop = threading.Event()
+        self.n_frames = 0
+        threading.Thread(target=self._accept, name="igtl-accept", daemon=True).start()
+
+    @property
+    def n_clients(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    def _accept(self) -> None:
+        self._sock.settimeout(0.2)
+        while not self._stop.is_set():
+            try:
+                conn, addr = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            c = _Client(conn, addr, self._remove)
+            with self._lock:
+                self._clients.append(c)
+                models = list(self._models)
+            for device, data in models:
+                c.post(device, data)
+
+    def _remove(self, c: _Client) -> None:
+        with self._lock:
+            if c in self._clients:
+                self._clients.remove(c)
+
+    def send(self, messages) -> None:
+        """Pack each message once and post it to every client (newest per device)."""
+        packed = [(m.device_name, m.pack()) for m in messages]
+        with self._lock:
+            clients = list(self._clients)
+        for c in clients:
+            for device, data in packed:
+                c.post(device, data)
+
+    def set_models(self, messages) -> None:
+        """Messages every client gets now and on connecting (the registered models)."""
+        packed = [(m.device_name, m.pack()) for m in messages]
+        with self._lock:
+            self._models = packed
+            clients = list(self._clients)
+        for c in clients:
+            for device, data in packed:
+                c.post(device, data)
+
+    def close(self) -> None:
+        self._stop.set()
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+        with self._lock:
+            clients = list(self._clients)
+        for c in clients:
+            c.close()
