@@ -48,78 +48,83 @@ def live_inputs(args, config) -> dict:
         raise UsageError("--frames and --poses: the twin's frames need the twin's poses (sim:SCENARIO for both)")
     if fk == "sim" and (fa or None) != (pa or None):
         raise UsageError("--frames and --poses: give the same scenario to both")
-    cleanup = []
-    out: dict = {"auto_accept": False, "speed": None, "protocol": None}
-    if fk == "sim":
-        run = sim_run(fa or None)
-        frames, poses = run.frames, run.poses
-        rate = float(run.scenario["protocol"]["frame_rate_hz"])
-        out.update(speed=(args.rate or rate) / rate, protocol=run.session["protocol"], auto_accept=True)
-        meta = {k: v for k, v in run.session.items()}
-        if args.mri is not None:
-            out["mri_loader"] = _loader(args.mri, config.mri_contrast)
-        else:
-            if args.record is not None:
-                planning, truth_tmp = Path(args.record) / "phantom", tempfile.TemporaryDirectory(prefix="lpguide-truth-")
-                meta.update(mri="phantom/mri", landmarks="phantom/landmarks.json")
-            else:
-                tmp = tempfile.TemporaryDirectory(prefix="lpguide-live-")
-                cleanup.append(tmp.cleanup)
-                planning, truth_tmp = Path(tmp.name) / "phantom", tempfile.TemporaryDirectory(prefix="lpguide-truth-")
-            cleanup.append(truth_tmp.cleanup)
-
-            def load(run=run, planning=planning, truth=Path(truth_tmp.name)):
-                from lpguide.pipeline import load_mri
-                from sim.session import export_planning
-
-                export_planning(run, planning, truth)
-                return load_mri(planning, config.mri_contrast)
-            out["mri_loader"] = load
-    else:
-        frames = frame_source(args.frames)
-        try:
-            poses = pose_source(args.poses, reference=args.reference)
-        except BaseException:
-            frames.close()
-            raise
-        meta = {}
-        if fk == "replay" and Path(fa).suffix.lower() not in PLUS_SUFFIXES:
-            from lpguide.dataset import open_dataset
-
-            ds = frames.dataset
-            meta = {k: ds.session[k] for k in ("settings", "calibration", "reference_markers")
-                    if k in ds.session}
-            proto = ds.session.get("protocol") or {}
-            if proto.get("phase"):
-                out.update(protocol=proto, auto_accept=True)
-            if args.mri is None and (Path(fa) / "phantom").is_dir():
-                args.mri = Path(fa) / "phantom"
-            rate = _median_rate(open_dataset(fa).image_time_s)
-            out["speed"] = (args.rate / rate) if (args.rate and rate) else 1.0
-        elif fk == "replay":
-            out["speed"] = 1.0
-        else:  # the rig: the capture card shows the Logiq E9's screen
-            meta["settings"] = {"machine": "GE Logiq E9", "probe": "9L", "screen_layout": "LOGIQ_E9",
-                                "depth_in": args.depth_in}
-            out["reopen_frames"] = lambda spec=args.frames: frame_source(spec)
-            out["reopen_poses"] = lambda spec=args.poses, ref=args.reference: pose_source(spec, reference=ref)
-        if args.calibration is not None:
-            from lpguide.calibration import ProbeCalibration
-
-            meta["calibration"] = ProbeCalibration.load(args.calibration).to_dict()
-        elif "calibration" not in meta and getattr(frames, "calibration", None) is not None:
-            meta["calibration"] = frames.calibration.to_dict()
-        if args.mri is None:
-            frames.close()
-            poses.close()
-            raise UsageError("--mri or --plan: the planning data to register to (a folder with mri/ and "
-                             "landmarks.json, a plan folder, or any source lpguide plan reads)")
-        out["mri_loader"] = _loader(args.mri, config.mri_contrast)
+    cleanup: list = []
+    out = _sim_inputs(args, config, fa, cleanup) if fk == "sim" else _device_inputs(args, config, fk, fa)
+    meta = out["session_meta"]
     if "calibration" in meta and hasattr(meta["calibration"], "to_dict"):
         meta["calibration"] = meta["calibration"].to_dict()
-    out.update(frames=frames, poses=poses, session_meta=meta)
     out["cleanup"] = lambda: [c() for c in reversed(cleanup)]
     return out
+
+
+def _sim_inputs(args, config, scenario, cleanup: list) -> dict:
+    """The twin: its sources, session and protocol; its phantom's MRI unless --mri is given."""
+    run = sim_run(scenario or None)
+    rate = float(run.scenario["protocol"]["frame_rate_hz"])
+    meta = dict(run.session)
+    out = {"frames": run.frames, "poses": run.poses, "session_meta": meta, "auto_accept": True,
+           "speed": (args.rate or rate) / rate, "protocol": run.session["protocol"]}
+    if args.mri is not None:
+        out["mri_loader"] = _loader(args.mri, config.mri_contrast)
+        return out
+    truth = tempfile.TemporaryDirectory(prefix="lpguide-truth-")
+    cleanup.append(truth.cleanup)
+    if args.record is not None:  # the planning data beside the recording, as a simulated dataset has it
+        planning = Path(args.record) / "phantom"
+        meta.update(mri="phantom/mri", landmarks="phantom/landmarks.json")
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="lpguide-live-")
+        cleanup.append(tmp.cleanup)
+        planning = Path(tmp.name) / "phantom"
+
+    def load():
+        from lpguide.pipeline import load_mri
+        from sim.session import export_planning
+
+        export_planning(run, planning, Path(truth.name))
+        return load_mri(planning, config.mri_contrast)
+    out["mri_loader"] = load
+    return out
+
+
+def _device_inputs(args, config, kind: str, arg: str) -> dict:
+    """The rig or a replay: the sources, what session.json would hold, the protocol if any."""
+    frames = frame_source(args.frames)
+    try:
+        poses = pose_source(args.poses, reference=args.reference)
+    except BaseException:
+        frames.close()
+        raise
+    meta, out = {}, {"auto_accept": False, "speed": None, "protocol": None}
+    if kind == "replay" and Path(arg).suffix.lower() not in PLUS_SUFFIXES:
+        ds = frames.dataset
+        meta = {k: ds.session[k] for k in ("settings", "calibration", "reference_markers") if k in ds.session}
+        if (ds.session.get("protocol") or {}).get("phase"):
+            out.update(protocol=ds.session["protocol"], auto_accept=True)
+        if args.mri is None and (Path(arg) / "phantom").is_dir():
+            args.mri = Path(arg) / "phantom"
+        rate = _median_rate(ds.image_time_s)
+        out["speed"] = (args.rate / rate) if (args.rate and rate) else 1.0
+    elif kind == "replay":
+        out["speed"] = 1.0
+    else:  # the rig: the capture card shows the Logiq E9's screen
+        meta["settings"] = {"machine": "GE Logiq E9", "probe": "9L", "screen_layout": "LOGIQ_E9",
+                            "depth_in": args.depth_in}
+        out["reopen_frames"] = lambda spec=args.frames: frame_source(spec)
+        out["reopen_poses"] = lambda spec=args.poses, ref=args.reference: pose_source(spec, reference=ref)
+    if args.calibration is not None:
+        from lpguide.calibration import ProbeCalibration
+
+        meta["calibration"] = ProbeCalibration.load(args.calibration).to_dict()
+    elif "calibration" not in meta and getattr(frames, "calibration", None) is not None:
+        meta["calibration"] = frames.calibration
+    if args.mri is None:
+        frames.close()
+        poses.close()
+        raise UsageError("--mri or --plan: the planning data to register to (a folder with mri/ and "
+                         "landmarks.json, a plan folder, or any source lpguide plan reads)")
+    return {**out, "frames": frames, "poses": poses, "session_meta": meta,
+            "mri_loader": _loader(args.mri, config.mri_contrast)}
 
 
 def _median_rate(t) -> float | None:

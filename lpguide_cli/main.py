@@ -48,6 +48,16 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': expected a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{v}: a port is 0-65535 (0: any free port)")
+    return v
+
+
 def _levels(text: str) -> list[str]:
     return [x.strip() for x in text.split(",") if x.strip()]
 
@@ -192,11 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
                             "a replayed dataset's phantom/)")
     lplan.add_argument("--plan", type=Path, dest="mri", help="a plan folder (lpguide plan)")
     lv.add_argument("--config", type=Path, default=None, metavar="YAML", help="pipeline settings, as for process")
-    lv.add_argument("--igtl-port", type=int, default=None, metavar="PORT",
+    lv.add_argument("--igtl-port", type=_port, default=None, metavar="PORT",
                     help="serve OpenIGTLink on PORT (18944: PLUS's and Slicer's default); none: no server")
     lv.add_argument("--igtl-host", default="127.0.0.1", metavar="ADDR",
                     help="address to listen on (default 127.0.0.1, this machine only; 0.0.0.0: every interface)")
-    lv.add_argument("--http-port", type=int, default=None, metavar="PORT", help="serve the browser view on PORT (localhost)")
+    lv.add_argument("--http-port", type=_port, default=None, metavar="PORT", help="serve the browser view on PORT (localhost)")
     lv.add_argument("--record", type=Path, default=None, metavar="OUT",
                     help="record the session into the new dataset folder OUT (frames, poses, live.csv)")
     lv.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
@@ -247,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The benchmark suite (experiments/bench): by default the simulator (frames/s and "
                     "stages), the per-frame guidance (Algorithm 2, p50/p95), the registration and "
                     "the nearest-neighbour search, each beside a baseline measured in the same run; "
-                    "with --only or --all also edges, edges-real, plus, realism, foundation, memory. Prints a "
+                    "with --only or --all also edges, edges-real, plus, realism, foundation, memory, live. Prints a "
                     "table and merges the results into benchmarks/results/bench.json. Timings are "
                     "reported, never asserted.")
     bn.add_argument("--quick", action="store_true", help="fewer frames and repeats (under a minute)")
@@ -255,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JSON file to write (default benchmarks/results/bench.json)")
     bn.add_argument("--only", default=None, metavar="NAME,...",
                     help="run these benchmarks (sim, guidance, registration, nn: the default set; "
-                         "edges, edges-real, plus, realism, foundation, memory)")
+                         "edges, edges-real, plus, realism, foundation, memory, live)")
     bn.add_argument("--all", action="store_true", help="run every benchmark (tens of minutes)")
     bn.add_argument("--pictures", action="store_true",
                     help="also redraw the pictures in docs/ (edges, edges-real, plus, realism)")

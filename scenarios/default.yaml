@@ -48,6 +48,7 @@ tracking:
 protocol:
   frame_rate_hz: 0.5  # screen capture rate, frames/s (thesis: 0.5)
   registration_sweep: true  # run the horizontal registration sweep L1 -> L5
+  sweep_speed_mm_s: 2.0  # how fast the probe moves along the spine in the registration sweep, mm/s (with frame_rate_hz: how many sweep frames; a rig streaming at 30 frames/s sweeps faster to keep the sweep short)
   registration_return: false  # the registration sweep goes back up to L1 after L5 (each level seen twice: patient drift during it moves the registration instead of turning it, and shows as the passes' difference)
   landmark_captures: [L1, L2, L3, L4]  # levels with a landmark capture (thesis: L1-L4); [] = none
   landmark_capture_offset_mm: 0.0  # how far from each landmark the operator holds the probe for its capture, mm, in a seeded direction along the skin (placed by eye over a spinous process: 3-5 mm)

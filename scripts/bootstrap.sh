@@ -16,6 +16,16 @@ if ! have_libusb; then
   fi
 fi
 
+# The browser view's test (tests/test_live.py) runs a real headless Chromium: Debian's chromium and
+# chromium-driver, installed here when we are root (about a minute, once); elsewhere that test is skipped.
+if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "bootstrap: installing chromium and chromium-driver (the browser view's test)"
+    { apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; } \
+      || echo "bootstrap: could not install chromium; the browser test will be skipped" >&2
+  fi
+fi
+
 stamp=.venv/.lpguide-installed
 # A fresh .venv takes about 2 GB, and pip unpacks the wheels beside it: say so at once, not as an OSError later.
 need_mb=2500

@@ -136,6 +136,9 @@ SPEC: dict[str, Key] = {
     # protocol
     "protocol.frame_rate_hz": Key(0.5, NUM, "screen capture rate, frames/s (thesis: 0.5)", lo=0.01, hi=120),
     "protocol.registration_sweep": Key(True, bool, "run the horizontal registration sweep L1 -> L5"),
+    "protocol.sweep_speed_mm_s": Key(2.0, NUM, "how fast the probe moves along the spine in the registration "
+                                     "sweep, mm/s (with frame_rate_hz: how many sweep frames; a rig streaming "
+                                     "at 30 frames/s sweeps faster to keep the sweep short)", lo=0.1, hi=100),
     "protocol.registration_return": Key(False, bool, "the registration sweep goes back up to L1 after L5 (each "
                                         "level seen twice: patient drift during it moves the registration "
                                         "instead of turning it, and shows as the passes' difference)"),

@@ -98,6 +98,7 @@ def protocol_trajectory(phantom: Phantom, s: dict, seeds: dict[str, int]) -> Tra
     if p["registration_sweep"]:
         levels = [lv for lv in p["landmark_captures"] if lv in phantom.landmarks.alignment_centres]
         parts.append(registration_sweep(phantom, frame_rate_hz=p["frame_rate_hz"], landmark_levels=levels,
+                                        speed_mm_s=float(p["sweep_speed_mm_s"]),
                                         dwell_frames=2, seed=seeds["registration_sweep"],
                                         return_pass=p["registration_return"],
                                         landmark_offset_mm=float(p["landmark_capture_offset_mm"])))

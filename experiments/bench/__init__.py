@@ -78,6 +78,7 @@ BENCHMARKS: dict[str, str] = {
     "realism": "realism:bench_realism",
     "foundation": "foundation:bench_foundation",
     "memory": "memory:bench_memory",
+    "live": "live:bench_live",
 }
 #: What ``lpguide bench`` runs without ``--only`` / ``--all`` (about a minute).
 DEFAULT_SET = ("sim", "guidance", "registration", "nn")

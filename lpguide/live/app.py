@@ -58,7 +58,7 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
                 igtl_port: int | None = None, igtl_host: str = "127.0.0.1", http_port: int | None = None,
                 record: str | Path | None = None, duration_s: float | None = None, max_age_s: float = 0.1,
                 reopen_frames=None, reopen_poses=None, stop: threading.Event | None = None,
-                on_frame=None, on_session=None, log=None) -> dict:
+                on_frame=None, on_session=None, publishers=(), log=None) -> dict:
     """Run a live session to its end (see :mod:`lpguide.live`); returns its summary.
 
     ``frames`` / ``poses``: the sources; ``speed``: pace them on a shared clock (replays and the
@@ -66,7 +66,9 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
     holds besides the sources (calibration, settings, the twin's protocol keys);
     ``mri_loader()``: returns :func:`lpguide.pipeline.load_mri`'s result (run in a thread at
     once); ``protocol``: drive the session by it (the twin, a replayed dataset) instead of the
-    user; ``record``: a new folder for the recording (:mod:`lpguide.live.recording`).
+    user; ``record``: a new folder for the recording (:mod:`lpguide.live.recording`);
+    ``publishers``: more publishers beside the OpenIGTLink server and the browser view (each
+    with ``publish(out, latency_ms)`` and ``models(registration)``).
     """
     from lpguide.recorder import _session_dict
 
@@ -75,7 +77,7 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
     ref_names = (poses.describe() or {}).get("reference_markers") or ()
     pose_feed = PoseFeed(poses, clock=clock, reference_markers=ref_names, reopen=reopen_poses)
     frame_feed = None
-    server = recording = summary = None
+    server = recording = summary = web = None
     try:
         marker_names = _marker_names(poses, pose_feed)
         session_d = _session_dict(frames, poses, marker_names, "latest", session_meta)
@@ -88,7 +90,7 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
         session = LiveSession(session_d, mri_loader, config, marker_names, auto_accept=auto_accept)
         if on_session is not None:
             on_session(session)
-        publishers = []
+        publishers = list(publishers)
         if igtl_port is not None:
             server = IgtlServer(igtl_port, igtl_host)
             publishers.append(IgtlPublisher(server, session.calib.pixel_spacing_mm))
@@ -97,7 +99,7 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
         if http_port is not None:
             from lpguide.live.web import WebView
 
-            web = WebView(session, http_port, stop=stop)
+            web = WebView(session, http_port)
             publishers.append(web)
             if log:
                 log(f"browser view at {web.url}")
@@ -127,5 +129,7 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
                 feed.stop()
         if server is not None:
             server.close()
+        if web is not None:
+            web.close()
         if recording is not None:
             recording.close(summary)

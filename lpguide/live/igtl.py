@@ -12,7 +12,8 @@ device                 type        content
 ``ImageToReference``   TRANSFORM   the image's pose (pixel (0, 0) at its origin, mm)
 ``MriToReference``     TRANSFORM   the registration this frame used, from the MRI as 3D Slicer
                                    loads it (RAS) to the reference; absent before registration
-``Status``             STRING      JSON: state, status (valid / withheld), reason, the predicted
+``Status``             STRING      JSON: state, status (valid / withheld, as shown: withheld
+                                   whenever a source is in trouble), reason, the predicted
                                    error bound (mm) when there is one, frame, latency (ms)
 =====================  ==========  ==========================================================
 
@@ -90,7 +91,8 @@ def frame_messages(out, spacing_mm, *, latency_ms: float | None = None, timestam
     if out.world_T_mri is not None:
         msgs.append(igtl.TransformMessage(np.asarray(out.world_T_mri, float) @ LPS_TO_RAS, timestamp=ts,
                                           device_name="MriToReference"))
-    status = {"state": out.state, "status": out.status, "reason": out.reason,
+    # what the display shows: withheld, with the source's fault, whenever a source is in trouble
+    status = {"state": out.state, "status": out.shown, "reason": out.source_problem or out.reason,
               "predicted_error_mm": None if out.predicted_error_mm is None else round(out.predicted_error_mm, 3),
               "frame": out.index, "pose": bool(has_pose),
               "latency_ms": None if latency_ms is None else round(float(latency_ms), 2), **(extra_status or {})}

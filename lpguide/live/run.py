@@ -84,7 +84,6 @@ def run_live(frames, poses, session, *, publishers=(), recording=None, driver: P
     t_start = time.monotonic()
     latencies, pipeline_ms, waits = [], [], []
     n_processed = n_stale = n_bad = n_waited = 0
-    stale_ages: list[float] = []
     oldest_processed_ms = 0.0
     stopped_by = "end of frames"
     last_out = None
@@ -116,7 +115,11 @@ def run_live(frames, poses, session, *, publishers=(), recording=None, driver: P
                     problems_seen.append((round(now - t_start, 3), problem))
                 last_problem = kind
             if lf is None:
-                if frames.ended and not problem.startswith("video source failed"):
+                if frames.ended:
+                    break
+                dead = next((f for f in (frames, poses) if f.dead), None)
+                if dead is not None:  # a replay's file broke: nothing will come again
+                    stopped_by = dead.problem(now)
                     break
                 if problem and last_out is not None and now - last_status_t >= status_every_s:
                     # say it now, and take the guidance off the screen
@@ -130,7 +133,6 @@ def run_live(frames, poses, session, *, publishers=(), recording=None, driver: P
             age = now - lf.t_capture_wall
             if age > max_age_s:
                 n_stale += 1
-                stale_ages.append(age * 1e3)
                 continue
             oldest_processed_ms = max(oldest_processed_ms, age * 1e3)
             f = lf.frame
@@ -152,6 +154,8 @@ def run_live(frames, poses, session, *, publishers=(), recording=None, driver: P
                 msg = f"bad frame {f.index}: {' '.join(str(err).split())}"
                 problems_seen.append((round(now - t_start, 3), msg))
                 continue
+            if waited:
+                out = replace(out, waited=True)
             if problem and not problem.endswith(" ended"):
                 # a source in trouble: nothing of this frame is shown as valid (the recording
                 # keeps the pipeline's own status beside what was shown)

@@ -80,6 +80,7 @@ class LiveOutput:
     guidance: object | None = None  # the FrameGuidance of a guided frame
     source_problem: str = ""  # a source's fault at the time (lpguide.live.streams); '' when none
     shown: str = ""  # what the display shows: status, or "withheld" when a source is in trouble
+    waited: bool = False  # the loop held this frame for the registration (its latency is not the pipeline's)
 
     def __post_init__(self):
         self.shown = self.shown or self.status

@@ -10,7 +10,9 @@
   when the wall clock reaches its time (scaled by ``speed``), as a live device would deliver it.
 
 Both feeds report their health in one line (:meth:`FrameFeed.problem`, :meth:`PoseFeed.problem`):
-a source that gave nothing for ``stall_s`` seconds has stalled, one that raised has failed (and
+a source that gave nothing for ``stall_s`` (0.5 s; or three of its usual intervals when it is
+slower, as a 0.5 frames/s capture is) has stalled, unless a paced source is only waiting for its
+next item's time; one that raised has failed (and
 is opened again every ``retry_s`` seconds when a way to open it was given), one that returned
 ``None`` has ended. A frame that is not an image of the stream's size is dropped as garbage and
 reported for ``stall_s`` seconds. Times: ``time.monotonic()`` seconds (wall), the sources' own
@@ -84,16 +86,19 @@ class SourceClock:
             held = self._held_s + (0.0 if self._hold_since is None else time.monotonic() - self._hold_since)
         return w0 + held + (float(t_source) - t0) / self.speed
 
-    def wait(self, t_source: float, stop: threading.Event, *, sets_origin: bool = True) -> float:
+    def wait(self, t_source: float, stop: threading.Event, *, sets_origin: bool = True,
+             early_s: float = 0.0) -> float:
         """Sleep until the item is due (or ``stop`` is set); returns the wall time it was due.
-        The first item waited for with ``sets_origin`` starts the clock."""
+        The first item waited for with ``sets_origin`` starts the clock. ``early_s``: an item
+        due within this is delivered at once (a fast stream, e.g. a replayed tracker played at
+        many times its pace, is then delivered in small batches rather than one wake-up each)."""
         while True:
             due = self.due(t_source, sets_origin=sets_origin)
             if due is None:
                 if stop.wait(0.01):
                     return time.monotonic()
                 continue
-            delay = due - time.monotonic()
+            delay = due - time.monotonic() - early_s
             if (delay <= 0 and not self.held) or stop.is_set():
                 return due
             stop.wait(min(max(delay, 0.0), 0.05) if self.held else min(delay, 0.25))
@@ -113,8 +118,9 @@ class _Feed:
 
     what = "source"
     sets_origin = True  # a paced source's first item starts the shared clock
+    early_s = 0.0  # a paced item due within this is delivered at once
 
-    def __init__(self, source, *, clock: SourceClock | None = None, stall_s: float = 1.0,
+    def __init__(self, source, *, clock: SourceClock | None = None, stall_s: float = 0.5,
                  reopen: Callable[[], object] | None = None, retry_s: float = 1.0):
         self.source, self.clock = source, clock
         self.stall_s, self.retry_s, self.reopen = float(stall_s), float(retry_s), reopen
@@ -129,6 +135,12 @@ class _Feed:
         self._changed = threading.Condition(self._lock)
         self.ended = False
         self.n_read = self.n_bad = self.n_reconnects = 0
+        self._gaps: deque[float] = deque(maxlen=20)  # the last wall intervals between items
+
+    @property
+    def dead(self) -> bool:
+        """The source failed and there is no way to open it again."""
+        return bool(self._error) and self.reopen is None
 
     @property
     def started(self) -> bool:
@@ -149,18 +161,27 @@ class _Feed:
         except Exception:  # a source that fails to close must not stop the session's end
             pass
 
+    @property
+    def stall_after_s(self) -> float:
+        """How long without an item is a stall: ``stall_s``, or three of the source's usual
+        intervals when it is slower than that (a 0.5 frames/s capture is not stalled between
+        its frames)."""
+        gaps = sorted(self._gaps)
+        return max(self.stall_s, 3.0 * gaps[len(gaps) // 2]) if gaps else self.stall_s
+
     def problem(self, now: float | None = None) -> str:
         """What is wrong with the source now, in one line ('' when it delivers)."""
         now = time.monotonic() if now is None else now
+        stall_after = self.stall_after_s
         with self._lock:
             error, garbage, t_last, waiting = self._error, self._garbage, self._t_last, self._waiting
         if error:
             return f"{self.what} failed: {error}" + ("; reconnecting" if self.reopen else "")
         if self.ended:
             return f"{self.what} ended"
-        if garbage is not None and now - garbage[0] < self.stall_s:
+        if garbage is not None and now - garbage[0] < max(stall_after, 1.0):
             return f"{self.what} gave garbage: {garbage[1]}"
-        if now - t_last > self.stall_s and not waiting:
+        if now - t_last > stall_after and not waiting:
             return f"{self.what} stalled: nothing for {now - t_last:.1f} s"
         return ""
 
@@ -184,10 +205,13 @@ class _Feed:
             with self._lock:
                 self._pending_t = float(item.timestamp_s)  # read, not yet delivered
                 self._changed.notify_all()
+            waited = False
             if self.clock is not None:  # waiting for an item's time is not a stall
+                waited = True
                 with self._lock:
                     self._waiting = True
-                self.clock.wait(item.timestamp_s, self._stop, sets_origin=self.sets_origin)
+                self.clock.wait(item.timestamp_s, self._stop, sets_origin=self.sets_origin,
+                                early_s=self.early_s)
                 with self._lock:
                     self._waiting, self._t_last = False, max(self._t_last, time.monotonic() - 1e-3)
             if self._stop.is_set():
@@ -199,6 +223,8 @@ class _Feed:
                     self.n_bad += 1
                     self._garbage = (now, bad)
                     continue
+                if not waited:  # a paced source's gaps are its schedule, not its health
+                    self._gaps.append(now - self._t_last)
                 self._t_last = now
             self._deliver(item, now)
 
@@ -280,6 +306,7 @@ class PoseFeed(_Feed):
 
     what = "tracker"
     sets_origin = False  # the frames start the clock; samples before wait for it
+    early_s = 0.002  # samples come in 2 ms batches (pairing never takes one later than the frame)
 
     def __init__(self, source: PoseSource, *, keep_s: float = 30.0, reference_markers=(),
                  reference_window_s: float = 0.5, **kw):
@@ -310,8 +337,8 @@ class PoseFeed(_Feed):
     def _settled(self, t: float) -> bool:
         """Every sample at or before ``t`` is in: a later one was read, or the source ended
         (called with the lock held)."""
-        if self.ended or self._error:
-            return True
+        if self.ended or self._error or time.monotonic() - self._t_last > self.stall_s:  # (lock held)
+            return True  # nothing more will come soon: pair with what there is
         if self.clock is not None:  # paced: the item read next is already known
             return self._pending_t > t
         return bool(self._recent) and self._recent[-1].timestamp_s > t
@@ -322,11 +349,11 @@ class PoseFeed(_Feed):
         ``(None, None)`` when there is none.
 
         As the recorder does, it waits until a sample later than the frame has been read (then
-        no earlier one can still come), up to ``max_wait_s``: default 0.5 s for a paced source
+        no earlier one can still come), up to ``max_wait_s``: default 50 ms for a paced source
         (its next item is read ahead of its time, so this is at once unless the feed lags), 20 ms
         for a live tracker (its next sample comes within a period; a late tracker then pairs
         the frame with an older sample, which the pipeline's time check sees)."""
-        wait = (0.5 if self.clock is not None else 0.02) if max_wait_s is None else float(max_wait_s)
+        wait = (0.05 if self.clock is not None else 0.02) if max_wait_s is None else float(max_wait_s)
         deadline = time.monotonic() + wait
         with self._lock:
             while not self._settled(t_frame_s):
