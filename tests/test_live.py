@@ -506,7 +506,10 @@ def test_ctrl_c_ends_the_session_cleanly_with_the_recording_consistent(live_data
     p = subprocess.Popen([sys.executable, "-m", "lpguide_cli.main", "live", "--frames", f"replay:{ds}",
                           "--poses", f"replay:{ds}", "--rate", "5", "--record", str(rec),
                           "--config", str(live_dataset / "s.yaml")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         # a test run started in the background (nohup, &) ignores SIGINT, and a
+                         # child Python then never turns it into Ctrl-C: give it the default back
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while not (rec / "live.csv").exists() or len((rec / "live.csv").read_text().splitlines()) < 6:
