@@ -8,8 +8,9 @@
 - ``replay:DATASET`` for both: a recorded dataset, paced by its timestamps (``--rate`` scales
   the pace against its frame rate); its ``session.json`` protocol plays the user when it has
   one; the MRI defaults to ``DATASET/phantom``.
-- ``replay:FILE.igs.mha`` (a PLUS sequence): B-mode frames and their poses; ``--calibration``
-  needed; the user drives it.
+- ``replay:FILE.igs.mha`` (a PLUS sequence) as ``--frames``, with the cuff's markers from another
+  source: B-mode frames; ``--calibration`` needed; the user drives it. A PLUS file as ``--poses``
+  is refused: it holds rigid-body transforms, not the cuff's markers.
 - ``rig``: the capture card and the Vicon, not paced; ``--calibration`` needed; the user drives
   the session from the browser view or the terminal (keys: ``s`` start the sweep, ``L3`` mark
   the landmark of L3, ``e`` end the sweep, ``a`` accept, ``r`` reset, then Enter).
@@ -48,6 +49,10 @@ def live_inputs(args, config) -> dict:
         raise UsageError("--frames and --poses: the twin's frames need the twin's poses (sim:SCENARIO for both)")
     if fk == "sim" and (fa or None) != (pa or None):
         raise UsageError("--frames and --poses: give the same scenario to both")
+    if pk == "replay" and Path(pa).suffix.lower() in PLUS_SUFFIXES:
+        raise UsageError(f"--poses {args.poses}: a PLUS sequence file holds rigid-body transforms "
+                         "(ProbeToTracker), not the probe cuff's three markers the pipeline tracks the "
+                         "probe by; live guidance from PLUS files is not supported yet")
     cleanup: list = []
     out = _sim_inputs(args, config, fa, cleanup) if fk == "sim" else _device_inputs(args, config, fk, fa)
     meta = out["session_meta"]

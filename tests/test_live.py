@@ -279,6 +279,8 @@ def test_live_replay_guides_as_process_does_and_slicer_receives_it(live_dataset)
 def test_live_cli_bad_inputs_are_one_line_errors(tmp_path):
     r = run_cli("live", "--frames", "sim:scenarios/default.yaml", "--poses", "replay:nowhere")
     assert r.returncode != 0 and "Traceback" not in r.stderr and "twin's poses" in r.stderr
+    r = run_cli("live", "--frames", "replay:x.igs.mha", "--poses", "replay:x.igs.mha")
+    assert r.returncode != 0 and "Traceback" not in r.stderr and "rigid-body transforms" in r.stderr
     r = run_cli("live", "--frames", "replay:nowhere", "--poses", "replay:nowhere")
     assert r.returncode != 0 and "Traceback" not in r.stderr and "nowhere" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1

@@ -41,6 +41,8 @@ def _marker_names(poses, feed: PoseFeed, timeout_s: float = 5.0) -> tuple[str, .
     names = (poses.describe() or {}).get("marker_names")
     if names:
         return tuple(names)
+    if feed.clock is not None:  # a paced tracker waits for the frames' clock: it cannot tell them first
+        raise LpguideError("tracker: the replayed pose source does not describe its marker_names")
     feed.start()
     t_end = time.monotonic() + timeout_s
     while feed.marker_names is None and time.monotonic() < t_end:
