@@ -263,6 +263,11 @@ class DatasetWriter:
         self._sync_csv()
         self._n_written += 1
 
+    def write_session(self) -> None:
+        """Rewrite ``session.json`` from :attr:`session` (atomically), e.g. a live recording's
+        protocol as it grows."""
+        _write_json_atomic(self.path / SESSION_JSON, self.session)
+
     def flush(self) -> None:
         """Wait for frames still being encoded and commit them (no-op without workers)."""
         while self._pending:

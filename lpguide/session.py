@@ -28,7 +28,7 @@ from lpguide.dataset import Dataset
 from lpguide.errors import InputError
 from lpguide.hardware.screen_layout import LOGIQ_E9, ScreenLayout, crop_bmode
 
-__all__ = ["PHASES", "Protocol", "bmode_image", "session_calibration", "session_layout",
+__all__ = ["PHASES", "Protocol", "bmode_image", "frame_bmode", "session_calibration", "session_layout",
            "session_protocol"]
 
 PHASES = ("registration", "dynamic", "idle")
@@ -84,19 +84,26 @@ def bmode_image(ds: Dataset, i: int, layout: ScreenLayout | None,
     ``size_px`` (width, height), e.g. the calibration's ``image_size_px``, is checked too. Errors
     name the image file.
     """
-    img = ds.load_image(i)
+    return frame_bmode(ds.load_image(i), layout, size_px, where=ds.image_path(i))
+
+
+def frame_bmode(img: np.ndarray, layout: ScreenLayout | None, size_px: tuple[int, int] | None = None,
+                where="frame") -> np.ndarray:
+    """A frame's gray B-mode image: cropped from the screen with ``layout``, else the frame itself
+    (gray: B = G = R); its size checked against the screen layout and ``size_px``. Errors name
+    ``where`` (the image file, or the live frame)."""
     if layout is not None:
         W, H = layout.screen_size_px
         if img.shape[:2] != (H, W):
-            raise InputError(ds.image_path(i), f"is {img.shape[1]}x{img.shape[0]} px; the session's "
-                                               f"screen layout expects {W}x{H} screen captures")
+            raise InputError(where, f"is {img.shape[1]}x{img.shape[0]} px; the session's "
+                                    f"screen layout expects {W}x{H} screen captures")
         out = crop_bmode(img, layout)
     else:
-        out = np.ascontiguousarray(img[..., 1]) if img.ndim == 3 else img  # gray frames: B = G = R
+        out = np.ascontiguousarray(img[..., 1]) if img.ndim == 3 else img
     if size_px is not None and (out.shape[1], out.shape[0]) != tuple(size_px):
         what = "its B-mode crop is" if layout is not None else "is"
-        raise InputError(ds.image_path(i), f"{what} {out.shape[1]}x{out.shape[0]} px; the "
-                                           f"calibration's image_size_px is {size_px[0]}x{size_px[1]}")
+        raise InputError(where, f"{what} {out.shape[1]}x{out.shape[0]} px; the "
+                                f"calibration's image_size_px is {size_px[0]}x{size_px[1]}")
     return out
 
 

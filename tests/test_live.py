@@ -209,6 +209,7 @@ def test_live_replay_guides_as_process_does_and_slicer_receives_it(live_dataset)
     ``lpguide process`` gives the same dataset; a pyigtl client receives every message with the
     pipeline's own values; ``lpguide process`` of the recording gives the live statuses again."""
     pytest.importorskip("pyigtl")
+    from lpguide.calibration import ProbeCalibration
     from lpguide.config import load_pipeline_config
     from lpguide.dataset import DatasetFrameSource, DatasetPoseSource, open_dataset
     from lpguide.live.app import run_session
@@ -253,8 +254,7 @@ def test_live_replay_guides_as_process_does_and_slicer_receives_it(live_dataset)
     img = got["Image"][-1]
     assert img.image.shape == (1,) + last.bmode.shape and img.image.dtype == np.uint8
     assert got["Overlay"][-1].image.shape == (1,) + last.overlay.shape
-    spacing = cfg and __import__("lpguide.calibration", fromlist=["ProbeCalibration"]).ProbeCalibration.from_dict(
-        ds.session["calibration"]).pixel_spacing_mm
+    spacing = ProbeCalibration.from_dict(ds.session["calibration"]).pixel_spacing_mm
     guided = [o for o in outs if o.world_T_image is not None]
     M = image_matrix(guided[-1].world_T_image, spacing)
     assert np.allclose(img.ijk_to_world_matrix, M, atol=1e-3)  # pyigtl: origin back from the centre

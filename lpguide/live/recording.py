@@ -20,7 +20,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from lpguide.dataset import SESSION_JSON, DatasetWriter, _write_json_atomic
+from lpguide.dataset import DatasetWriter
 from lpguide.hardware.types import ScreenFrame, TrackerSample
 
 __all__ = ["LIVE_CSV", "LIVE_COLUMNS", "LiveRecording"]
@@ -58,7 +58,7 @@ class LiveRecording:
         proto = dict(self._writer.session.get("protocol") or {})
         proto.update(phase=list(self._phase), landmark_frames={k: list(v) for k, v in self._landmarks.items()})
         self._writer.session["protocol"] = proto
-        _write_json_atomic(self.path / SESSION_JSON, self._writer.session)
+        self._writer.write_session()
         self._writer.append(frame, sample, pose_time_s)
         bound = "" if out.predicted_error_mm is None else f"{out.predicted_error_mm:.4f}"
         self._csv.writerow([row, out.index, f"{out.t_s:.6f}", out.phase, out.state, out.status, out.reason,

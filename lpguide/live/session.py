@@ -44,8 +44,8 @@ from lpguide.config import PipelineConfig
 from lpguide.dataset import MemoryDataset
 from lpguide.errors import LpguideError
 from lpguide.guidance import draw_overlay
-from lpguide.hardware.screen_layout import ScreenLayout, crop_bmode
 from lpguide.hardware.types import ScreenFrame, TrackerSample
+from lpguide.session import LAYOUTS, frame_bmode
 
 __all__ = ["STATES", "LiveOutput", "LiveSession"]
 
@@ -86,16 +86,6 @@ class LiveOutput:
         self.shown = self.shown or self.status
 
 
-def _bmode(img: np.ndarray, layout: ScreenLayout | None, size_px) -> np.ndarray:
-    """The frame's gray B-mode crop (as :func:`lpguide.session.bmode_image` makes it)."""
-    out = crop_bmode(img, layout) if layout is not None else (
-        np.ascontiguousarray(img[..., 1]) if img.ndim == 3 else img)
-    if (out.shape[1], out.shape[0]) != tuple(size_px):
-        raise LpguideError(f"frame: its B-mode image is {out.shape[1]}x{out.shape[0]} px; the calibration's "
-                           f"image_size_px is {size_px[0]}x{size_px[1]}")
-    return out
-
-
 class LiveSession:
     """One live session over frames and poses as they come (:meth:`step`), with the user's controls.
 
@@ -115,8 +105,6 @@ class LiveSession:
 
     def __init__(self, session: dict, mri, config: PipelineConfig, marker_names, *,
                  auto_accept: bool = False, background: bool = True):
-        from lpguide.session import LAYOUTS
-
         self.session_json = dict(session)
         self.config = config
         self.marker_names = tuple(marker_names)
@@ -261,7 +249,7 @@ class LiveSession:
     def step(self, frame: ScreenFrame, sample: TrackerSample | None, pose_time_s: float | None) -> LiveOutput:
         """One frame with its paired pose (None: none yet): collect it, or guide it."""
         t0 = time.perf_counter()
-        bmode = _bmode(frame.image, self.layout, self.calib.image_size_px)
+        bmode = frame_bmode(frame.image, self.layout, self.calib.image_size_px, where=f"frame {frame.index}")
         m = len(self.marker_names)
         if sample is None:
             markers, occluded, tracker_frame = np.full((m, 3), np.nan), np.ones(m, bool), -1

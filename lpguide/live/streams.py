@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -113,8 +114,9 @@ class LiveFrame:
     seq: int  # the feed's own count of delivered frames
 
 
-class _Feed:
-    """A source read in a thread, with its health (shared by the frame and pose feeds)."""
+class _Feed(ABC):
+    """A source read in a thread, with its health (shared by the frame and pose feeds); each
+    feed says what a bad item is (:meth:`_check`) and what delivering one means (:meth:`_deliver`)."""
 
     what = "source"
     sets_origin = True  # a paced source's first item starts the shared clock
@@ -245,11 +247,13 @@ class _Feed:
             self.n_reconnects += 1
             return
 
+    @abstractmethod
     def _check(self, item) -> str:
-        return ""
+        """What is wrong with ``item`` ('' when it can be delivered)."""
 
+    @abstractmethod
     def _deliver(self, item, t_wall: float) -> None:
-        raise NotImplementedError
+        """Hand a good ``item`` on (``t_wall``: when it arrived, monotonic s)."""
 
 
 class FrameFeed(_Feed):
