@@ -24,6 +24,7 @@ from the marker positions on the cuff (its CAD values, in the probetip frame) an
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -197,6 +198,11 @@ def centroid_frame(
 # Calibration record
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 def default_probetip_T_image(field_width_mm: float = GE_9L_FIELD_WIDTH_MM) -> np.ndarray:
     """``probetip_T_image`` for a crop whose top row is the transducer face, centred on the probe.
 
@@ -292,15 +298,16 @@ class ProbeCalibration:
         w, h = self.image_size_px
         return self.field_width_mm / w, self.depth_mm / h
 
-    @property
+    @functools.cached_property
     def probetip_T_centroid(self) -> np.ndarray:
-        """Marker-triad frame in the probetip frame: ``centroid_frame(markers_probetip)``."""
-        return centroid_frame(self.markers_probetip)
+        """Marker-triad frame in the probetip frame: ``centroid_frame(markers_probetip)``
+        (read-only; made once, as the markers it comes from are)."""
+        return _read_only(centroid_frame(self.markers_probetip))
 
-    @property
+    @functools.cached_property
     def centroid_T_probetip(self) -> np.ndarray:
-        """Maps probetip coordinates into the marker-triad (centroid) frame."""
-        return invert(self.probetip_T_centroid)
+        """Maps probetip coordinates into the marker-triad (centroid) frame (read-only)."""
+        return _read_only(invert(self.probetip_T_centroid))
 
     @property
     def image_T_probetip(self) -> np.ndarray:

@@ -64,10 +64,15 @@ def live_inputs(args, config) -> dict:
 
 def _sim_inputs(args, config, scenario, cleanup: list) -> dict:
     """The twin: its sources, session and protocol; its phantom's MRI unless --mri is given."""
+    from sim.twin_process import TwinFrameProcess
+
     run = sim_run(scenario or None)
     rate = float(run.scenario["protocol"]["frame_rate_hz"])
     meta = dict(run.session)
-    out = {"frames": run.frames, "poses": run.poses, "session_meta": meta, "auto_accept": True,
+    # the twin's console renders in a process of its own, as the rig's is another machine
+    frames = TwinFrameProcess(run.scenario, run.frames)
+    cleanup.append(frames.close)
+    out = {"frames": frames, "poses": run.poses, "session_meta": meta, "auto_accept": True,
            "speed": (args.rate or rate) / rate, "protocol": run.session["protocol"]}
     if args.mri is not None:
         out["mri_loader"] = _loader(args.mri, config.mri_contrast)

@@ -128,6 +128,7 @@ class SimFrameSource:
         self.layout = LOGIQ_E9[p.depth_in]
         self.calibration = _crop_calibration(simulator)  # what the rig's calibration file would say
         self.truth: list = []
+        self.keep_truth = True  # False: :attr:`truth` stays empty (a live session's hour of frames)
         self._i = 0
         self._closed = False
         self._bar = progress(range(len(trajectory.times_s)), desc="simulate frames", unit="frame") if show_progress else None
@@ -143,7 +144,8 @@ class SimFrameSource:
                                 frequency_mhz=p.frequency_mhz, dynamic_range_db=p.dynamic_range_db,
                                 focus_mm=p.focus_mm)
         screen = capture(screen, self.capture)  # what the capture card delivers (sim/capture.py)
-        self.truth.append(f)
+        if self.keep_truth:
+            self.truth.append(f)
         self._i += 1
         if self._bar_iter is not None:
             next(self._bar_iter, None)

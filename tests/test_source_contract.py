@@ -62,6 +62,13 @@ def _plus(kind):
 
 _SIM: dict = {}
 
+def _twin_process(tmp):
+    from sim.twin_process import TwinFrameProcess
+
+    frames = _sim_sources(tmp)[0]
+    return TwinFrameProcess(_SIM["sim"], frames)
+
+
 FRAME_SOURCES = {
     "sim": lambda tmp: _sim_sources(tmp)[0],
     "plus-replay": lambda tmp: _plus("frames"),
@@ -119,3 +126,22 @@ def test_contract_catches_nan_outside_occlusion():
 
     with pytest.raises(ContractViolation, match="visible rows must be finite"):
         check_pose_source(Bad(), n=1)
+
+
+def test_twin_process_keeps_the_contract_with_the_in_process_twins_frames(tmp_path):
+    """The twin rendered in a child process (what ``lpguide live`` streams) keeps the FrameSource
+    contract and gives the in-process twin's frames, bit for bit, to the end; closed early, its
+    child stops."""
+    ref = []
+    src = _sim_sources(tmp_path)[0]
+    while (f := src.read()) is not None:
+        ref.append(f)
+    got = check_frame_source(_twin_process(tmp_path), n=len(ref) + 2)
+    assert len(got) == len(ref) >= 8
+    for a, b in zip(ref, got):
+        assert (b.index, b.timestamp_s) == (a.index, a.timestamp_s)
+        assert np.array_equal(a.image, b.image), a.index
+    early = _twin_process(tmp_path)
+    assert early.read() is not None
+    early.close()
+    assert not early._proc.is_alive()

@@ -4,7 +4,8 @@ clients attached, beside the same loop with nothing attached.
 Each run is the whole session, in real time: the twin's registration sweep (about
 ``SWEEP_FRAMES`` frames: the probe sweeps faster at a higher rate), the registration (the twin's
 operator waits for it), then a dynamic sweep of 300 frames (60 with ``--quick``). The twin runs
-at ``rate`` frames/s on its own clock, as the rig would stream, with its 100 Hz tracker. Latency: from the frame's delivery by the twin's capture
+at ``rate`` frames/s on its own clock, as the rig would stream, with its 100 Hz tracker; its
+console renders in a process of its own (:mod:`sim.twin_process`), as ``lpguide live`` runs it. Latency: from the frame's delivery by the twin's capture
 card to its messages posted to every client; only the guided (dynamic) frames count.
 """
 
@@ -119,6 +120,10 @@ def _one(rate: float, n_dynamic: int, attached: bool, say, replay: bool = False)
     planning = Path(tmp.name) / "phantom"
     export_planning(run, planning, Path(tmp.name) / "truth")
     frames, poses, meta = run.frames, run.poses, dict(run.session)
+    if not replay:  # as `lpguide live` streams the twin: its console in a process of its own
+        from sim.twin_process import TwinFrameProcess
+
+        frames = TwinFrameProcess(run.scenario, run.frames)
     if replay:  # the twin's session recorded first, then replayed: the frames cost only their PNGs
         from lpguide.dataset import DatasetFrameSource, DatasetPoseSource
         from lpguide.recorder import record
@@ -149,6 +154,7 @@ def _one(rate: float, n_dynamic: int, attached: bool, say, replay: bool = False)
                     http_port=http_port, on_session=on_session, on_frame=on_frame)
     wall = time.perf_counter() - t0
     got = clients[0].stop() if clients else {}
+    frames.close()
     tmp.cleanup()
     lat = np.array(guided_lat)
     d = {"rate": rate, "attached": attached, "replay": replay, "wall_s": round(wall, 2), "summary": s,

@@ -152,6 +152,25 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     rows += [Row("sim", f"stage {k[len('physics_'):]} p50", v, "ms/frame", n=len(poses))
              for k, v in ms.items() if k.startswith("physics_")]
     rows.append(Row("sim", "truth (bone surface and masks) p50", ms["truth"], "ms/frame", n=len(poses)))
+    # the whole twin frame as the capture card delivers it: the physics, then the console's
+    # screen (1920 x 1080) drawn around it, as `lpguide live` and `lpguide simulate` read it
+    from lpguide.hardware.screen_layout import LOGIQ_E9
+    from sim.ultrasound.screen import compose_screen
+
+    screen_ms, frame_wall = [], []
+    for i, T in enumerate(poses):
+        t0 = time.perf_counter()
+        f = sim.simulate(T, frame_index=i)
+        t1 = time.perf_counter()
+        compose_screen(f.bmode, LOGIQ_E9[p.depth_in], depth_in=p.depth_in, gain=p.gain,
+                       frequency_mhz=p.frequency_mhz, dynamic_range_db=p.dynamic_range_db, focus_mm=p.focus_mm)
+        t2 = time.perf_counter()
+        screen_ms.append(1e3 * (t2 - t1))
+        frame_wall.append(t2 - t0)
+    rows.append(Row("sim", "frames/s of the whole twin frame (physics + 1920x1080 console screen, median)",
+                    1.0 / float(np.median(frame_wall)), "frames/s", "target", 100.0, higher_is_better=True,
+                    n=len(poses)))
+    rows.append(Row("sim", "stage console screen (1920x1080) p50", float(np.median(screen_ms)), "ms/frame", n=len(poses)))
     # the same frames with the tissue's structure on (sim/ultrasound/params.py tissue_texture_*)
     tex = sim.replace(tissue_texture_db=6.0, tissue_texture_mm=1.0, tissue_texture_anisotropy=3.0)
     fps_tex, tex_ms = _frames_per_s(tex, poses)
@@ -177,6 +196,7 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
                      "frames_per_s_mean": n_slow / sum(wall["per_line"]),
                      "stages_ms_median": ms_slow},
         "identical_frames": identical,
+        "whole_frame_per_s": 1.0 / float(np.median(frame_wall)), "screen_ms_median": float(np.median(screen_ms)),
         "frames_per_s_with_texture": fps_tex,
         "realistic": {"appearance": realistic_appearance(), "overrides": realistic_overrides(),
                       "frames_per_s": fps_real, "stages_ms_median": real_ms},

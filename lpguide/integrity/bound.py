@@ -118,11 +118,11 @@ def tracking_covariance(markers_world: np.ndarray, calib, point_image_mm: np.nda
     wTi = world_T_image(m, calib)
     q0 = np.asarray(point_image_mm, float)
     x = apply(wTi, q0.reshape(-1, 3))
-    J = np.empty((len(x), 3, 9))
-    for k in range(9):  # one perturbed pose per marker coordinate, applied to every point
-        dm = m.copy().ravel()
-        dm[k] += eps_mm
-        J[:, :, k] = (apply(invert(world_T_image(dm.reshape(3, 3), calib)), x) - q0.reshape(-1, 3)) / eps_mm
+    # one perturbed pose per marker coordinate (a stack of nine), applied to every point
+    dm = np.repeat(m.reshape(1, 9), 9, axis=0)
+    dm[np.arange(9), np.arange(9)] += eps_mm
+    q = apply(invert(world_T_image(dm.reshape(9, 3, 3), calib)), x)  # (9, K, 3)
+    J = np.moveaxis((q - q0.reshape(-1, 3)) / eps_mm, 0, -1)  # (K, 3, 9)
     C = marker_sigma_mm**2 * np.einsum("kij,klj->kil", J, J)
     return C[0] if q0.ndim == 1 else C
 
@@ -140,11 +140,10 @@ def reference_covariance(reference_world: np.ndarray, reference_T_image: np.ndar
     world_T_img = centroid_frame(m) @ np.asarray(reference_T_image, float)
     image_T_world = invert(world_T_img)
     q0 = apply(invert(np.asarray(reference_T_image, float)), x)
-    J = np.empty((len(x), 3, 9))
-    for k in range(9):
-        dm = m.copy().ravel()
-        dm[k] += eps_mm
-        J[:, :, k] = (apply(image_T_world @ centroid_frame(dm.reshape(3, 3)), x) - q0) / eps_mm
+    dm = np.repeat(m.reshape(1, 9), 9, axis=0)  # one perturbed reference per marker coordinate
+    dm[np.arange(9), np.arange(9)] += eps_mm
+    q = apply(image_T_world @ centroid_frame(dm.reshape(9, 3, 3)), x)  # (9, K, 3)
+    J = np.moveaxis((q - q0) / eps_mm, 0, -1)  # (K, 3, 9)
     return marker_sigma_mm**2 * np.einsum("kij,klj->kil", J, J)
 
 

@@ -6,6 +6,7 @@ flags into the sources and the planning data and calls it.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from pathlib import Path
@@ -72,6 +73,39 @@ def run_session(frames, poses, session_meta: dict, mri_loader, *, config: Pipeli
     ``publishers``: more publishers beside the OpenIGTLink server and the browser view (each
     with ``publish(out, latency_ms)`` and ``models(registration)``).
     """
+    with _one_thread_per_kernel():
+        return _run_session(frames, poses, session_meta, mri_loader, config=config, speed=speed,
+                            protocol=protocol, auto_accept=auto_accept, igtl_port=igtl_port,
+                            igtl_host=igtl_host, http_port=http_port, record=record,
+                            duration_s=duration_s, max_age_s=max_age_s, reopen_frames=reopen_frames,
+                            reopen_poses=reopen_poses, stop=stop, on_frame=on_frame,
+                            on_session=on_session, publishers=publishers, log=log)
+
+
+@contextlib.contextmanager
+def _one_thread_per_kernel():
+    """numpy's BLAS (OpenBLAS) and OpenCV on one thread each while the session runs. Their
+    thread pools spread each call over the cores, and the live loop's calls are small: with the
+    twin, the servers, the clients and the registration busy on the other core, each call waited
+    for a worker there. Measured on the 2-core machine here: OpenCV's pool made the per-frame step
+    half as slow again (p50 23 -> 15 ms with a busy second core), and with OpenBLAS's workers,
+    which spin while they wait, one run at 30 frames/s had p95 52 ms and max 194 ms against
+    40 and 44 ms without."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _run_session(frames, poses, session_meta: dict, mri_loader, *, config, speed, protocol, auto_accept,
+                 igtl_port, igtl_host, http_port, record, duration_s, max_age_s, reopen_frames,
+                 reopen_poses, stop, on_frame, on_session, publishers, log) -> dict:
     from lpguide.recorder import _session_dict
 
     config = config or PipelineConfig()

@@ -34,13 +34,18 @@ RAS flag, so OpenIGTLinkIF uses their matrix as it is, like the transforms.
 The server is this module's own (a thread per client, each sent only the newest message of
 each device, so a slow client never delays the pipeline or the others); the messages are packed
 by pyigtl (``pip install pyigtl``), the Python OpenIGTLink library, imported when the server
-starts. Tests receive them with pyigtl's client.
+starts, except the two images and the models (:class:`Packet`): the images are the bytes pyigtl
+would send, with one copy of the pixels and a compiled CRC (pyigtl took 5 ms a frame on them),
+the models are packed with numpy (pyigtl's packing walks the cells in Python, and its CRC of a
+full-resolution bone, 49 MB, held every other thread for 190 ms).
+Tests receive them with pyigtl's client.
 """
 
 from __future__ import annotations
 
 import json
 import socket
+import struct
 import threading
 import time
 
@@ -48,8 +53,9 @@ import cv2
 import numpy as np
 
 from lpguide.errors import LpguideError, MissingDependencyError
+from lpguide.live.crc64 import crc64
 
-__all__ = ["DEFAULT_PORT", "IgtlServer", "LPS_TO_RAS", "frame_messages", "model_messages"]
+__all__ = ["DEFAULT_PORT", "IgtlServer", "LPS_TO_RAS", "Packet", "frame_messages", "image_packet", "model_messages"]
 
 DEFAULT_PORT = 18944  # OpenIGTLink's registered port, PLUS's default
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])  # its own inverse
@@ -77,11 +83,8 @@ def frame_messages(out, spacing_mm, *, latency_ms: float | None = None, timestam
     msgs = []
     has_pose = out.world_T_image is not None and np.isfinite(out.world_T_image).all()
     M = image_matrix(out.world_T_image if has_pose else np.eye(4), spacing_mm)
-    msgs.append(igtl.ImageMessage(out.bmode[None], ijk_to_world_matrix=M, world_coordinate_system="ras",
-                                  timestamp=ts, device_name="Image"))
-    rgb = cv2.cvtColor(out.overlay, cv2.COLOR_BGR2RGB)
-    msgs.append(igtl.ImageMessage(rgb[None], ijk_to_world_matrix=M, world_coordinate_system="ras",
-                                  timestamp=ts, device_name="Overlay"))
+    msgs.append(image_packet(out.bmode, M, ts, "Image"))
+    msgs.append(image_packet(cv2.cvtColor(out.overlay, cv2.COLOR_BGR2RGB), M, ts, "Overlay"))
     if out.world_T_probe is not None and np.isfinite(out.world_T_probe).all():
         msgs.append(igtl.TransformMessage(np.asarray(out.world_T_probe, float), timestamp=ts,
                                           device_name="ProbeToReference"))
@@ -100,20 +103,69 @@ def frame_messages(out, spacing_mm, *, latency_ms: float | None = None, timestam
     return msgs
 
 
-def _polydata(points: np.ndarray, cells: np.ndarray, n_cells: int, kind: str, device: str):
+def _timestamp_words(ts: float) -> tuple[int, int]:
+    """OpenIGTLink's timestamp: whole seconds and the fraction of a second in units of 2**-32, as
+    pyigtl (and the OpenIGTLink library) round it: each bit of the nanoseconds' binary fraction
+    is set where what is left reaches half of the last bit's step, rounded up."""
+    sec = int(ts)
+    ns = int((ts - sec) * 10**9)
+    base, mask, r = 10**9, 0x80000000, 0
+    while mask:
+        base = (base + 1) >> 1
+        if ns >= base:
+            r |= mask
+            ns -= base
+        mask >>= 1
+    return sec, r
+
+
+class Packet:
+    """An OpenIGTLink v1 message packed here rather than by pyigtl: its type, device name,
+    timestamp (s since 1970) and content as byte buffers, joined once under the 58-byte header
+    with the compiled CRC of the content (:mod:`lpguide.live.crc64`). ``device_name`` and
+    :meth:`pack`, as the server takes messages."""
+
+    def __init__(self, kind: str, device_name: str, timestamp: float, parts: list):
+        self.kind, self.device_name, self.timestamp, self.parts = kind, device_name, float(timestamp), parts
+
+    def pack(self) -> bytes:
+        crc = size = 0
+        for part in self.parts:
+            crc = crc64(part, crc)
+            size += memoryview(part).nbytes
+        sec, frac = _timestamp_words(self.timestamp)
+        header = struct.pack(">H12s20sIIQQ", 1, self.kind.encode(), self.device_name.encode(), sec, frac,
+                             size, crc)
+        return b"".join((header, *self.parts))
+
+
+def image_packet(image: np.ndarray, ijk_to_world: np.ndarray, timestamp: float, device_name: str) -> Packet:
+    """The IMAGE message of a 2-D uint8 image (one slice; gray, or RGB as (H, W, 3)) with its
+    IJK-to-reference matrix, RAS flag: the bytes pyigtl's ``ImageMessage(image[None], ...,
+    world_coordinate_system="ras").pack()`` makes (tested), with one copy of the pixels instead
+    of four."""
+    img = np.ascontiguousarray(image, np.uint8)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"image_packet: a 2-D gray or (H, W, C) image, got {img.shape}")
+    M = np.asarray(ijk_to_world, np.float32)
+    h, w = img.shape[:2]
+    comps = 1 if img.ndim == 2 else img.shape[2]
+    center = M.dot(np.array([(w - 1) / 2.0, (h - 1) / 2.0, 0.0, 1.0]))  # from float32 M, as pyigtl
+    head = (struct.pack(">HBBBBHHH", 1, comps, 3, 2, 1, w, h, 1)  # version, uint8, little endian, RAS
+            + struct.pack(">12f", *M[0:3, 0], *M[0:3, 1], *M[0:3, 2], *center[0:3])
+            + struct.pack(">6H", 0, 0, 0, w, h, 1))
+    return Packet("IMAGE", device_name, timestamp, [head, memoryview(img).cast("B")])
+
+
+def _polydata(points: np.ndarray, cells: np.ndarray, n_cells: int, kind: str, device: str) -> Packet:
     """A POLYDATA message of points and one cell kind (``polygons`` or ``lines``), packed with
     numpy (pyigtl's own packing walks the cells in Python: seconds for a bone mesh)."""
-    igtl = _pyigtl()
-
-    class _Packed(igtl.PolyDataMessage):
-        def _pack_content(self):
-            counts = [len(points), 0, 0, 0, 0, 0, 0, 0, 0, 0]
-            slot = {"lines": 3, "polygons": 5}[kind]
-            counts[slot], counts[slot + 1] = n_cells, 4 * len(cells)
-            return (np.array(counts, ">u4").tobytes() + np.ascontiguousarray(points, ">f4").tobytes()
-                    + np.ascontiguousarray(cells, ">u4").tobytes())
-
-    return _Packed(points=points, device_name=device)
+    counts = [len(points), 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    slot = {"lines": 3, "polygons": 5}[kind]
+    counts[slot], counts[slot + 1] = n_cells, 4 * len(cells)
+    return Packet("POLYDATA", device, time.time(),
+                  [np.array(counts, ">u4").tobytes(), np.ascontiguousarray(points, ">f4").tobytes(),
+                   np.ascontiguousarray(cells, ">u4").tobytes()])
 
 
 def model_messages(bone, regions: dict) -> list:

@@ -11,6 +11,8 @@ the image with a major tick every cm (labelled) and a minor tick every 5 mm; a f
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -54,12 +56,27 @@ def compose_screen(bmode: np.ndarray, layout: ScreenLayout | None = None, depth_
     img = np.asarray(bmode)
     if img.ndim != 2 or img.dtype != np.uint8:
         raise ValueError(f"bmode must be a 2-D uint8 image, got {img.dtype} {img.shape}")
+    x, y, w, h = layout.image_rect_px
+    screen = _console(layout, depth_in, float(gain), float(frequency_mhz), float(dynamic_range_db),
+                      None if focus_mm is None else float(focus_mm)).copy()
+    # the image, gray in all three channels (nothing else is drawn inside its rectangle)
+    screen[y : y + h, x : x + w] = cv2.cvtColor(cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR),
+                                                cv2.COLOR_GRAY2BGR)
+    return screen
+
+
+@functools.lru_cache(maxsize=8)
+def _console(layout: ScreenLayout, depth_in: int, gain: float, frequency_mhz: float,
+             dynamic_range_db: float, focus_mm: float | None) -> np.ndarray:
+    """Everything on the screen but the image: it changes only with the settings, so a stream of
+    frames draws it once (filling and drawing a 1920 x 1080 screen cost more than the ultrasound
+    physics of a frame). Read-only; :func:`compose_screen` copies it."""
     W, H = layout.screen_size_px
     x, y, w, h = layout.image_rect_px
     screen = np.empty((H, W, 3), np.uint8)
-    screen[:] = _BG
+    screen[:, :] = np.array(_BG, np.uint8)
     # top bar: logo, probe, preset
-    screen[:64] = _BAR
+    screen[:64] = np.array(_BAR, np.uint8)
     cv2.circle(screen, (40, 32), 20, _TEXT, 2, cv2.LINE_AA)
     _text(screen, "GE", (25, 40), 0.7, _TEXT, 2)
     _text(screen, "LOGIQ E9", (75, 42), 0.8, _TEXT, 2)
@@ -73,8 +90,6 @@ def compose_screen(bmode: np.ndarray, layout: ScreenLayout | None = None, depth_
     for i, (k, v) in enumerate(rows):
         _text(screen, k, (30, 140 + 40 * i), 0.75, _ACCENT, 2)
         _text(screen, v, (100, 140 + 40 * i), 0.75, _TEXT, 1)
-    # the image
-    screen[y : y + h, x : x + w] = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)[:, :, None]
     # depth scale right of the image
     sx = x + w + 12
     px_per_mm = h / depth_mm
@@ -91,4 +106,5 @@ def compose_screen(bmode: np.ndarray, layout: ScreenLayout | None = None, depth_
     fy = y + int(round(f * px_per_mm))
     tri = np.array([[sx - 2, fy], [sx - 10, fy - 6], [sx - 10, fy + 6]], np.int32)
     cv2.fillPoly(screen, [tri], _ACCENT)
+    screen.flags.writeable = False
     return screen
