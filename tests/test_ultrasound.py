@@ -149,6 +149,26 @@ def test_screen_round_trip(sim, pose, depth_in):
     assert abs(sx - sy) / sy < 0.01  # square screen pixels
 
 
+def test_screen_console_is_drawn_once_and_never_shared():
+    """The console around the image is drawn once per setting and copied: a screen written to
+    does not change the next one, two images differ only inside the image rectangle, and other
+    settings draw other readouts."""
+    rng = np.random.default_rng(0)
+    a_img, b_img = (rng.integers(0, 256, (1000, 256), dtype=np.uint8) for _ in range(2))
+    a = compose_screen(a_img, depth_in=5, gain=60)
+    a[:] = 7  # the caller owns its screen
+    b = compose_screen(b_img, depth_in=5, gain=60)
+    again = compose_screen(a_img, depth_in=5, gain=60)
+    assert b.flags.writeable and not np.shares_memory(b, again)
+    x, y, w, h = LOGIQ_E9[5].image_rect_px
+    outside = np.ones(b.shape[:2], bool)
+    outside[y : y + h, x : x + w] = False
+    assert np.array_equal(b[outside], again[outside]) and not np.array_equal(b, again)
+    assert (again[outside] != 7).any()
+    other = compose_screen(a_img, depth_in=5, gain=40)
+    assert not np.array_equal(other[outside], again[outside])  # the gain readout
+
+
 @pytest.mark.parametrize(
     ("key", "value"),
     [("depth_in", 7), ("frequency_mhz", 10.0), ("gain", 120), ("lines", 0), ("tgc_db", [0.0] * 7),

@@ -259,6 +259,7 @@ class IgtlServer:
 
     def __init__(self, port: int = DEFAULT_PORT, host: str = "127.0.0.1"):
         _pyigtl()
+        crc64(b"")  # load the compiled CRC now, not on the first frame (0.3 s)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
