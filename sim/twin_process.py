@@ -12,6 +12,11 @@ The child builds the scenario's run again (:func:`sim.session.build_sim_run`: th
 so the same frames as the in-process source, bit for bit; tests compare them) and keeps no
 per-frame truth (a live session never scores against it, and an hour of it would not fit in
 memory).
+
+The child is started with multiprocessing's ``spawn`` (the parent has threads, which ``fork``
+would copy half-held): a script that makes a :class:`TwinFrameProcess` itself must keep its own
+work under ``if __name__ == "__main__":``, as multiprocessing asks (``lpguide live`` and
+notebooks need nothing).
 """
 
 from __future__ import annotations
