@@ -145,3 +145,23 @@ def test_twin_process_keeps_the_contract_with_the_in_process_twins_frames(tmp_pa
     assert early.read() is not None
     early.close()
     assert not early._proc.is_alive()
+
+
+def test_twin_process_lost_is_said_and_leaves_nothing_behind(tmp_path):
+    """A twin process that dies mid-stream makes read() raise, naming it (the live feed says
+    "video source failed: ..."); close() then still removes its shared memory."""
+    import os
+    import signal
+
+    src = _twin_process(tmp_path)
+    assert src.read() is not None
+    name = src._shm.name
+    os.kill(src._proc.pid, signal.SIGKILL)
+    src._proc.join(5)
+    with pytest.raises(RuntimeError, match="the twin's process ended"):
+        for _ in range(10):  # the frames it had rendered ahead come first
+            src.read()
+    assert src.read() is None  # ended: never a frame again
+    src.close()
+    src.close()
+    assert not os.path.exists(f"/dev/shm/{name.lstrip('/')}")
