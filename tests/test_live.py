@@ -267,7 +267,7 @@ def test_live_replay_guides_as_process_does_and_slicer_receives_it(live_dataset)
 
     # the recording: a dataset lpguide process reads, with the live statuses again
     rec = live_dataset / "rec"
-    rows = list(csv.DictReader(open(rec / "live.csv")))
+    rows = list(csv.DictReader((rec / "live.csv").read_text().splitlines()))
     assert len(rows) == summary["recorded_frames"] == len(open_dataset(rec))
     r = run_cli("process", str(rec), "--mri", str(ds_path / "phantom"), "--out", str(live_dataset / "rec-results"),
                 "--config", str(live_dataset / "s.yaml"))
@@ -526,7 +526,7 @@ def test_ctrl_c_ends_the_session_cleanly_with_the_recording_consistent(live_data
     assert p.returncode == 130, err
     assert "Traceback" not in err
     d = open_dataset(rec)
-    rows = list(csv.DictReader(open(rec / "live.csv")))
+    rows = list(csv.DictReader((rec / "live.csv").read_text().splitlines()))
     assert len(d) == len(rows) >= 5
     s = json.loads((rec / "session.json").read_text())
     assert s["summary"]["stopped_by"] == "interrupt" and len(s["protocol"]["phase"]) == len(d)
