@@ -2,7 +2,7 @@
 no final XOR), compiled, eight bytes a step ("slicing by 8").
 
 Every OpenIGTLink message carries the CRC of its body, and 3D Slicer checks it. pyigtl computes it
-with crcmod's byte-wise table: about 4 ms for one frame's ``Image`` and ``Overlay`` (1.3 MB),
+with crcmod's byte-wise table: 3.7 ms for one frame's ``Image`` and ``Overlay`` (1.3 MB),
 a fifth of the live loop's budget. This kernel gives the same values (tests compare it with
 crcmod) at several GB/s, and releases the GIL while it runs.
 """

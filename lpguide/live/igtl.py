@@ -34,11 +34,11 @@ RAS flag, so OpenIGTLinkIF uses their matrix as it is, like the transforms.
 The server is this module's own (a thread per client, each sent only the newest message of
 each device, so a slow client never delays the pipeline or the others); the messages are packed
 by pyigtl (``pip install pyigtl``), the Python OpenIGTLink library, imported when the server
-starts, except the two images and the models (:class:`Packet`): the images are the bytes pyigtl
-would send, with one copy of the pixels and a compiled CRC (pyigtl took 5 ms a frame on them),
-the models are packed with numpy (pyigtl's packing walks the cells in Python, and its CRC of a
-full-resolution bone, 49 MB, held every other thread for 190 ms).
-Tests receive them with pyigtl's client.
+starts, except the two images and the models (:class:`Packet`). The images are the bytes pyigtl
+would send, with one copy of the pixels and a compiled CRC (1.2 ms a frame for both, against
+pyigtl's 6.3 ms); the models are packed with numpy (pyigtl's packing walks the cells in Python,
+and its CRC of a full-resolution bone, 49 MB, held every other thread for 190 ms). Tests receive
+them with pyigtl's client.
 """
 
 from __future__ import annotations
