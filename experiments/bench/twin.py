@@ -111,6 +111,9 @@ def _frames_per_s(sim, poses: list[np.ndarray]) -> tuple[float, dict[str, float]
 
 def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     """Simulator frames/s and ray-cast ms, batched vs one call per scan line."""
+    from lpguide.hardware.screen_layout import LOGIQ_E9
+    from sim.ultrasound.screen import compose_screen
+
     sim = ctx.simulator
     slow = per_line_simulator(sim)
     poses = _sim_poses(ctx, ctx.size("sim_frames"))
@@ -125,6 +128,8 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     wall: dict[str, list[float]] = {"batched": [], "per_line": []}
     stages: dict[str, dict[str, list[float]]] = {"batched": {}, "per_line": {}}
     identical = True
+    p = sim.params
+    screen_ms, frame_wall = [], []  # the console's 1920 x 1080 screen drawn around each batched frame
     for i, T in enumerate(poses):
         todo = [("batched", sim)] + ([("per_line", slow)] if i % every == 0 else [])
         out = []
@@ -135,13 +140,19 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
             out.append(f.bmode)
             for k, v in f.timings_s.items():
                 stages[key].setdefault(k, []).append(1e3 * v)
+            if key == "batched":  # the whole twin frame, as `lpguide live` and `simulate` read it
+                t1 = time.perf_counter()
+                compose_screen(f.bmode, LOGIQ_E9[p.depth_in], depth_in=p.depth_in, gain=p.gain,
+                               frequency_mhz=p.frequency_mhz, dynamic_range_db=p.dynamic_range_db,
+                               focus_mm=p.focus_mm)
+                screen_ms.append(1e3 * (time.perf_counter() - t1))
+                frame_wall.append(wall[key][-1] + screen_ms[-1] / 1e3)
         identical &= all(np.array_equal(out[0], o) for o in out[1:])
     fps = 1.0 / float(np.median(wall["batched"]))
     fps_slow = 1.0 / float(np.median(wall["per_line"]))
     ms = {k: float(np.median(v)) for k, v in stages["batched"].items()}
     ms_slow = {k: float(np.median(v)) for k, v in stages["per_line"].items()}
     n_slow = len(wall["per_line"])
-    p = sim.params
     rows = [
         Row("sim", f"frames/s ({p.lines}x{p.samples}, {p.elevation_rays} rays/line, median)", fps,
             "frames/s", "ray cast per line", fps_slow, higher_is_better=True, n=len(poses)),
@@ -152,21 +163,6 @@ def bench_sim(ctx: Context) -> tuple[list[Row], dict[str, Any]]:
     rows += [Row("sim", f"stage {k[len('physics_'):]} p50", v, "ms/frame", n=len(poses))
              for k, v in ms.items() if k.startswith("physics_")]
     rows.append(Row("sim", "truth (bone surface and masks) p50", ms["truth"], "ms/frame", n=len(poses)))
-    # the whole twin frame as the capture card delivers it: the physics, then the console's
-    # screen (1920 x 1080) drawn around it, as `lpguide live` and `lpguide simulate` read it
-    from lpguide.hardware.screen_layout import LOGIQ_E9
-    from sim.ultrasound.screen import compose_screen
-
-    screen_ms, frame_wall = [], []
-    for i, T in enumerate(poses):
-        t0 = time.perf_counter()
-        f = sim.simulate(T, frame_index=i)
-        t1 = time.perf_counter()
-        compose_screen(f.bmode, LOGIQ_E9[p.depth_in], depth_in=p.depth_in, gain=p.gain,
-                       frequency_mhz=p.frequency_mhz, dynamic_range_db=p.dynamic_range_db, focus_mm=p.focus_mm)
-        t2 = time.perf_counter()
-        screen_ms.append(1e3 * (t2 - t1))
-        frame_wall.append(t2 - t0)
     rows.append(Row("sim", "frames/s of the whole twin frame (physics + 1920x1080 console screen, median)",
                     1.0 / float(np.median(frame_wall)), "frames/s", "target", 100.0, higher_is_better=True,
                     n=len(poses)))

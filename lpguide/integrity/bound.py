@@ -110,6 +110,14 @@ def filter_covariance(P6: np.ndarray, pivot_world: np.ndarray, point_world: np.n
     return J @ np.asarray(P6, float) @ J.T
 
 
+def _nudged(markers: np.ndarray, eps_mm: float) -> np.ndarray:
+    """(9, 3, 3): the three markers nine times, each with one coordinate moved by ``eps_mm``
+    (the finite differences of a pose's Jacobian, computed as one stack)."""
+    dm = np.repeat(markers.reshape(1, 9), 9, axis=0)
+    dm[np.arange(9), np.arange(9)] += eps_mm
+    return dm.reshape(9, 3, 3)
+
+
 def tracking_covariance(markers_world: np.ndarray, calib, point_image_mm: np.ndarray,
                         marker_sigma_mm: float, eps_mm: float = 1e-3) -> np.ndarray:
     """(3, 3) image-frame covariance of where a fixed world point is drawn, from the markers'
@@ -118,10 +126,8 @@ def tracking_covariance(markers_world: np.ndarray, calib, point_image_mm: np.nda
     wTi = world_T_image(m, calib)
     q0 = np.asarray(point_image_mm, float)
     x = apply(wTi, q0.reshape(-1, 3))
-    # one perturbed pose per marker coordinate (a stack of nine), applied to every point
-    dm = np.repeat(m.reshape(1, 9), 9, axis=0)
-    dm[np.arange(9), np.arange(9)] += eps_mm
-    q = apply(invert(world_T_image(dm.reshape(9, 3, 3), calib)), x)  # (9, K, 3)
+    # one perturbed pose per marker coordinate, applied to every point
+    q = apply(invert(world_T_image(_nudged(m, eps_mm), calib)), x)  # (9, K, 3)
     J = np.moveaxis((q - q0.reshape(-1, 3)) / eps_mm, 0, -1)  # (K, 3, 9)
     C = marker_sigma_mm**2 * np.einsum("kij,klj->kil", J, J)
     return C[0] if q0.ndim == 1 else C
@@ -140,9 +146,7 @@ def reference_covariance(reference_world: np.ndarray, reference_T_image: np.ndar
     world_T_img = centroid_frame(m) @ np.asarray(reference_T_image, float)
     image_T_world = invert(world_T_img)
     q0 = apply(invert(np.asarray(reference_T_image, float)), x)
-    dm = np.repeat(m.reshape(1, 9), 9, axis=0)  # one perturbed reference per marker coordinate
-    dm[np.arange(9), np.arange(9)] += eps_mm
-    q = apply(image_T_world @ centroid_frame(dm.reshape(9, 3, 3)), x)  # (9, K, 3)
+    q = apply(image_T_world @ centroid_frame(_nudged(m, eps_mm)), x)  # (9, K, 3): one per coordinate
     J = np.moveaxis((q - q0) / eps_mm, 0, -1)  # (K, 3, 9)
     return marker_sigma_mm**2 * np.einsum("kij,klj->kil", J, J)
 

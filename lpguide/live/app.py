@@ -56,32 +56,6 @@ def _marker_names(poses, feed: PoseFeed, timeout_s: float = 5.0) -> tuple[str, .
     return feed.marker_names
 
 
-def run_session(frames, poses, session_meta: dict, mri_loader, *, config: PipelineConfig | None = None,
-                speed: float | None = None, protocol: dict | None = None, auto_accept: bool = False,
-                igtl_port: int | None = None, igtl_host: str = "127.0.0.1", http_port: int | None = None,
-                record: str | Path | None = None, duration_s: float | None = None, max_age_s: float = 0.1,
-                reopen_frames=None, reopen_poses=None, stop: threading.Event | None = None,
-                on_frame=None, on_session=None, publishers=(), log=None) -> dict:
-    """Run a live session to its end (see :mod:`lpguide.live`); returns its summary.
-
-    ``frames`` / ``poses``: the sources; ``speed``: pace them on a shared clock (replays and the
-    twin; None: live devices, not paced); ``session_meta``: what the session's ``session.json``
-    holds besides the sources (calibration, settings, the twin's protocol keys);
-    ``mri_loader()``: returns :func:`lpguide.pipeline.load_mri`'s result (run in a thread at
-    once); ``protocol``: drive the session by it (the twin, a replayed dataset) instead of the
-    user; ``record``: a new folder for the recording (:mod:`lpguide.live.recording`);
-    ``publishers``: more publishers beside the OpenIGTLink server and the browser view (each
-    with ``publish(out, latency_ms)`` and ``models(registration)``).
-    """
-    with _one_thread_per_kernel():
-        return _run_session(frames, poses, session_meta, mri_loader, config=config, speed=speed,
-                            protocol=protocol, auto_accept=auto_accept, igtl_port=igtl_port,
-                            igtl_host=igtl_host, http_port=http_port, record=record,
-                            duration_s=duration_s, max_age_s=max_age_s, reopen_frames=reopen_frames,
-                            reopen_poses=reopen_poses, stop=stop, on_frame=on_frame,
-                            on_session=on_session, publishers=publishers, log=log)
-
-
 @contextlib.contextmanager
 def _one_thread_per_kernel():
     """numpy's BLAS (OpenBLAS) and OpenCV on one thread each while the session runs. Their
@@ -103,9 +77,24 @@ def _one_thread_per_kernel():
         cv2.setNumThreads(before)
 
 
-def _run_session(frames, poses, session_meta: dict, mri_loader, *, config, speed, protocol, auto_accept,
-                 igtl_port, igtl_host, http_port, record, duration_s, max_age_s, reopen_frames,
-                 reopen_poses, stop, on_frame, on_session, publishers, log) -> dict:
+@_one_thread_per_kernel()
+def run_session(frames, poses, session_meta: dict, mri_loader, *, config: PipelineConfig | None = None,
+                speed: float | None = None, protocol: dict | None = None, auto_accept: bool = False,
+                igtl_port: int | None = None, igtl_host: str = "127.0.0.1", http_port: int | None = None,
+                record: str | Path | None = None, duration_s: float | None = None, max_age_s: float = 0.1,
+                reopen_frames=None, reopen_poses=None, stop: threading.Event | None = None,
+                on_frame=None, on_session=None, publishers=(), log=None) -> dict:
+    """Run a live session to its end (see :mod:`lpguide.live`); returns its summary.
+
+    ``frames`` / ``poses``: the sources; ``speed``: pace them on a shared clock (replays and the
+    twin; None: live devices, not paced); ``session_meta``: what the session's ``session.json``
+    holds besides the sources (calibration, settings, the twin's protocol keys);
+    ``mri_loader()``: returns :func:`lpguide.pipeline.load_mri`'s result (run in a thread at
+    once); ``protocol``: drive the session by it (the twin, a replayed dataset) instead of the
+    user; ``record``: a new folder for the recording (:mod:`lpguide.live.recording`);
+    ``publishers``: more publishers beside the OpenIGTLink server and the browser view (each
+    with ``publish(out, latency_ms)`` and ``models(registration)``).
+    """
     from lpguide.recorder import _session_dict
 
     config = config or PipelineConfig()
