@@ -57,8 +57,8 @@ from lpguide.guidance import (
     distance_to_view,
     draw_overlay,
     nearest_target,
-    precompute_safe_regions,
     project_regions,
+    safe_regions_cached,
     save_regions,
 )
 from lpguide.guidance.projection import SLAB_MM
@@ -102,31 +102,6 @@ from lpguide.session import (
     session_layout,
     session_protocol,
 )
-
-
-def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
-    """The body surface (air/tissue boundary) of an MRI volume, mri frame mm.
-
-    Otsu's threshold between air and everything else on an in-plane subsampled copy, inner
-    cavities (CSF reads dark) filled, the largest component kept, marching cubes at that level.
-    """
-    from scipy import ndimage
-    from skimage.filters import threshold_otsu
-    from skimage.measure import marching_cubes
-
-    a = vol.array[:, ::step, ::step]
-    thr = float(threshold_otsu(a[::2, ::2, ::2]))
-    body = ndimage.binary_fill_holes(a > thr)
-    lab, n = ndimage.label(body)
-    if n == 0:
-        raise InputError("MRI", "no body found above the air threshold")
-    body = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
-    field = ndimage.gaussian_filter(np.pad(body.astype(np.float32), 1), 1.0)
-    verts, faces, _, _ = marching_cubes(field, level=0.5)
-    kji = verts - 1.0
-    ijk = np.stack([kji[:, 2] * step, kji[:, 1] * step, kji[:, 0]], axis=1)
-    xyz = vol.voxel_to_mri(ijk)
-    return trimesh.Trimesh(xyz, faces[:, ::-1], process=True)
 
 
 def planning_paths(mri_dir: str | Path) -> tuple[Path, Path]:
@@ -175,8 +150,7 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
     Planning data without ``landmarks.json`` (a DICOM series, or any source ``lpguide plan`` reads)
     is planned here (:mod:`lpguide.planning`, the bone's contrast measured), and refused when the
     plan has a warning (it needs a clinician's review) or no skin."""
-    from lpguide.mri.dicom_io import read_dicom_series
-    from lpguide.mri.segment import bone_surface_mesh, bone_threshold_auto
+    from lpguide.mri.segment import segment_series
     from lpguide.planning import is_plan, load_plan
 
     t0 = time.perf_counter()
@@ -201,11 +175,7 @@ def load_mri(mri_dir: str | Path, contrast: str = "auto") -> tuple[trimesh.Trime
             "segment_s": round(time.perf_counter() - t0, 2), "faces": len(mesh.faces)}
     series, lm_path = planning_paths(mri_dir)
     landmarks = Landmarks.load(lm_path)
-    vol = read_dicom_series(series)
-    thr = bone_threshold_auto(vol)
-    stats: dict = {}
-    mesh = bone_surface_mesh(vol, threshold=thr, stats=stats, contrast=contrast)
-    skin = skin_surface_mesh(vol)
+    mesh, skin, thr, stats = segment_series(series, contrast)
     info = {"threshold": thr, "contrast": stats["contrast"],
             "contrast_source": "measured" if contrast == "auto" else "setting",
             "contrast_measure": stats.get("contrast_measure"),
@@ -321,7 +291,7 @@ class DynamicGuidance:
         self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         self.bone = MeshScene(bone)
-        self.regions = precompute_safe_regions(self.bone, MeshScene(skin), targets) if targets else {}
+        self.regions = safe_regions_cached(bone, skin, targets, self.bone) if targets else {}
         # how far from the image plane a level's target may be for its region to show in it
         self._reach_mm = np.array([self.regions[lv].reach_mm + SLAB_MM if lv in self.regions else 0.0
                                    for lv in self.levels])

@@ -252,6 +252,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--report-only", action="store_true",
                     help="rebuild the table, plots and report from the runs already in OUT")
 
+    ca = sub.add_parser(
+        "cache", help="the cache of results runs repeat (phantoms, MRI segmentations, safe regions)",
+        description="Show the cache's location, size limit and entries by kind (lpguide.cache: "
+                    "$LPGUIDE_CACHE, default <repo>/.cache; limit $LPGUIDE_CACHE_MAX_GB, default 10).")
+    cas = ca.add_subparsers(dest="cache_command", metavar="SUBCOMMAND")
+    cas.add_parser("clear", help="remove the cache's entries (nothing else in the folder)",
+                   description="Remove every entry lpguide.cache wrote (the twin's MRI series in "
+                               "<cache>/mri stay); they are built again when next needed.")
+
     bn = sub.add_parser(
         "bench", help="the benchmark suite: each figure beside a baseline from the same run",
         description="The benchmark suite (experiments/bench): by default the simulator (frames/s and "
@@ -514,6 +523,26 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_cache(args: argparse.Namespace) -> int:
+    from lpguide.cache import cache_limit_bytes, clear_cache, entries
+    from lpguide.paths import cache_dir
+
+    if args.cache_command == "clear":
+        n, size = clear_cache()
+        print(f"cache {cache_dir()}: removed {n} entries ({size / 1e6:.1f} MB)")
+        return 0
+    found = entries()
+    limit = cache_limit_bytes()
+    print(f"cache {cache_dir()}: {len(found)} entries, {sum(e.size_bytes for e in found) / 1e6:.1f} MB "
+          + (f"(limit {limit / 1e9:g} GB, $LPGUIDE_CACHE_MAX_GB)" if limit else "(off: $LPGUIDE_CACHE_MAX_GB=0)"))
+    kinds: dict[str, list] = {}
+    for e in found:
+        kinds.setdefault(e.kind, []).append(e)
+    for kind, es in sorted(kinds.items()):
+        print(f"  {kind:20s} {len(es):4d} entries {sum(e.size_bytes for e in es) / 1e6:9.1f} MB")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from experiments.bench import bench_command, format_table
 
@@ -553,6 +582,8 @@ COMMANDS = {
     ("demo", None): cmd_demo,
     ("sweep", None): cmd_sweep,
     ("bench", None): cmd_bench,
+    ("cache", None): cmd_cache,
+    ("cache", "clear"): cmd_cache,
 }
 
 

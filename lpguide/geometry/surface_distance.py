@@ -34,8 +34,27 @@ def surface_distances(
     Returns
     -------
     dict with ``assd_mm``, ``p95_mm``, ``hausdorff_mm``, ``a_to_b_mean_mm``, ``b_to_a_mean_mm``,
-    ``a_to_b_p95_mm``, ``b_to_a_p95_mm`` and ``n_samples``.
+    ``a_to_b_p95_mm``, ``b_to_a_p95_mm`` and ``n_samples``. Kept in the cache
+    (:func:`lpguide.cache.cached`), keyed by both meshes' vertices and faces, ``n_samples`` and
+    ``seed``.
     """
+    import json
+
+    from lpguide.cache import cached, mesh_digest
+
+    def build(folder):
+        (folder / "distances.json").write_text(json.dumps(_distances(mesh_a, mesh_b, n_samples, seed)))
+
+    # seconds on a full-resolution MRI surface, and the same every time for two meshes
+    entry = cached("surface-distances", {"a": mesh_digest(mesh_a), "b": mesh_digest(mesh_b),
+                                         "n_samples": int(n_samples), "seed": int(seed)},
+                   build, code=("lpguide.geometry.surface_distance",))
+    if entry is None:
+        return _distances(mesh_a, mesh_b, n_samples, seed)
+    return json.loads((entry / "distances.json").read_text())
+
+
+def _distances(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh, n_samples: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     pa, _ = trimesh.sample.sample_surface(mesh_a, int(n_samples), seed=rng)
     pb, _ = trimesh.sample.sample_surface(mesh_b, int(n_samples), seed=rng)

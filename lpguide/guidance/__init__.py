@@ -23,6 +23,7 @@ from lpguide.guidance.regions import (
     insertion_angles,
     load_regions,
     precompute_safe_regions,
+    safe_regions_cached,
     save_regions,
 )
 
@@ -44,6 +45,7 @@ __all__ = [
     "nearest_target",
     "path_in_world",
     "precompute_safe_regions",
+    "safe_regions_cached",
     "project_region",
     "project_regions",
     "region_in_image",

@@ -337,6 +337,23 @@ def precompute_safe_regions(
     }
 
 
+def safe_regions_cached(bone: trimesh.Trimesh, skin: trimesh.Trimesh, targets: Mapping[str, ArrayLike],
+                        bone_scene: MeshScene | None = None) -> dict[str, SafeRegion]:
+    """``precompute_safe_regions(MeshScene(bone), MeshScene(skin), targets)``, built once per bone
+    and skin surface and targets (:func:`lpguide.cache.cached`; seconds on a full-resolution
+    MRI). ``bone_scene``: a scene of ``bone`` already built."""
+    from lpguide.cache import array_digest, cached, mesh_digest
+
+    def compute():
+        return precompute_safe_regions(bone_scene or MeshScene(bone), MeshScene(skin), targets)
+
+    key = {"bone": mesh_digest(bone), "skin": mesh_digest(skin), "levels": list(targets),
+           "targets": array_digest(np.array([np.asarray(t, float) for t in targets.values()]))}
+    entry = cached("safe-regions", key, lambda d: save_regions(compute(), d / "regions.npz"),
+                   code=("lpguide.guidance.regions",))
+    return load_regions(entry / "regions.npz") if entry is not None else compute()
+
+
 _ARRAY_FIELDS = ("target", "directions", "safe", "t_skin", "t_bone", "ends", "axis", "cone_axis",
                  "recommended_direction", "recommended_entry", "spare_mm")
 _NUMBER_FIELDS = ("clearance_mm", "max_angle_deg", "cone_half_angle_deg", "depth_mm",

@@ -32,7 +32,7 @@ from skimage.filters import threshold_multiotsu
 from skimage.measure import marching_cubes
 
 from lpguide.errors import InputError, UsageError
-from lpguide.io_utils import atomic_output_dir, check_output_dir
+from lpguide.io_utils import atomic_output_dir, check_output_dir, to_jsonable
 from lpguide.mri.volume import Volume
 
 __all__ = [
@@ -43,6 +43,8 @@ __all__ = [
     "write_mesh_stl",
     "write_point_cloud_pcd",
     "segment_dicom_to_files",
+    "segment_series",
+    "skin_surface_mesh",
 ]
 
 SEGMENT_VERSION = "segment-1"
@@ -621,3 +623,66 @@ def segment_dicom_to_files(
                              "write": round(t_write - t_pcd, 3), "total": round(t_write - t0, 3)}
         (tmp / "segment.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
+
+
+def skin_surface_mesh(vol, step: int = 3) -> trimesh.Trimesh:
+    """The body surface (air/tissue boundary) of an MRI volume, mri frame mm.
+
+    Otsu's threshold between air and everything else on an in-plane subsampled copy, inner
+    cavities (CSF reads dark) filled, the largest component kept, marching cubes at that level.
+    """
+    from skimage.filters import threshold_otsu
+
+    a = vol.array[:, ::step, ::step]
+    thr = float(threshold_otsu(a[::2, ::2, ::2]))
+    body = ndimage.binary_fill_holes(a > thr)
+    lab, n = ndimage.label(body)
+    if n == 0:
+        raise InputError("MRI", "no body found above the air threshold")
+    body = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    field = ndimage.gaussian_filter(np.pad(body.astype(np.float32), 1), 1.0)
+    verts, faces, _, _ = marching_cubes(field, level=0.5)
+    kji = verts - 1.0
+    ijk = np.stack([kji[:, 2] * step, kji[:, 1] * step, kji[:, 0]], axis=1)
+    xyz = vol.voxel_to_mri(ijk)
+    return trimesh.Trimesh(xyz, faces[:, ::-1], process=True)
+
+
+#: The modules whose code makes :func:`segment_series`' result (the cache's code version).
+SEGMENT_CODE = ("lpguide.mri.segment", "lpguide.mri.dicom_io")
+
+
+def segment_series(series: str | Path, contrast: str = "auto") -> tuple[trimesh.Trimesh, trimesh.Trimesh, float, dict]:
+    """The bone surface (:func:`bone_surface_mesh` at :func:`bone_threshold_auto`'s threshold), the
+    skin surface (:func:`skin_surface_mesh`), the threshold and the segmentation's stats of a
+    DICOM series folder.
+
+    Built once per series content and ``contrast`` (:func:`lpguide.cache.cached`, keyed by the
+    SHA-256 of every file in the folder): a sweep's runs of one MRI segment it once.
+    """
+    from lpguide.cache import cached, file_digest, load_meshes, save_meshes
+    from lpguide.mri.dicom_io import read_dicom_series
+
+    def compute():
+        vol = read_dicom_series(series)
+        thr = bone_threshold_auto(vol)
+        stats: dict = {}
+        mesh = bone_surface_mesh(vol, threshold=thr, stats=stats, contrast=contrast)
+        return mesh, skin_surface_mesh(vol), thr, stats
+
+    def build(folder: Path) -> None:
+        mesh, skin, thr, stats = compute()
+        save_meshes(folder / "surfaces.npz", {"bone": mesh, "skin": skin})
+        (folder / "segmentation.json").write_text(json.dumps({"threshold": thr, "stats": stats},
+                                                                     default=to_jsonable))
+
+    files = sorted(p for p in Path(series).iterdir() if p.is_file()) if Path(series).is_dir() else []
+    entry = None
+    if files:
+        entry = cached("mri-segmentation", {"series": [[p.name, file_digest(p)] for p in files],
+                                            "contrast": contrast}, build, code=SEGMENT_CODE)
+    if entry is None:
+        return compute()
+    surfaces = load_meshes(entry / "surfaces.npz")
+    doc = json.loads((entry / "segmentation.json").read_text())
+    return surfaces["bone"], surfaces["skin"], float(doc["threshold"]), doc["stats"]

@@ -6,7 +6,7 @@
 - a **DICOM series** (a folder of ``.dcm`` files, or a folder with ``mri/``): the bone is
   segmented (:func:`lpguide.mri.segment.bone_surface_mesh`, the MRI path the pipeline uses), its
   connected parts are the vertebrae, and the skin is the body's surface
-  (:func:`lpguide.pipeline.skin_surface_mesh`);
+  (:func:`lpguide.mri.segment.skin_surface_mesh`);
 - a **NIfTI or NRRD volume** (``.nii``, ``.nii.gz``: RAS in the file, as NIfTI defines it;
   ``.nrrd``: the frame its ``space`` field names, :mod:`lpguide.mri.nrrd`): an image is
   segmented like a DICOM series; a **label map** (integer voxels with few values) gives one
@@ -432,9 +432,9 @@ def touching_vertebrae(mask: np.ndarray, spacing_kji, max_depth_mm: float = 6.0,
 
 
 def _skin(vol) -> trimesh.Trimesh:
-    """The body's surface (:func:`lpguide.pipeline.skin_surface_mesh`) on about 0.9 mm pixels in the
+    """The body's surface (:func:`lpguide.mri.segment.skin_surface_mesh`) on about 0.9 mm pixels in the
     slice: every third of a 0.293 mm MRI's (as the pipeline does), every one of a 3 mm CT's."""
-    from lpguide.pipeline import skin_surface_mesh
+    from lpguide.mri.segment import skin_surface_mesh
 
     return skin_surface_mesh(vol, step=max(1, int(round(0.9 / float(min(vol.spacing[:2]))))))
 

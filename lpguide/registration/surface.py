@@ -62,9 +62,32 @@ def posterior_visible_cloud(
         Visible surface points, ``mri`` frame, mm.
     normals : (N, 3) ndarray
         Unit outward surface normals at those points (facing the probe).
+
+    The result is kept in the cache (:func:`lpguide.cache.cached`), keyed by the mesh's vertices
+    and faces and the arguments.
     """
     if spacing_mm <= 0:
         raise UsageError(f"posterior_visible_cloud: spacing_mm must be > 0, got {spacing_mm}")
+    from lpguide.cache import cached, load_arrays, mesh_digest, save_arrays
+
+    args = (float(spacing_mm), np.asarray(direction, dtype=float).reshape(3), float(max_incidence_deg),
+            tuple(float(t) for t in tilts_deg))
+
+    def build(folder):
+        pts, nrm = _visible_cloud(mesh, *args)
+        save_arrays(folder / "cloud.npz", {"points": pts, "normals": nrm})
+
+    # the same every time for a mesh (seconds on the full-resolution MRI surface): built once
+    entry = cached("visible-cloud", {"mesh": mesh_digest(mesh), "args": args}, build,
+                   code=("lpguide.registration.surface",))
+    if entry is None:
+        return _visible_cloud(mesh, *args)
+    z = load_arrays(entry / "cloud.npz")
+    return z["points"], z["normals"]
+
+
+def _visible_cloud(mesh: trimesh.Trimesh, spacing_mm: float, direction: np.ndarray,
+                   max_incidence_deg: float, tilts_deg: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
     d0 = np.asarray(direction, dtype=float).reshape(3)
     d0 = d0 / np.linalg.norm(d0)
     verts = np.ascontiguousarray(mesh.vertices, np.float32)

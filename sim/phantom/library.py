@@ -27,6 +27,7 @@ import trimesh
 import yaml
 
 from lpguide.anatomy import compute_landmarks, dural_sac_mesh, estimate_canal, spinous_tip
+from lpguide.cache import cached, file_digest
 from lpguide.errors import InputError, UsageError
 from lpguide.geometry.mesh_io import closed_part
 from lpguide.paths import PHANTOMS_DIR, shared_data_dir
@@ -34,6 +35,7 @@ from sim.phantom.model import Phantom
 from sim.phantom.tissue import TissueParams, tissue_block
 
 NAMED = ("kyoto-lp2a", "visible-human", "ssm-mean", "totalseg-ct")
+LEVELS = ["L1", "L2", "L3", "L4", "L5", "S1"]
 
 # Real-data meshes store superior as +z and posterior as -x; the mri frame (LPS) has posterior +y.
 # This proper rotation maps (x, y, z) -> (y, -x, z).
@@ -177,6 +179,42 @@ def build_phantom(name: str, seed: int | None = None, overrides: dict | None = N
         raise UsageError(f"phantom '{name}': {err}") from None
     if name == "kyoto-lp2a":
         params = dict(params, vertebrae=kyoto_vertebrae(params.get("vertebrae", "auto")))
+    inputs = _input_files(name, params)
+    if inputs is None:  # an input is missing: building says which, as ever
+        return _build(name, params, tissue, seed, levels)
+    key = {"name": name, "params": params, "seed": seed, "levels": levels,
+           "inputs": {str(p): file_digest(p) for p in inputs}}
+    entry = cached("phantom", key, lambda d: _build(name, params, tissue, seed, levels).save_exact(d),
+                   code=PHANTOM_CODE)
+    return Phantom.load_exact(entry) if entry is not None else _build(name, params, tissue, seed, levels)
+
+
+#: The modules that build a phantom (the cache's code version follows their imports).
+PHANTOM_CODE = ("sim.phantom.library", "sim.phantom.kyoto", "sim.phantom.kyoto_real",
+                "lpguide.mri.labelmap")
+
+
+def _input_files(name: str, params: dict) -> list[Path] | None:
+    """The data files a phantom is built from (None: one is missing)."""
+    data = shared_data_dir()
+    if name == "kyoto-lp2a" and params["vertebrae"] == "visible-human":
+        return _input_files("visible-human", load_params("visible-human"))
+    if name == "kyoto-lp2a":
+        files = []
+    elif name == "visible-human":
+        files = [data / params.get("source", "lumbar-visible-human") / f"{k}.obj"
+                 for k in params.get("levels", LEVELS)]
+    elif name == "ssm-mean":
+        folder = data / params.get("source", "lumbar-ssm-mean")
+        files = [folder / "meanMesh_vertices.csv", folder / "meanMesh_faces.csv"]
+    elif name == "totalseg-ct":
+        files = [data / params.get("source", "totalsegmentator-ct/example_ct_totalseg_labels.nii.gz")]
+    else:
+        files = [Path(params["source"])]
+    return files if all(f.is_file() for f in files) else None
+
+
+def _build(name: str, params: dict, tissue: TissueParams, seed: int | None, levels: list[str] | None) -> Phantom:
     if name == "kyoto-lp2a" and params["vertebrae"] == "visible-human":
         from sim.phantom.kyoto_real import build_kyoto_real_bones
 

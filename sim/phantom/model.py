@@ -69,3 +69,43 @@ class Phantom:
         meta = {"name": self.name, "frame": "mri (DICOM LPS)", "units": "mm",
                 "levels": self.levels, "params": self.params}
         (out / "phantom.json").write_text(json.dumps(meta, indent=2, default=to_jsonable) + "\n")
+
+    # ----------------------------------------------------------------------------------------------
+    # Exact copy for the cache (lpguide.cache): what save() writes is for users and rounds the
+    # landmarks; this keeps every number as built.
+
+    def save_exact(self, folder: str | Path) -> None:
+        """Meshes, landmarks and params into ``folder``, bit for bit (:meth:`load_exact`)."""
+        from lpguide.cache import save_arrays, save_meshes
+
+        folder = Path(folder)
+        save_meshes(folder / "meshes.npz", {**{f"bone:{k}": self.bones[k] for k in self.bones},
+                                            "tissue": self.tissue, "skin": self.skin,
+                                            "dural_sac": self.dural_sac})
+        lm = self.landmarks
+        arrays = {f"{group}/{k}": v for group in ("spinous_tips", "alignment_centres", "interspinous_targets")
+                  for k, v in getattr(lm, group).items()}
+        save_arrays(folder / "landmarks.npz", {**arrays, "midline_points": lm.midline_points,
+                                               "midline_direction": lm.midline_direction})
+        (folder / "phantom.json").write_text(json.dumps({"name": self.name, "params": self.params},
+                                                        default=to_jsonable))
+
+    @classmethod
+    def load_exact(cls, folder: str | Path) -> Phantom:
+        """The phantom :meth:`save_exact` wrote."""
+        from lpguide.cache import load_arrays, load_meshes
+
+        folder = Path(folder)
+        meshes = load_meshes(folder / "meshes.npz")
+        z = load_arrays(folder / "landmarks.npz")
+        groups: dict[str, dict] = {"spinous_tips": {}, "alignment_centres": {}, "interspinous_targets": {}}
+        for key, v in z.items():
+            group, _, label = key.partition("/")
+            if group in groups:
+                groups[group][label] = v
+        doc = json.loads((folder / "phantom.json").read_text())
+        return cls(name=doc["name"], bones={k[5:]: m for k, m in meshes.items() if k.startswith("bone:")},
+                   tissue=meshes["tissue"], skin=meshes["skin"], dural_sac=meshes["dural_sac"],
+                   landmarks=Landmarks(**groups, midline_points=z["midline_points"],
+                                       midline_direction=z["midline_direction"]),
+                   params=doc["params"])
