@@ -266,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The benchmark suite (experiments/bench): by default the simulator (frames/s and "
                     "stages), the per-frame guidance (Algorithm 2, p50/p95), the registration and "
                     "the nearest-neighbour search, each beside a baseline measured in the same run; "
-                    "with --only or --all also edges, edges-real, plus, realism, foundation, memory, live. Prints a "
+                    "with --only or --all also edges, edges-real, plus, realism, foundation, memory, live, run. Prints a "
                     "table and merges the results into benchmarks/results/bench.json. Timings are "
                     "reported, never asserted.")
     bn.add_argument("--quick", action="store_true", help="fewer frames and repeats (under a minute)")
@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JSON file to write (default benchmarks/results/bench.json)")
     bn.add_argument("--only", default=None, metavar="NAME,...",
                     help="run these benchmarks (sim, guidance, registration, nn: the default set; "
-                         "edges, edges-real, plus, realism, foundation, memory, live)")
+                         "edges, edges-real, plus, realism, foundation, memory, live, run)")
     bn.add_argument("--all", action="store_true", help="run every benchmark (tens of minutes)")
     bn.add_argument("--pictures", action="store_true",
                     help="also redraw the pictures in docs/ (edges, edges-real, plus, realism)")

@@ -32,6 +32,10 @@ and the per-frame pipeline; the others, which take minutes or real data, run wit
     Phantom build, MRI synthesis, segmentation, scoring: seconds and peak memory per stage.
 ``memory`` (:mod:`.memory`)
     Peak memory of ``lpguide process`` at 100 and at 1000 dynamic frames.
+``run`` (:mod:`.run`)
+    ``lpguide run`` of the default scenario with the cache (:mod:`lpguide.cache`) empty, warm,
+    and off (the baseline), each in its own process: wall time, peak memory, and whether any
+    metric differs.
 
 Results go to ``benchmarks/results/bench.json`` (or ``--out``): each benchmark's latest rows and
 details with the machine, date and commit of its run; running a subset replaces only those
@@ -79,6 +83,7 @@ BENCHMARKS: dict[str, str] = {
     "foundation": "foundation:bench_foundation",
     "memory": "memory:bench_memory",
     "live": "live:bench_live",
+    "run": "run:bench_run",
 }
 #: What ``lpguide bench`` runs without ``--only`` / ``--all`` (about a minute).
 DEFAULT_SET = ("sim", "guidance", "registration", "nn")

@@ -85,20 +85,21 @@ with open(sys.argv[1], "w") as f:
 """
 
 
-def run_measured(cmd: list[str]) -> dict:
+def run_measured(cmd: list[str], env: dict[str, str] | None = None) -> dict:
     """Run ``cmd`` and measure its own peak resident memory and wall time.
 
     Linux keeps a process's peak RSS across ``execve``, and a child forked from a large process
     (this runner, after other benchmarks) starts with the parent's, so ``cmd`` is started by a
     small Python trampoline, from which it forks. Returns ``returncode``, ``stdout``,
-    ``stderr`` (text), ``peak_rss_mib`` and ``wall_s``.
+    ``stderr`` (text), ``peak_rss_mib`` and ``wall_s``. ``env``: variables set for ``cmd``
+    (on top of this process's environment).
     """
     import tempfile
 
     with tempfile.NamedTemporaryFile("r", suffix=".json") as rep:
         t0 = time.perf_counter()
         res = subprocess.run([sys.executable, "-c", _TRAMPOLINE, rep.name, *cmd],
-                             capture_output=True, text=True)
+                             capture_output=True, text=True, env={**os.environ, **(env or {})})
         wall = time.perf_counter() - t0
         info = json.loads(open(rep.name).read() or "{}")
     return {"returncode": info.get("returncode", res.returncode), "stdout": res.stdout,

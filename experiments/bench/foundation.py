@@ -77,8 +77,9 @@ def bench_foundation(ctx: Context) -> tuple[list[Row], dict]:
     with tempfile.TemporaryDirectory() as work:
         for stage, appearance, contrast in STEPS:
             # started from a small trampoline: its peak memory is its own (run_measured)
+            # with lpguide.cache off: each stage computes (``run`` times the cache)
             res = run_measured([sys.executable, "-c", STAGE, stage, PHANTOM, work, voxel, appearance,
-                                contrast])
+                                contrast], env={"LPGUIDE_CACHE_MAX_GB": "0"})
             if res["returncode"] != 0:
                 raise LpguideError(f"benchmark foundation: stage {stage} ({appearance}, {contrast}) "
                                    f"failed: {res['stderr'].strip().splitlines()[-1:] or res['returncode']}")
