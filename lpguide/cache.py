@@ -40,10 +40,12 @@ import os
 import shutil
 import tempfile
 import time
+import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -60,6 +62,7 @@ DEFAULT_LIMIT_GB = 10.0
 #: Libraries whose results the cached computations depend on (their versions are in every key).
 LIBRARIES = ("numpy", "scipy", "trimesh", "open3d", "scikit-image", "pydicom", "manifold3d")
 _OWN_PACKAGES = ("lpguide", "sim")
+T = TypeVar("T")
 
 
 def cache_limit_bytes() -> int:
@@ -228,9 +231,9 @@ def clear_cache(root: str | Path | None = None) -> tuple[int, int]:
     return len(found), sum(e.size_bytes for e in found)
 
 
-def cached(kind: str, params: dict, build: Callable[[Path], None], *, code: Iterable[str],
-           root: str | Path | None = None) -> Path | None:
-    """The folder of the result ``build`` writes, built once per ``params`` and code version.
+def cached(kind: str, params: dict, build: Callable[[Path], None], load: Callable[[Path], T], *,
+           code: Iterable[str], root: str | Path | None = None) -> T | None:
+    """``load(folder)`` of the entry ``build`` wrote, built once per ``params`` and code version.
 
     Parameters
     ----------
@@ -238,12 +241,14 @@ def cached(kind: str, params: dict, build: Callable[[Path], None], *, code: Iter
     params : everything the result depends on besides the code, JSON-serialisable (content
         digests of input meshes and files, settings).
     build : writes the result's files into the folder it is given (a fresh temporary folder).
+    load : reads the result back from an entry's folder.
     code : the modules that compute the result (:func:`source_digest` follows their imports).
     root : the cache folder (default :func:`cache_dir`).
 
-    Returns the entry's folder, or None when the cache is off (``LPGUIDE_CACHE_MAX_GB=0``) or
-    cannot be written (then ``build`` has not run: the caller computes the result itself).
-    A failing ``build`` leaves nothing behind and its exception propagates.
+    Returns None when the cache is off (``LPGUIDE_CACHE_MAX_GB=0``) or cannot be written (a
+    read-only or full disk): the caller then computes the result itself. An entry that cannot
+    be read back (damaged on disk) is removed and built again. A failing ``build`` leaves
+    nothing behind and its exception propagates (an ``OSError`` of the disk returns None).
     """
     limit = cache_limit_bytes()
     if limit <= 0:
@@ -251,16 +256,28 @@ def cached(kind: str, params: dict, build: Callable[[Path], None], *, code: Iter
     root = Path(root) if root is not None else cache_dir()
     key = _key(kind, params, list(code))
     entry = root / kind / key
-    meta = entry / ENTRY_JSON
-    if meta.is_file():
+    for _ in range(2):
+        if not (entry / ENTRY_JSON).is_file() and not _build_entry(entry, key, kind, params, build):
+            return None
+        try:
+            value = load(entry)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            _remove(entry)  # damaged (a full disk, a hand edit): once more from scratch
+            continue
         with contextlib.suppress(OSError):
-            os.utime(meta)  # used now (the size limit removes the least recently used)
-        return entry
+            os.utime(entry / ENTRY_JSON)  # used now (the size limit removes the least recently used)
+        return value
+    return None
+
+
+def _build_entry(entry: Path, key: str, kind: str, params: dict, build: Callable[[Path], None]) -> bool:
+    """Build into a temporary folder beside ``entry`` and rename it into place (False: the disk
+    refused; nothing is left behind)."""
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".building-{key}-{os.getpid()}-", dir=entry.parent))
     except OSError:
-        return None  # a read-only or full disk: the caller computes without the cache
+        return False
     try:
         build(tmp)
         doc = {"kind": kind, "key": key, "params": params, "size_bytes": _size(tmp),
@@ -272,12 +289,15 @@ def cached(kind: str, params: dict, build: Callable[[Path], None], *, code: Iter
             os.rename(tmp, entry)
         except OSError:  # a concurrent worker renamed its copy first: use that one
             shutil.rmtree(tmp, ignore_errors=True)
-            return entry if meta.is_file() else None
+            return (entry / ENTRY_JSON).is_file()
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return False
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    _prune(root, entry, limit)
-    return entry
+    _prune(entry.parent.parent, entry, cache_limit_bytes())
+    return True
 
 
 # --------------------------------------------------------------------------------------------------

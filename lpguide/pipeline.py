@@ -1037,12 +1037,15 @@ def register_session(prep: PreparedSession, mri, config: PipelineConfig) -> Sess
         warnings.append(f"landmark capture {level} not used: the MRI's skin has no point straight "
                         "posterior of its alignment centre")
         del us_landmarks[level]
+    t_visible = time.perf_counter()
     visible = posterior_visible_cloud(mesh, spacing_mm=config.icp.surface_spacing_mm)
+    t_icp = time.perf_counter()
     reg = register(cloud, mesh if config.registration == "thesis" else visible, us_landmarks or None,
                    mri_lm if us_landmarks else None, variant=config.registration,
                    spacing_mm=config.icp.surface_spacing_mm, max_corr_mm=config.icp.max_corr_mm,
                    min_fitness=config.icp.min_fitness)
     t_reg = time.perf_counter() - t0
+    t_visible, t_icp = t_icp - t_visible, time.perf_counter() - t_icp
     reg_poses = np.array([world_T_image(ds.positions_mm[i], calib) for i in reg_usable])
     reg, integrity = verify_registration(reg, cloud, visible, skin, landmarks, us_landmarks,
                                          reg_poses, protocol.registration_sweep, calib, config,
@@ -1122,6 +1125,8 @@ def register_session(prep: PreparedSession, mri, config: PipelineConfig) -> Sess
         "world_T_mri": T_world, "patient_reference": ref_summary,
         "fitness": reg.fitness, "inlier_rmse_mm": reg.inlier_rmse_mm,
         "registration_method": reg.method, "registration_s": round(t_reg, 3), "edges_s": round(t_edges, 3),
+        # of registration_s: the visible MRI surface (cached: lpguide.cache) and the alignment and ICP
+        "visible_surface_s": round(t_visible, 3), "register_s": round(t_icp, 3),
         "verify_s": round(t_verify, 3), "integrity": integrity, "per_vertebra": per_vertebra,
         "sweep_split": None if split is None else split.to_dict(),
         "n_cloud_points": len(cloud), "landmarks_captured": sorted(us_landmarks),

@@ -17,6 +17,10 @@ from lpguide import cache
 from lpguide.cache import cached, clear_cache, entries
 
 
+def FOLDER(folder: Path) -> Path:  # noqa: N802  (the load that returns the entry's folder)
+    return folder
+
+
 def _writer(value):
     def build(folder: Path) -> None:
         (folder / "value.txt").write_text(str(value))
@@ -30,9 +34,9 @@ def test_entry_built_once_and_keyed_by_params(tmp_path):
         calls.append(1)
         (folder / "value.txt").write_text("a")
 
-    a = cached("thing", {"x": 1}, build, code=["lpguide.cache"], root=tmp_path)
-    b = cached("thing", {"x": 1}, build, code=["lpguide.cache"], root=tmp_path)
-    c = cached("thing", {"x": 2}, _writer("c"), code=["lpguide.cache"], root=tmp_path)
+    a = cached("thing", {"x": 1}, build, FOLDER, code=["lpguide.cache"], root=tmp_path)
+    b = cached("thing", {"x": 1}, build, FOLDER, code=["lpguide.cache"], root=tmp_path)
+    c = cached("thing", {"x": 2}, _writer("c"), FOLDER, code=["lpguide.cache"], root=tmp_path)
     assert a == b and a != c and len(calls) == 1
     assert (a / "value.txt").read_text() == "a" and (c / "value.txt").read_text() == "c"
     doc = json.loads((a / cache.ENTRY_JSON).read_text())
@@ -46,13 +50,31 @@ def test_failed_build_leaves_nothing(tmp_path):
         raise RuntimeError("boom")
 
     with pytest.raises(RuntimeError):
-        cached("thing", {}, build, code=["lpguide.cache"], root=tmp_path)
+        cached("thing", {}, build, FOLDER, code=["lpguide.cache"], root=tmp_path)
     assert list((tmp_path / "thing").iterdir()) == []
+
+
+def test_damaged_entry_is_built_again(tmp_path):
+    def load(folder):
+        return int((folder / "value.txt").read_text())
+
+    assert cached("thing", {}, _writer(7), load, code=["lpguide.cache"], root=tmp_path) == 7
+    (entry,) = [e.path for e in entries(tmp_path)]
+    (entry / "value.txt").write_text("not a number")  # a hand edit, a disk that filled up
+    assert cached("thing", {}, _writer(7), load, code=["lpguide.cache"], root=tmp_path) == 7
+    assert (entry / "value.txt").read_text() == "7"
+
+
+def test_unwritable_cache_computes_without_it(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the cache folder would be")
+    assert cached("thing", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=blocker) is None
+    assert blocker.read_text().startswith("a file")
 
 
 def test_off_with_a_zero_limit(tmp_path, monkeypatch):
     monkeypatch.setenv("LPGUIDE_CACHE_MAX_GB", "0")
-    assert cached("thing", {}, _writer(1), code=["lpguide.cache"], root=tmp_path) is None
+    assert cached("thing", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=tmp_path) is None
     assert not (tmp_path / "thing").exists()
 
 
@@ -65,11 +87,11 @@ def test_size_limit_removes_least_recently_used_and_nothing_foreign(tmp_path, mo
     foreign = tmp_path / "thing" / "mine"
     foreign.mkdir(parents=True)
     (foreign / "keep.txt").write_text("not the cache's")
-    first = cached("thing", {"n": 1}, big(b"a"), code=["lpguide.cache"], root=tmp_path)
-    second = cached("thing", {"n": 2}, big(b"b"), code=["lpguide.cache"], root=tmp_path)
+    first = cached("thing", {"n": 1}, big(b"a"), FOLDER, code=["lpguide.cache"], root=tmp_path)
+    second = cached("thing", {"n": 2}, big(b"b"), FOLDER, code=["lpguide.cache"], root=tmp_path)
     os.utime(first / cache.ENTRY_JSON, (1, 1))  # first used longest ago
     os.utime(second / cache.ENTRY_JSON, (2, 2))
-    third = cached("thing", {"n": 3}, big(b"c"), code=["lpguide.cache"], root=tmp_path)
+    third = cached("thing", {"n": 3}, big(b"c"), FOLDER, code=["lpguide.cache"], root=tmp_path)
     assert not first.exists() and second.is_dir() and third.is_dir()
     assert (foreign / "keep.txt").read_text() == "not the cache's"
     assert clear_cache(tmp_path)[0] == 2 and (foreign / "keep.txt").is_file()
@@ -77,7 +99,7 @@ def test_size_limit_removes_least_recently_used_and_nothing_foreign(tmp_path, mo
 
 def _race(args):
     root, value = args
-    folder = cached("race", {"same": True}, _writer(value), code=["lpguide.cache"], root=root)
+    folder = cached("race", {"same": True}, _writer(value), FOLDER, code=["lpguide.cache"], root=root)
     return str(folder), (folder / "value.txt").read_text()
 
 
@@ -170,7 +192,7 @@ def test_cli_cache_shows_and_clears(tmp_path):
     from tests.conftest import run_cli
 
     env_root = tmp_path / "c"
-    cached("thing", {}, _writer(1), code=["lpguide.cache"], root=env_root)
+    cached("thing", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=env_root)
     (env_root / "thing" / "user-file.txt").write_text("x")
     old = os.environ.get("LPGUIDE_CACHE")
     os.environ["LPGUIDE_CACHE"] = str(env_root)

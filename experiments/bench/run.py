@@ -28,13 +28,13 @@ SCENARIO = ROOT / "scenarios" / "default.yaml"
 #: --quick: the small ssm-mean run of the tests (seconds instead of a minute)
 QUICK = {"phantom": {"name": "ssm-mean"}, "protocol": {"dynamic_frames": 8, "landmark_captures": ["L2", "L3", "L4"]},
          "mri": {"voxel_mm": [0.6, 0.6, 1.0]}}
-TIMING_KEYS = ("simulate_s", "registration_s", "frame_ms_p50", "frame_ms_p95", "frame_ms_max", "segment_s")
 
 
 def bench_run(ctx: Context) -> tuple[list[Row], dict]:
     """Empty, off and warm: wall time (s) and peak memory of ``lpguide run``."""
     import yaml
 
+    from experiments.sweep.spec import is_timing_key
     from lpguide.errors import LpguideError
 
     with tempfile.TemporaryDirectory() as work:
@@ -57,8 +57,8 @@ def bench_run(ctx: Context) -> tuple[list[Row], dict]:
                                    f"{res['stderr'].strip().splitlines()[-1:] or res['returncode']}")
             metrics[step] = json.loads((out / "metrics.json").read_text())
             results[step] = {"wall_s": res["wall_s"], "peak_rss_mib": res["peak_rss_mib"],
-                             **{k: metrics[step].get(k) for k in TIMING_KEYS if k in metrics[step]}}
-    same = {k: v for k, v in metrics["off"].items() if k not in TIMING_KEYS}
+                             **{k: v for k, v in metrics[step].items() if is_timing_key(k)}}
+    same = {k: v for k, v in metrics["off"].items() if not is_timing_key(k)}
     results["metrics_differ"] = {step: sorted(k for k in same if metrics[step].get(k) != same[k])
                                  for step in ("empty", "warm")}
     off = results["off"]

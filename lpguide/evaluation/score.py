@@ -44,6 +44,7 @@ class Scores:
 
     metrics: dict
     per_frame: dict = field(default_factory=dict)
+    bone_scene: MeshScene | None = None  # of the results' mri_bone.stl (the report casts on it too)
 
 
 #: Points drawn on each surface for the MRI segmentation's surface distances.
@@ -65,7 +66,8 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     calib = session_calibration(ds)
     spacing = calib.pixel_spacing_mm
     w, h = calib.image_size_px
-    bone = MeshScene(load_mesh(results / "mri_bone.stl"))  # loaded once
+    mri_bone = load_mesh(results / "mri_bone.stl")  # loaded once
+    bone = MeshScene(mri_bone)
 
     T_reg = np.asarray(reg["world_T_mri"], float)
     # the registration in world: at the sweep's last frame (with a patient reference: its last
@@ -116,7 +118,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         edge_true.append(truth.rows_on_image(i, spacing, w))
     ious = iou_arrays(ds, est, T_regs, bone, calib, truth)
     # the MRI segmentation the run planned on, against the bone as it was in the MRI
-    seg = surface_distances(load_mesh(results / "mri_bone.stl"), load_mesh(truth.mri_bone_mesh_path),
+    seg = surface_distances(mri_bone, load_mesh(truth.mri_bone_mesh_path),
                             n_samples=SURFACE_SAMPLES)
     true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
     guidance = score_guidance(ds, est, truth, regions, calib, true_bone)
@@ -166,12 +168,13 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         "frame_ms_p50": r(np.nanmedian(ms), 2) if len(ms) else None,
         "frame_ms_p95": r(np.nanpercentile(ms, 95), 2) if len(ms) else None,
         "registration_s": r(reg["registration_s"], 3),
+        "register_s": r(reg.get("register_s"), 3),  # of it: the alignment and ICP alone
         **guidance,
         **safety.metrics,
         "n_frames_dynamic": int(len(dyn)),
         "n_frames_registration": int(len(est["registration_rows"])),
     }
-    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious, **safety.per_frame()})
+    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious, **safety.per_frame()}, bone)
 
 
 

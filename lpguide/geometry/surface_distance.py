@@ -46,12 +46,11 @@ def surface_distances(
         (folder / "distances.json").write_text(json.dumps(_distances(mesh_a, mesh_b, n_samples, seed)))
 
     # seconds on a full-resolution MRI surface, and the same every time for two meshes
-    entry = cached("surface-distances", {"a": mesh_digest(mesh_a), "b": mesh_digest(mesh_b),
-                                         "n_samples": int(n_samples), "seed": int(seed)},
-                   build, code=("lpguide.geometry.surface_distance",))
-    if entry is None:
-        return _distances(mesh_a, mesh_b, n_samples, seed)
-    return json.loads((entry / "distances.json").read_text())
+    got = cached("surface-distances", {"a": mesh_digest(mesh_a), "b": mesh_digest(mesh_b),
+                                       "n_samples": int(n_samples), "seed": int(seed)},
+                 build, lambda folder: json.loads((folder / "distances.json").read_text()),
+                 code=("lpguide.geometry.surface_distance",))
+    return got if got is not None else _distances(mesh_a, mesh_b, n_samples, seed)
 
 
 def _distances(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh, n_samples: int, seed: int) -> dict:

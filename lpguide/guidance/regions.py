@@ -349,9 +349,9 @@ def safe_regions_cached(bone: trimesh.Trimesh, skin: trimesh.Trimesh, targets: M
 
     key = {"bone": mesh_digest(bone), "skin": mesh_digest(skin), "levels": list(targets),
            "targets": array_digest(np.array([np.asarray(t, float) for t in targets.values()]))}
-    entry = cached("safe-regions", key, lambda d: save_regions(compute(), d / "regions.npz"),
-                   code=("lpguide.guidance.regions",))
-    return load_regions(entry / "regions.npz") if entry is not None else compute()
+    got = cached("safe-regions", key, lambda d: save_regions(compute(), d / "regions.npz"),
+                 lambda d: load_regions(d / "regions.npz"), code=("lpguide.guidance.regions",))
+    return got if got is not None else compute()
 
 
 _ARRAY_FIELDS = ("target", "directions", "safe", "t_skin", "t_bone", "ends", "axis", "cone_axis",

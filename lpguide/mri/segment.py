@@ -676,13 +676,14 @@ def segment_series(series: str | Path, contrast: str = "auto") -> tuple[trimesh.
         (folder / "segmentation.json").write_text(json.dumps({"threshold": thr, "stats": stats},
                                                                      default=to_jsonable))
 
+    def load(folder: Path):
+        surfaces = load_meshes(folder / "surfaces.npz")
+        doc = json.loads((folder / "segmentation.json").read_text())
+        return surfaces["bone"], surfaces["skin"], float(doc["threshold"]), doc["stats"]
+
     files = sorted(p for p in Path(series).iterdir() if p.is_file()) if Path(series).is_dir() else []
-    entry = None
+    got = None
     if files:
-        entry = cached("mri-segmentation", {"series": [[p.name, file_digest(p)] for p in files],
-                                            "contrast": contrast}, build, code=SEGMENT_CODE)
-    if entry is None:
-        return compute()
-    surfaces = load_meshes(entry / "surfaces.npz")
-    doc = json.loads((entry / "segmentation.json").read_text())
-    return surfaces["bone"], surfaces["skin"], float(doc["threshold"]), doc["stats"]
+        got = cached("mri-segmentation", {"series": [[p.name, file_digest(p)] for p in files],
+                                          "contrast": contrast}, build, load, code=SEGMENT_CODE)
+    return got if got is not None else compute()

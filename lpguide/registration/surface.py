@@ -78,12 +78,13 @@ def posterior_visible_cloud(
         save_arrays(folder / "cloud.npz", {"points": pts, "normals": nrm})
 
     # the same every time for a mesh (seconds on the full-resolution MRI surface): built once
-    entry = cached("visible-cloud", {"mesh": mesh_digest(mesh), "args": args}, build,
-                   code=("lpguide.registration.surface",))
-    if entry is None:
-        return _visible_cloud(mesh, *args)
-    z = load_arrays(entry / "cloud.npz")
-    return z["points"], z["normals"]
+    def load(folder):
+        z = load_arrays(folder / "cloud.npz")
+        return z["points"], z["normals"]
+
+    got = cached("visible-cloud", {"mesh": mesh_digest(mesh), "args": args}, build, load,
+                 code=("lpguide.registration.surface",))
+    return got if got is not None else _visible_cloud(mesh, *args)
 
 
 def _visible_cloud(mesh: trimesh.Trimesh, spacing_mm: float, direction: np.ndarray,

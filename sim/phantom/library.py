@@ -184,9 +184,9 @@ def build_phantom(name: str, seed: int | None = None, overrides: dict | None = N
         return _build(name, params, tissue, seed, levels)
     key = {"name": name, "params": params, "seed": seed, "levels": levels,
            "inputs": {str(p): file_digest(p) for p in inputs}}
-    entry = cached("phantom", key, lambda d: _build(name, params, tissue, seed, levels).save_exact(d),
-                   code=PHANTOM_CODE)
-    return Phantom.load_exact(entry) if entry is not None else _build(name, params, tissue, seed, levels)
+    got = cached("phantom", key, lambda d: _build(name, params, tissue, seed, levels).save_exact(d),
+                 Phantom.load_exact, code=PHANTOM_CODE)
+    return got if got is not None else _build(name, params, tissue, seed, levels)
 
 
 #: The modules that build a phantom (the cache's code version follows their imports).
