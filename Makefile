@@ -17,5 +17,8 @@ lint: venv
 bench: venv
 	.venv/bin/lpguide bench --all
 
+clean-cache: venv
+	.venv/bin/lpguide cache clear
+
 test-fast: venv
 	.venv/bin/python -m pytest -q -n 2 --dist loadfile -m "not slow"

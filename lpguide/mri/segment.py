@@ -681,9 +681,10 @@ def segment_series(series: str | Path, contrast: str = "auto") -> tuple[trimesh.
         doc = json.loads((folder / "segmentation.json").read_text())
         return surfaces["bone"], surfaces["skin"], float(doc["threshold"]), doc["stats"]
 
-    files = sorted(p for p in Path(series).iterdir() if p.is_file()) if Path(series).is_dir() else []
-    got = None
-    if files:
-        got = cached("mri-segmentation", {"series": [[p.name, file_digest(p)] for p in files],
-                                          "contrast": contrast}, build, load, code=SEGMENT_CODE)
+    try:
+        digests = [[p.name, file_digest(p)] for p in sorted(Path(series).iterdir()) if p.is_file()]
+    except OSError:  # unreadable: reading the series says what is wrong, in one line
+        digests = []
+    got = cached("mri-segmentation", {"series": digests, "contrast": contrast}, build, load,
+                 code=SEGMENT_CODE) if digests else None
     return got if got is not None else compute()

@@ -179,11 +179,11 @@ def build_phantom(name: str, seed: int | None = None, overrides: dict | None = N
         raise UsageError(f"phantom '{name}': {err}") from None
     if name == "kyoto-lp2a":
         params = dict(params, vertebrae=kyoto_vertebrae(params.get("vertebrae", "auto")))
-    inputs = _input_files(name, params)
-    if inputs is None:  # an input is missing: building says which, as ever
+    try:
+        digests = {str(p): file_digest(p) for p in _input_files(name, params)}
+    except OSError:  # an input is missing or unreadable: building says which, as ever
         return _build(name, params, tissue, seed, levels)
-    key = {"name": name, "params": params, "seed": seed, "levels": levels,
-           "inputs": {str(p): file_digest(p) for p in inputs}}
+    key = {"name": name, "params": params, "seed": seed, "levels": levels, "inputs": digests}
     got = cached("phantom", key, lambda d: _build(name, params, tissue, seed, levels).save_exact(d),
                  Phantom.load_exact, code=PHANTOM_CODE)
     return got if got is not None else _build(name, params, tissue, seed, levels)
@@ -194,8 +194,8 @@ PHANTOM_CODE = ("sim.phantom.library", "sim.phantom.kyoto", "sim.phantom.kyoto_r
                 "lpguide.mri.labelmap")
 
 
-def _input_files(name: str, params: dict) -> list[Path] | None:
-    """The data files a phantom is built from (None: one is missing)."""
+def _input_files(name: str, params: dict) -> list[Path]:
+    """The data files a phantom is built from."""
     data = shared_data_dir()
     if name == "kyoto-lp2a" and params["vertebrae"] == "visible-human":
         return _input_files("visible-human", load_params("visible-human"))
@@ -211,7 +211,7 @@ def _input_files(name: str, params: dict) -> list[Path] | None:
         files = [data / params.get("source", "totalsegmentator-ct/example_ct_totalseg_labels.nii.gz")]
     else:
         files = [Path(params["source"])]
-    return files if all(f.is_file() for f in files) else None
+    return files
 
 
 def _build(name: str, params: dict, tissue: TissueParams, seed: int | None, levels: list[str] | None) -> Phantom:
