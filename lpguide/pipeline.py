@@ -290,7 +290,9 @@ class DynamicGuidance:
         self.plausibility = FramePlausibility(skin, self.face, config.integrity)
         self.tracking = tracking  # None: a default guard for the calibration, made when first needed
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
-        self.bone = MeshScene(bone)
+        # built now, not at the first frame's ray cast (which the safe regions made here when they
+        # were not yet cached)
+        self.bone = MeshScene(bone).build()
         self.regions = safe_regions_cached(bone, skin, targets, self.bone) if targets else {}
         # how far from the image plane a level's target may be for its region to show in it
         self._reach_mm = np.array([self.regions[lv].reach_mm + SLAB_MM if lv in self.regions else 0.0

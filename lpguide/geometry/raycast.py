@@ -32,6 +32,13 @@ class MeshScene:
             )
             self._geom_to_label[int(gid)] = i
 
+    def build(self) -> MeshScene:
+        """Build the acceleration structure now (Embree builds it at the first query: 1-2 s for
+        the 2.2 M triangles of the full-resolution MRI bone), e.g. before a live loop's first
+        frame. Returns the scene."""
+        self.first_hit(np.zeros((1, 3)), np.array([0.0, 0.0, 1.0]))
+        return self
+
     @staticmethod
     def _rays(origins: np.ndarray, directions: np.ndarray) -> o3d.core.Tensor:
         o, d = np.broadcast_arrays(np.asarray(origins, float), np.asarray(directions, float))
