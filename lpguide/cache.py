@@ -19,7 +19,8 @@ The key
 Concurrent workers
     An entry is built in a temporary folder beside its final place and renamed into it, so a
     reader sees a whole entry or none. Two workers that build the same entry at once both
-    succeed; the first rename wins and the other's copy is removed.
+    succeed; the first rename wins and the other's copy is removed. A killed build's temporary
+    folder is removed once it is an hour old and its process is gone.
 Size limit
     ``$LPGUIDE_CACHE_MAX_GB`` (default 10 GB; 0 disables the cache: every result is computed
     and nothing is written). After a new entry is written, the least recently used entries of
@@ -212,7 +213,25 @@ def _remove(folder: Path) -> None:
     shutil.rmtree(trash, ignore_errors=True)
 
 
+#: A leftover of a killed build or removal is removed once this old (s) and its process is gone
+#: (the age guards against a process of another machine on a shared file system).
+LEFTOVER_AGE_S = 3600.0
+
+
+def _clean_leftovers(kind_dir: Path) -> None:
+    """Folders a killed process left half built (``.building-KEY-PID-*``) or half removed."""
+    from lpguide.io_utils import _pid_alive
+
+    now = time.time()
+    for p in [*kind_dir.glob(".building-*"), *kind_dir.glob(".removing-*")]:
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            pid = int(p.name.split("-")[2])
+            if now - p.stat().st_mtime > LEFTOVER_AGE_S and not _pid_alive(pid):
+                shutil.rmtree(p, ignore_errors=True)
+
+
 def _prune(root: Path, keep: Path, limit: int) -> None:
+    _clean_leftovers(keep.parent)
     found = entries(root)
     total = sum(e.size_bytes for e in found)
     for e in found:

@@ -206,3 +206,16 @@ def test_cli_cache_shows_and_clears(tmp_path):
     assert shown.returncode == 0 and "1 entries" in shown.stdout and "thing" in shown.stdout
     assert cleared.returncode == 0 and "removed 1 entries" in cleared.stdout
     assert (env_root / "thing" / "user-file.txt").is_file() and entries(env_root) == []
+
+
+def test_leftovers_of_killed_builds_go_when_old_and_dead(tmp_path):
+    kind = tmp_path / "thing"
+    kind.mkdir()
+    dead, alive, young = (kind / f".building-abc-{pid}-x" for pid in (2**22 + 12345, os.getpid(), 2**22 + 12346))
+    for d in (dead, alive, young):
+        d.mkdir()
+        (d / "part.bin").write_bytes(b"x")
+    for d in (dead, alive):
+        os.utime(d, (1, 1))  # long ago
+    cached("thing", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=tmp_path)
+    assert not dead.exists() and alive.is_dir() and young.is_dir()
