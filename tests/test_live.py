@@ -229,10 +229,14 @@ def test_live_replay_guides_as_process_does_and_slicer_receives_it(live_dataset)
         outs.append(out)
 
     meta = {k: ds.session[k] for k in ("settings", "calibration")}
+    # every frame must be processed for the statuses to be compared: a frame is let be up to 1 s
+    # old (not the live default of 0.1 s), so that a busy second core (the other test worker)
+    # cannot make one stale; skipping stale frames is tested on its own below
     summary = run_session(DatasetFrameSource(ds_path), DatasetPoseSource(ds_path), meta,
                           lambda: load_mri(ds_path / "phantom", cfg.mri_contrast), config=cfg, speed=6.0,
                           protocol=ds.session["protocol"], auto_accept=True, igtl_port=port,
-                          record=live_dataset / "rec", on_session=on_session, on_frame=on_frame)
+                          record=live_dataset / "rec", on_session=on_session, on_frame=on_frame,
+                          max_age_s=1.0)
     time.sleep(0.5)
     client = client_box["c"]
     client.stop()
