@@ -673,8 +673,8 @@ def segment_series(series: str | Path, contrast: str = "auto") -> tuple[trimesh.
     def build(folder: Path) -> None:
         mesh, skin, thr, stats = compute()
         save_meshes(folder / "surfaces.npz", {"bone": mesh, "skin": skin})
-        (folder / "segmentation.json").write_text(json.dumps({"threshold": thr, "stats": stats},
-                                                                     default=to_jsonable))
+        doc = {"threshold": thr, "stats": stats}
+        (folder / "segmentation.json").write_text(json.dumps(doc, default=to_jsonable))
 
     def load(folder: Path):
         surfaces = load_meshes(folder / "surfaces.npz")
