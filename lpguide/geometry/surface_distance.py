@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -38,8 +40,6 @@ def surface_distances(
     (:func:`lpguide.cache.cached`), keyed by both meshes' vertices and faces, ``n_samples`` and
     ``seed``.
     """
-    import json
-
     from lpguide.cache import cached, mesh_digest
 
     def build(folder):
