@@ -57,7 +57,7 @@ def run_scenario(scenario: Path | dict, out: Path, *, report: bool = True,
             from lpguide.report import write_report
 
             write_report(tmp / "dataset", tmp / "results", tmp / "dataset" / "phantom", metrics,
-                         tmp / "report.html", per_frame=scores.per_frame, bone_scene=scores.bone_scene)
+                         tmp / "report.html", per_frame=scores.per_frame, bone_mesh=scores.bone_mesh)
     return metrics
 
 

@@ -35,7 +35,6 @@ import ast
 import contextlib
 import functools
 import hashlib
-import importlib.util
 import json
 import os
 import shutil
@@ -63,6 +62,8 @@ DEFAULT_LIMIT_GB = 10.0
 #: Libraries whose results the cached computations depend on (their versions are in every key).
 LIBRARIES = ("numpy", "scipy", "trimesh", "open3d", "scikit-image", "pydicom", "manifold3d")
 _OWN_PACKAGES = ("lpguide", "sim")
+#: the folder holding the ``lpguide`` and ``sim`` packages
+_PACKAGES_ROOT = Path(__file__).resolve().parent.parent
 T = TypeVar("T")
 
 
@@ -101,18 +102,31 @@ def file_digest(path: str | Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+@functools.cache
 def _module_file(name: str) -> Path | None:
-    try:
-        spec = importlib.util.find_spec(name)
-    except (ImportError, ValueError):
+    """The source file of one of the project's modules (None: not a module of ``lpguide`` or
+    ``sim``, e.g. a function a ``from`` import names). Found by path, beside this package, so that
+    nothing is imported to find it."""
+    parts = name.split(".")
+    if parts[0] not in _OWN_PACKAGES:
         return None
-    if spec is None or not spec.origin or not spec.origin.endswith(".py"):
-        return None
-    return Path(spec.origin)
+    base = _PACKAGES_ROOT.joinpath(*parts)
+    for path in (base.parent / f"{parts[-1]}.py", base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
 
 
 def _imports(path: Path, name: str) -> set[str]:
     """The ``lpguide``/``sim`` modules a module's source imports (absolute or relative)."""
+    st = path.stat()
+    return set(_parsed_imports(path, name, st.st_mtime_ns, st.st_size))
+
+
+@functools.lru_cache(maxsize=4096)
+def _parsed_imports(path: Path, name: str, mtime_ns: int, size: int) -> frozenset[str]:
+    """:func:`_imports` of one version of a file (its modification time and size in the key: a
+    module is parsed once per process however many kinds' keys walk it)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
@@ -126,7 +140,7 @@ def _imports(path: Path, name: str) -> set[str]:
                 base = ".".join(parts[: len(parts) - node.level + 1] + ([base] if base else []))
             found.add(base)
             found.update(f"{base}.{a.name}" for a in node.names)  # ``from pkg import module``
-    return {m for m in found if m.split(".")[0] in _OWN_PACKAGES}
+    return frozenset(m for m in found if m.split(".")[0] in _OWN_PACKAGES)
 
 
 @functools.cache
@@ -154,7 +168,9 @@ def source_digest(*modules: str) -> str:
     return h.hexdigest()
 
 
+@functools.cache
 def _library_versions() -> dict[str, str]:
+    """The installed versions of :data:`LIBRARIES` (read once per process)."""
     out = {}
     for lib in LIBRARIES:
         try:

@@ -50,6 +50,7 @@ from lpguide.calibration import world_T_image
 from lpguide.config import ErrorModel, PipelineConfig
 from lpguide.dataset import open_dataset
 from lpguide.errors import InputError
+from lpguide.geometry.mesh_io import write_stl
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import apply, invert, rotation_error_deg
 from lpguide.guidance import (
@@ -292,7 +293,7 @@ class DynamicGuidance:
         self.fitness, self.rmse_mm = float(fitness), float(rmse_mm)
         # built now, not at the first frame's ray cast (which the safe regions made here when they
         # were not yet cached)
-        self.bone = MeshScene(bone).build()
+        self.bone = MeshScene.shared(bone)
         self.regions = safe_regions_cached(bone, skin, targets, self.bone) if targets else {}
         # how far from the image plane a level's target may be for its region to show in it
         self._reach_mm = np.array([self.regions[lv].reach_mm + SLAB_MM if lv in self.regions else 0.0
@@ -1181,8 +1182,9 @@ def process(dataset: str | Path, mri_dir: str | Path, out: str | Path,
             warnings.append(warning)
 
         save_pcd(sr.cloud, tmp / "us_cloud.pcd")  # in the frame of reference_T_mri when there is one
-        sr.guide_mesh.export(tmp / "mri_bone.stl")  # the bone the guidance drew with
-        sr.skin.export(tmp / "mri_skin.stl")
+        # the bone the guidance drew with, and the skin (the folder is written whole: no fsync)
+        write_stl(sr.guide_mesh, tmp / "mri_bone.stl", fsync=False)
+        write_stl(sr.skin, tmp / "mri_skin.stl", fsync=False)
         (tmp / "safe_regions.json").write_text(
             dumps_json({k: r.summary() for k, r in guide.regions.items()}))
         save_regions(guide.regions, tmp / "safe_regions.npz")  # exact, for scoring and replays

@@ -300,8 +300,9 @@ def simulate_scenario(scenario: dict, out: str | Path, *, show_progress: bool = 
     session = dict(run.session, mri="phantom/mri" if with_mri else None, landmarks="phantom/landmarks.json")
     with atomic_output_dir(out, DATASET_KIND, inputs=inputs) as tmp:
         t1 = time.perf_counter()
+        # one thread encodes the PNGs while the next frame is simulated (the same files)
         rec = record(run.frames, run.poses, tmp / "dataset.partial", pairing=scenario["protocol"]["pairing"],
-                     session=session)
+                     session=session, encode_workers=1)
         t_record = time.perf_counter() - t1
         if rec["stopped_by"] == "interrupt":
             raise KeyboardInterrupt  # the recorder keeps a cut-short recording; a simulation is void

@@ -121,6 +121,32 @@ def test_source_digest_follows_imports(tmp_path):
     assert "os" not in found
     # the pipeline's digest covers the modules the registration imports
     assert cache.source_digest("lpguide.registration.surface") != cache.source_digest("lpguide.cache")
+    # a file edited in place is parsed again (its time and size are in the parse's key)
+    src.write_text("from lpguide import errors\n")
+    assert cache._imports(src, "lpguide.sub.m") == {"lpguide", "lpguide.errors"}
+
+
+def test_module_files_found_by_path_without_importing():
+    import sys
+
+    import lpguide
+
+    root = Path(lpguide.__file__).parent
+    assert cache._module_file("lpguide.cache") == root / "cache.py"
+    assert cache._module_file("lpguide.geometry") == root / "geometry" / "__init__.py"
+    assert cache._module_file("sim.ultrasound.speckle") == root.parent / "sim" / "ultrasound" / "speckle.py"
+    # a name from a ``from`` import, another package, a module that does not exist: none
+    assert cache._module_file("lpguide.cache.cached") is None
+    assert cache._module_file("numpy") is None
+    assert cache._module_file("lpguide.no_such_module") is None
+    # finding a module's file does not import it
+    name = "lpguide.report.montage"
+    was = sys.modules.pop(name, None)
+    try:
+        assert cache._module_file(name) is not None and name not in sys.modules
+    finally:
+        if was is not None:
+            sys.modules[name] = was
 
 
 def test_meshes_round_trip_exactly(tmp_path):

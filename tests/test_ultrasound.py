@@ -259,6 +259,26 @@ def test_the_real_part_alone_is_the_full_fields_real_part():
     assert np.array_equal(only, re) and not np.array_equal(re, im)
 
 
+def test_the_compiled_plane_sampling_is_the_numpy_reference_bit_for_bit():
+    """``sample_plane`` (compiled maps and blend) against ``_sample_lattice`` on the plane's
+    points (numpy): the same float32 values exactly, on planes of every orientation, scale and
+    size, far from the lattice's origin and across its period."""
+    from sim.ultrasound.speckle import ScattererField
+
+    rng = np.random.default_rng(7)
+    for cells, spacing in ((64, 0.15), (17, 0.4)):
+        f = ScattererField(11, spacing, cells, smoothing_mm=0.2)
+        for _ in range(12):
+            R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+            o = rng.uniform(-300.0, 300.0, 3)
+            du, dv = R[:, 0] * rng.uniform(0.03, 0.6), R[:, 1] * rng.uniform(0.03, 0.6)
+            shape = (int(rng.integers(1, 700)), int(rng.integers(1, 200)))
+            got = f.sample_plane(o, du, dv, shape)
+            ref = f._sample_lattice(*f.plane_coords(o, du, dv, shape))
+            assert all(g.shape == shape and g.dtype == np.float32 for g in got)
+            assert all(np.array_equal(g, r) for g, r in zip(got, ref))
+
+
 @pytest.mark.parametrize("changes", [
     {},  # skin band, fascia layers
     {"subcutaneous_mm": 12.0, "subcutaneous_echogenicity_db": 20.0, "fat_thickness_mm": 15.0,

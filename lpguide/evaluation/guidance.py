@@ -67,7 +67,7 @@ def score_guidance(ds, est: dict, truth: Truth, regions: dict, calib, true_bone:
         wTi_true = truth.world_T_image(i, calib.probetip_T_image)
         to_true = invert(tf["world_T_mri"][i]) @ wTi_true @ invert(wTi) @ est["world_T_mri_after"][j]
         if true_bone is None:
-            true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
+            true_bone = MeshScene.shared(load_mesh(truth.bone_mesh_path))
         true_t = truth.true_targets({k: r.target for k, r in regions.items()})
         for k, r in regions.items():
             if r.empty:

@@ -83,7 +83,7 @@ def iou_per_frame(dataset: str | Path, results: str | Path,
         est = {k: z[k] for k in ("dynamic_rows", "world_T_mri_after", "edge_rows", "world_T_reference")
                if k in z.files}
     if bone is None:
-        bone = MeshScene(load_mesh(results / "mri_bone.stl"))
+        bone = MeshScene.shared(load_mesh(results / "mri_bone.stl"))
     out = iou_arrays(ds, est, registration_per_frame(reg, est), bone, session_calibration(ds),
                      find_truth(dataset))
     return {"dynamic_rows": np.asarray(est["dynamic_rows"], int), **out}

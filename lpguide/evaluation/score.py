@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from lpguide.calibration import world_T_image
 from lpguide.config import GateThresholds
@@ -44,7 +45,7 @@ class Scores:
 
     metrics: dict
     per_frame: dict = field(default_factory=dict)
-    bone_scene: MeshScene | None = None  # of the results' mri_bone.stl (the report casts on it too)
+    bone_mesh: trimesh.Trimesh | None = None  # the results' mri_bone.stl, read once (the report draws it too)
 
 
 #: Points drawn on each surface for the MRI segmentation's surface distances.
@@ -67,7 +68,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     spacing = calib.pixel_spacing_mm
     w, h = calib.image_size_px
     mri_bone = load_mesh(results / "mri_bone.stl")  # loaded once
-    bone = MeshScene(mri_bone)
+    bone = MeshScene.shared(mri_bone)  # the pipeline's own, when it ran in this process
 
     T_reg = np.asarray(reg["world_T_mri"], float)
     # the registration in world: at the sweep's last frame (with a patient reference: its last
@@ -120,7 +121,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
     # the MRI segmentation the run planned on, against the bone as it was in the MRI
     seg = surface_distances(mri_bone, load_mesh(truth.mri_bone_mesh_path),
                             n_samples=SURFACE_SAMPLES)
-    true_bone = MeshScene(load_mesh(truth.bone_mesh_path))
+    true_bone = MeshScene.shared(load_mesh(truth.bone_mesh_path))
     guidance = score_guidance(ds, est, truth, regions, calib, true_bone)
     gate = (reg.get("config") or {}).get("gate") or {}
     safety = score_safety(ds, est, truth, regions, calib, true_bone,
@@ -174,7 +175,7 @@ def score_run(dataset: str | Path, results: str | Path, mri_dir: str | Path) -> 
         "n_frames_dynamic": int(len(dyn)),
         "n_frames_registration": int(len(est["registration_rows"])),
     }
-    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious, **safety.per_frame()}, bone)
+    return Scores(metrics, {"dynamic_rows": np.asarray(dyn, int), **ious, **safety.per_frame()}, mri_bone)
 
 
 

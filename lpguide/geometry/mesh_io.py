@@ -53,19 +53,25 @@ def closed_part(mesh: trimesh.Trimesh, where: str | Path) -> trimesh.Trimesh:
     return m
 
 
-def write_stl(mesh: trimesh.Trimesh, path: str | Path, space: str = "LPS") -> Path:
+def write_stl(mesh: trimesh.Trimesh, path: str | Path, space: str = "LPS", *,
+              fsync: bool = True) -> Path:
     """A binary STL, written whole or not at all, whose 80-byte header says ``SPACE=LPS`` (how 3D
-    Slicer marks a model's frame; the ``mri`` frame is LPS)."""
+    Slicer marks a model's frame; the ``mri`` frame is LPS). ``fsync=False`` inside a folder that
+    is itself written whole (:func:`lpguide.io_utils.atomic_output_dir`)."""
     import numpy as np
 
+    from lpguide.geometry.mesh_kernels import stl_rows
     from lpguide.io_utils import atomic_write
 
-    v = np.asarray(mesh.vertices, np.float32)
-    f = np.asarray(mesh.faces, np.int64)
-    tri = v[f]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    rec = np.zeros(len(f), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
-    rec["n"], rec["v"] = n, tri
+    rows = stl_rows(mesh.vertices, mesh.faces)
+    rec = np.zeros(len(rows), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["n"], rec["v"] = rows[:, :3], rows[:, 3:].reshape(-1, 3, 3)
     header = f"lpguide SPACE={space}".encode().ljust(80, b" ")
-    return atomic_write(path, header + np.uint32(len(f)).tobytes() + rec.tobytes())
+
+    def write(p: Path) -> None:
+        with open(p, "wb") as f:
+            f.write(header)
+            f.write(np.uint32(len(rows)).tobytes())
+            rec.tofile(f)
+
+    return atomic_write(path, write, fsync=fsync)

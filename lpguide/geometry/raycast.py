@@ -5,6 +5,9 @@ One small wrapper so the rest of the code speaks numpy and labels, not Open3D te
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -31,6 +34,38 @@ class MeshScene:
                 o3d.core.Tensor(np.ascontiguousarray(m.faces, np.uint32)),
             )
             self._geom_to_label[int(gid)] = i
+
+    #: scenes :meth:`shared` keeps (least recently used dropped first): a run needs two, the MRI
+    #: bone (guidance, scoring, report) and the true bone (scoring); about 250 MB each at full resolution
+    SHARED_MAX = 2
+    _shared: OrderedDict[tuple, MeshScene] = OrderedDict()
+    _shared_lock = threading.Lock()
+
+    @classmethod
+    def shared(cls, meshes: dict[str, trimesh.Trimesh] | trimesh.Trimesh) -> MeshScene:
+        """A built scene of these meshes, the same object for every caller in this process that
+        asks for the same triangles (:func:`lpguide.geometry.mesh_kernels.triangle_digest`: the
+        corners as float32, the precision a scene holds, so a mesh and its copy read back from
+        an STL share one). Building the acceleration structure of the full-resolution MRI bone
+        takes 1.7-2.2 s, and a run's guidance, scoring and report cast against the same bone. A
+        scene is read-only after it is built, so sharing it is safe, also between threads."""
+        from lpguide.geometry.mesh_kernels import triangle_digest
+
+        if isinstance(meshes, trimesh.Trimesh):
+            meshes = {"mesh": meshes}
+        key = tuple((label, triangle_digest(m.vertices, m.faces)) for label, m in meshes.items())
+        with cls._shared_lock:
+            scene = cls._shared.get(key)
+            if scene is not None:
+                cls._shared.move_to_end(key)
+                return scene
+        scene = cls(meshes).build()  # outside the lock: another thread may build the same once more
+        with cls._shared_lock:
+            cls._shared[key] = scene
+            cls._shared.move_to_end(key)
+            while len(cls._shared) > cls.SHARED_MAX:
+                cls._shared.popitem(last=False)
+        return scene
 
     def build(self) -> MeshScene:
         """Build the acceleration structure now (Embree builds it at the first query: 1-2 s for

@@ -35,7 +35,7 @@ __all__ = ["build_html", "report_run_dir", "write_report"]
 
 def write_report(dataset_dir: str | Path, results_dir: str | Path, mri_dir: str | Path,
                  metrics: dict | None, out_html: str | Path, *, per_frame: dict | None = None,
-                 bone_scene=None) -> Path:
+                 bone_mesh=None) -> Path:
     """Write the self-contained html report of one run; returns its path.
 
     Parameters
@@ -48,12 +48,12 @@ def write_report(dataset_dir: str | Path, results_dir: str | Path, mri_dir: str 
     out_html : where to write; written to a temporary file beside it, then renamed.
     per_frame : the per-frame scores of :func:`lpguide.evaluation.score_run` (reused, not
         computed again).
-    bone_scene : :attr:`lpguide.evaluation.Scores.bone_scene` (the ray-casting structure of the
-        MRI bone, built once for both).
+    bone_mesh : :attr:`lpguide.evaluation.Scores.bone_mesh` (the MRI bone, read once for both;
+        its ray-casting scene is scoring's too, :meth:`lpguide.geometry.raycast.MeshScene.shared`).
     """
     out = Path(out_html)
     doc, _ = build_html(dataset_dir, results_dir, mri_dir, metrics, relative_to=out.parent,
-                        per_frame=per_frame, bone_scene=bone_scene)
+                        per_frame=per_frame, bone_mesh=bone_mesh)
     out.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write(out, doc)
 

@@ -106,13 +106,13 @@ SECTIONS: list[tuple[str, Callable[[RunData], str]]] = [
 
 def build_html(dataset_dir: str | Path, results_dir: str | Path, mri_dir: str | Path,
                metrics: dict | None, *, relative_to: str | Path | None = None,
-               per_frame: dict | None = None, bone_scene=None) -> tuple[str, dict[str, float]]:
+               per_frame: dict | None = None, bone_mesh=None) -> tuple[str, dict[str, float]]:
     """The report's html text, and the seconds each section took (paths shown relative to
-    ``relative_to`` when given; ``per_frame``: scoring's per-frame arrays, reused; ``bone_scene``:
-    the ray-casting scene of the results' ``mri_bone.stl``, when already built)."""
+    ``relative_to`` when given; ``per_frame``: scoring's per-frame arrays, reused; ``bone_mesh``:
+    the results' ``mri_bone.stl``, when already read)."""
     run = RunData(Path(dataset_dir), Path(results_dir), Path(mri_dir), dict(metrics or {}),
                   base=None if relative_to is None else Path(relative_to), per_frame=per_frame,
-                  given_bone_scene=bone_scene)
+                  given_bone_mesh=bone_mesh)
     try:
         run.ds = probe_only(open_dataset(run.dataset))  # the cuff's markers, in world
     except InputError:

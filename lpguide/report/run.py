@@ -59,7 +59,7 @@ class RunData:
     reg: dict | None = None
     base: Path | None = None  # paths are shown relative to this folder (the report's)
     per_frame: dict | None = None  # per-frame scores of :func:`lpguide.evaluation.score_run`
-    given_bone_scene: Any = None  # the MRI bone's ray-casting scene, when scoring built it already
+    given_bone_mesh: Any = None  # the results' mri_bone.stl, when scoring read it already
     _cache: dict = field(default_factory=dict)
 
     def shown(self, p: Path) -> str:
@@ -96,6 +96,8 @@ class RunData:
 
     def bone_mesh(self):
         def load():
+            if self.given_bone_mesh is not None:
+                return self.given_bone_mesh
 
             path = self.results / "mri_bone.stl"
             if not path.is_file():
@@ -107,7 +109,7 @@ class RunData:
     def bone_scene(self):
         from lpguide.geometry.raycast import MeshScene
 
-        return self.cached("bone_scene", lambda: self.given_bone_scene or MeshScene(self.bone_mesh()))
+        return self.cached("bone_scene", lambda: MeshScene.shared(self.bone_mesh()))
 
     def truth(self):
         """The truth sidecar (:class:`lpguide.evaluation.Truth`), or None (a real recording)."""

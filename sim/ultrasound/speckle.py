@@ -11,12 +11,17 @@ and keeps the speckle correlated, a shift of a few mm samples other scatterers.
 Speed: the lattice's z slices are stacked as tiles of one tall 2-D atlas (each with a one-cell
 wrap border, and slice 0 repeated after the last), so a trilinear sample is two bilinear
 ``cv2.remap`` look-ups (slices ``floor(z)`` and ``floor(z) + 1``, one tile apart) blended by the
-fractional z. The default 64^3 lattice (4 MB) stays in the CPU cache.
+fractional z. The default 64^3 lattice (4 MB) stays in the CPU cache. On an image plane the
+look-ups' coordinates and the z blend are each one compiled pass (numba, :func:`_plane_maps` and
+:func:`_blend`), in float32 and in the order of :meth:`ScattererField._sample_lattice`'s numpy
+(the reference, which arbitrary points use): the same values, bit for bit (tests check), in about
+half the time of numpy's dozen passes over the plane.
 """
 
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.spatial.transform import Rotation
@@ -90,14 +95,8 @@ class ScattererField:
 
         Grid point ``(row, col)`` is at ``origin_mri + col * du_mri + row * dv_mri`` (mm).
         """
-        q0 = np.mod(self.lattice_coords(origin_mri), self.cells)  # periodic: keeps float32 precise
-        qa = (np.asarray(du_mri, float) @ self._rot) / self.spacing_mm
-        qb = (np.asarray(dv_mri, float) @ self._rot) / self.spacing_mm
-        rows, cols = shape
-        c = np.arange(cols, dtype=np.float64)
-        r = np.arange(rows, dtype=np.float64)
-        return tuple(np.add.outer((r * qb[k]).astype(np.float32), (q0[k] + c * qa[k]).astype(np.float32))
-                     for k in range(3))
+        a, b = self._plane_axes(origin_mri, du_mri, dv_mri, shape)
+        return tuple(np.add.outer(a[k], b[k]) for k in range(3))
 
     def _sample_lattice(self, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray,
                         parts: int = 2) -> tuple[np.ndarray, ...]:
@@ -126,17 +125,38 @@ class ScattererField:
             out.append(v1.reshape(qx.shape))
         return tuple(out)
 
+    def _plane_axes(self, origin_mri: np.ndarray, du_mri: np.ndarray, dv_mri: np.ndarray,
+                    shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`plane_coords` as its two parts, float32 (3, rows) and (3, cols): coordinate k
+        at ``(row, col)`` is ``rows_part[k, row] + cols_part[k, col]`` (in float32)."""
+        q0 = np.mod(self.lattice_coords(origin_mri), self.cells)  # periodic: keeps float32 precise
+        qa = (np.asarray(du_mri, float) @ self._rot) / self.spacing_mm
+        qb = (np.asarray(dv_mri, float) @ self._rot) / self.spacing_mm
+        rows, cols = shape
+        c = np.arange(cols, dtype=np.float64)
+        r = np.arange(rows, dtype=np.float64)
+        return (np.stack([(r * qb[k]).astype(np.float32) for k in range(3)]),
+                np.stack([(q0[k] + c * qa[k]).astype(np.float32) for k in range(3)]))
+
     def sample_plane(self, origin_mri: np.ndarray, du_mri: np.ndarray, dv_mri: np.ndarray,
                      shape: tuple[int, int], *, real_only: bool = False) -> tuple[np.ndarray, ...]:
-        """Complex field on an image-plane grid, RMS 1.
+        """Complex field on an image-plane grid, RMS 1 (:meth:`plane_coords`' points sampled as
+        :meth:`_sample_lattice` does, with its coordinates and blend compiled).
 
         Returns
         -------
         (real, imag) : two (rows, cols) float32 arrays; ``(real,)`` with ``real_only`` (a real
         Gaussian field of variance 1/2, at half the cost).
         """
-        qx, qy, qz = self.plane_coords(origin_mri, du_mri, dv_mri, shape)
-        return self._sample_lattice(qx, qy, qz, parts=1 if real_only else 2)
+        a, b = self._plane_axes(origin_mri, du_mri, dv_mri, shape)
+        mx, my0, my1, wz = _plane_maps(a, b, np.float32(self.cells), np.float32(1.0 / self.cells),
+                                       np.float32(self._tile))
+        out = []
+        for atlas in self._atlas[: 1 if real_only else 2]:
+            v0 = cv2.remap(atlas, mx, my0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            v1 = cv2.remap(atlas, mx, my1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            out.append(_blend(v0, v1, wz))
+        return tuple(out)
 
     def sample_smooth_plane(self, origin_mri: np.ndarray, du_mri: np.ndarray, dv_mri: np.ndarray,
                             shape: tuple[int, int], max_step_cells: float = 0.5) -> np.ndarray:
@@ -160,3 +180,39 @@ class ScattererField:
         (g,) = self.sample_plane(o, du * fc, dv * fr, (nr, nc), real_only=True)
         up = cv2.resize(g, (nc * fc, nr * fr), interpolation=cv2.INTER_LINEAR)
         return np.ascontiguousarray(up[fr : fr + rows, fc : fc + cols])
+
+
+@numba.njit(cache=True, nogil=True)
+def _plane_maps(a, b, n, inv, t):  # pragma: no cover - compiled
+    """The look-up maps of :meth:`ScattererField._sample_lattice` on a plane whose coordinate k at
+    ``(r, c)`` is ``a[k, r] + b[k, c]``: ``mx``, ``my0``, ``my1`` and ``wz`` (rows, cols) float32,
+    each value computed by the same float32 operations in the same order as there."""
+    rows, cols = a.shape[1], b.shape[1]
+    mx = np.empty((rows, cols), np.float32)
+    my0 = np.empty((rows, cols), np.float32)
+    my1 = np.empty((rows, cols), np.float32)
+    wz = np.empty((rows, cols), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            qx = a[0, r] + b[0, c]
+            qy = a[1, r] + b[1, c]
+            qz = a[2, r] + b[2, c]
+            mx[r, c] = qx - np.floor(qx * inv) * n
+            fz = np.floor(qz)
+            wz[r, c] = qz - fz
+            fz -= np.floor(fz * inv) * n
+            y = qy - np.floor(qy * inv) * n
+            y += fz * t
+            my0[r, c] = y
+            my1[r, c] = y + t
+    return mx, my0, my1, wz
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend(v0, v1, w):  # pragma: no cover - compiled
+    """``v0 + (v1 - v0) * w`` in float32, in that order (:meth:`ScattererField._sample_lattice`'s)."""
+    out = np.empty_like(v0)
+    for r in range(v0.shape[0]):
+        for c in range(v0.shape[1]):
+            out[r, c] = (v1[r, c] - v0[r, c]) * w[r, c] + v0[r, c]
+    return out
