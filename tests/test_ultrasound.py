@@ -259,6 +259,21 @@ def test_the_real_part_alone_is_the_full_fields_real_part():
     assert np.array_equal(only, re) and not np.array_equal(re, im)
 
 
+def test_the_compiled_add_at_is_numpys():
+    """``_add_at`` (the specular echoes splatted into the IQ plane): ``numpy.add.at``'s sums
+    exactly, repeated indices included."""
+    from sim.ultrasound.simulator import _add_at
+
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 5000):
+        a = rng.standard_normal(700).astype(np.float32)
+        b = a.copy()
+        idx, v = rng.integers(0, 700, n), rng.standard_normal(n).astype(np.float32)
+        np.add.at(a, idx, v)
+        _add_at(b, idx, v)
+        assert np.array_equal(a, b)
+
+
 def test_the_compiled_plane_sampling_is_the_numpy_reference_bit_for_bit():
     """``sample_plane`` (compiled maps and blend) against ``_sample_lattice`` on the plane's
     points (numpy): the same float32 values exactly, on planes of every orientation, scale and

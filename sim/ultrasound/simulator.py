@@ -687,7 +687,7 @@ class UltrasoundSimulator:
         for plane, spec, nz in ((f_re, a2, noise[0]), (f_im, None, noise[1])):
             plane *= diffuse
             if spec is not None:  # specular echoes in phase (real), see the module notes
-                np.add.at(plane.reshape(-1), idx2, spec)
+                _add_at(plane.reshape(-1), idx2, spec)
             iq = cv2.sepFilter2D(plane, -1, one, self._k_ax, borderType=cv2.BORDER_REFLECT)
             for a, b, kx in self._bands:
                 iq[a:b] = cv2.sepFilter2D(iq[a:b], -1, kx, one, borderType=cv2.BORDER_REFLECT)
@@ -757,6 +757,14 @@ class _Crossings:
     skin_first: np.ndarray  # the ray's first entry into tissue (the skin)
     true_depth: np.ndarray  # the geometric depth (``depth`` is where the scanner shows it)
     bone_gain: np.ndarray  # the bone echo's amplitude factor (bone_echo_variation_db; 1 elsewhere)
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_at(flat, idx, values):  # pragma: no cover - compiled
+    """``numpy.add.at(flat, idx, values)``: added one by one in order (the same float32 sums; 30x
+    faster than numpy's for the ~10^4 specular echoes of a frame)."""
+    for i in range(idx.size):
+        flat[idx[i]] += values[i]
 
 
 @numba.njit(cache=True)
