@@ -8,8 +8,8 @@ everything it depends on, and later calls (in any process) read it from there.
 Location and layout
     ``cache_dir()`` (``$LPGUIDE_CACHE``, else ``<repo>/.cache``), one folder per kind:
     ``<cache>/<kind>/<key>/`` holds the result's files and ``entry.json`` (the kind, the key,
-    the inputs it was built from, its size, when it was built). The MRI series of the twin
-    (:func:`sim.mri.mri_series_cached`) live beside them in ``<cache>/mri/``.
+    the inputs it was built from, its size, when it was built); the kinds are :data:`KINDS`,
+    the twin's MRI series (``mri-series``) among them.
 The key
     A SHA-256 of the kind, the caller's parameters (JSON: content digests of input meshes and
     files, settings), the source of the Python modules that compute the result (the modules
@@ -23,7 +23,7 @@ Concurrent workers
     folder is removed once it is an hour old and its process is gone.
 Size limit
     ``$LPGUIDE_CACHE_MAX_GB`` (default 10 GB; 0 disables the cache: every result is computed
-    and nothing is written). After a new entry is written, the least recently used entries of
+    and nothing is written; ``$LPGUIDE_CACHE_KINDS`` keeps only the kinds it names). After a new entry is written, the least recently used entries of
     this module (folders holding its ``entry.json``; nothing else is ever removed) go until the
     cache is under the limit. ``lpguide cache`` shows what is there; ``lpguide cache clear``
     removes this module's entries.
@@ -53,7 +53,7 @@ from lpguide.errors import LpguideError
 from lpguide.io_utils import to_jsonable
 from lpguide.paths import REPO_ROOT, cache_dir
 
-__all__ = ["CacheEntry", "array_digest", "cache_limit_bytes", "cached", "clear_cache", "entries",
+__all__ = ["KINDS", "cached_kinds", "CacheEntry", "array_digest", "cache_limit_bytes", "cached", "clear_cache", "entries",
            "file_digest", "load_arrays", "load_meshes", "mesh_digest", "save_arrays", "save_meshes",
            "source_digest"]
 
@@ -65,6 +65,30 @@ _OWN_PACKAGES = ("lpguide", "sim")
 #: the folder holding the ``lpguide`` and ``sim`` packages
 _PACKAGES_ROOT = Path(__file__).resolve().parent.parent
 T = TypeVar("T")
+
+
+#: Every kind of entry, and what it holds (one table: the ``cached`` calls, ``$LPGUIDE_CACHE_KINDS``
+#: and ``lpguide cache`` all read it).
+KINDS: dict[str, str] = {
+    "phantom": "a phantom's meshes, landmarks and parameters, exactly as built (sim.phantom.library)",
+    "mri-series": "the twin's synthetic MRI, a DICOM series and its mri.json (sim.mri.mri_series_cached)",
+    "mri-segmentation": "an MRI's bone and skin surfaces, threshold and contrast (segment_series)",
+    "visible-cloud": "the part of a bone surface a probe on the back sees (posterior_visible_cloud)",
+    "safe-regions": "every target's safe region of a bone and skin (safe_regions_cached)",
+    "surface-distances": "a segmentation's surface distances to the true bone (scoring)",
+}
+
+
+def cached_kinds() -> frozenset[str]:
+    """The kinds ``$LPGUIDE_CACHE_KINDS`` names (comma-separated; default, or empty: every kind
+    of :data:`KINDS`); the others are computed every time and never written. E.g.
+    ``LPGUIDE_CACHE_KINDS=mri-series``: the twin's MRI kept, everything else computed."""
+    raw = os.environ.get("LPGUIDE_CACHE_KINDS", "")
+    kinds = {k.strip() for k in raw.split(",") if k.strip()}
+    unknown = sorted(kinds - set(KINDS))
+    if unknown:
+        raise LpguideError(f"LPGUIDE_CACHE_KINDS: unknown kind '{unknown[0]}' (the kinds: {', '.join(KINDS)})")
+    return frozenset(kinds or KINDS)
 
 
 def cache_limit_bytes() -> int:
@@ -280,13 +304,16 @@ def cached(kind: str, params: dict, build: Callable[[Path], None], load: Callabl
     code : the modules that compute the result (:func:`source_digest` follows their imports).
     root : the cache folder (default :func:`cache_dir`).
 
-    Returns None when the cache is off (``LPGUIDE_CACHE_MAX_GB=0``) or cannot be written (a
+    Returns None when the cache is off (``LPGUIDE_CACHE_MAX_GB=0``, or ``kind`` not among
+    ``$LPGUIDE_CACHE_KINDS``, :func:`cached_kinds`) or cannot be written (a
     read-only or full disk): the caller then computes the result itself. An entry that cannot
     be read back (damaged on disk) is removed and built again. A failing ``build`` leaves
     nothing behind and its exception propagates (an ``OSError`` of the disk returns None).
     """
+    if kind not in KINDS:
+        raise ValueError(f"cache kind {kind!r} is not in lpguide.cache.KINDS")
     limit = cache_limit_bytes()
-    if limit <= 0:
+    if limit <= 0 or kind not in cached_kinds():
         return None
     root = Path(root) if root is not None else cache_dir()
     key = _key(kind, params, list(code))

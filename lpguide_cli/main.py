@@ -255,11 +255,14 @@ def build_parser() -> argparse.ArgumentParser:
     ca = sub.add_parser(
         "cache", help="the cache of results runs repeat (phantoms, MRI segmentations, safe regions)",
         description="Show the cache's location, size limit and entries by kind (lpguide.cache: "
-                    "$LPGUIDE_CACHE, default <repo>/.cache; limit $LPGUIDE_CACHE_MAX_GB, default 10).")
+                    "$LPGUIDE_CACHE, default <repo>/.cache; limit $LPGUIDE_CACHE_MAX_GB, default 10; "
+                    "$LPGUIDE_CACHE_KINDS, comma-separated, keeps only the kinds it names).")
     cas = ca.add_subparsers(dest="cache_command", metavar="SUBCOMMAND")
     cas.add_parser("clear", help="remove the cache's entries (nothing else in the folder)",
-                   description="Remove every entry lpguide.cache wrote (the twin's MRI series in "
-                               "<cache>/mri stay); they are built again when next needed.")
+                   description="Remove every entry lpguide.cache wrote, the twin's MRI series too; "
+                               "they are built again when next needed. (Before, the MRI series were "
+                               "kept in <cache>/mri, outside the entries: that folder is left as it "
+                               "is, and may be deleted by hand.)")
 
     bn = sub.add_parser(
         "bench", help="the benchmark suite: each figure beside a baseline from the same run",
@@ -524,7 +527,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_cache(args: argparse.Namespace) -> int:
-    from lpguide.cache import cache_limit_bytes, clear_cache, entries
+    from lpguide.cache import KINDS, cache_limit_bytes, cached_kinds, clear_cache, entries
     from lpguide.paths import cache_dir
 
     if args.cache_command == "clear":
@@ -535,11 +538,15 @@ def cmd_cache(args: argparse.Namespace) -> int:
     limit = cache_limit_bytes()
     print(f"cache {cache_dir()}: {len(found)} entries, {sum(e.size_bytes for e in found) / 1e6:.1f} MB "
           + (f"(limit {limit / 1e9:g} GB, $LPGUIDE_CACHE_MAX_GB)" if limit else "(off: $LPGUIDE_CACHE_MAX_GB=0)"))
+    only = cached_kinds()
+    if limit and only != set(KINDS):
+        print(f"  caching only {', '.join(sorted(only))} ($LPGUIDE_CACHE_KINDS)")
     kinds: dict[str, list] = {}
     for e in found:
         kinds.setdefault(e.kind, []).append(e)
     for kind, es in sorted(kinds.items()):
-        print(f"  {kind:20s} {len(es):4d} entries {sum(e.size_bytes for e in es) / 1e6:9.1f} MB")
+        print(f"  {kind:20s} {len(es):4d} entries {sum(e.size_bytes for e in es) / 1e6:9.1f} MB"
+              + (f"  {KINDS[kind]}" if kind in KINDS else ""))
     return 0
 
 

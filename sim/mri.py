@@ -45,6 +45,7 @@ read ``mri.json``; it is truth for scoring.
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import math
@@ -56,7 +57,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from lpguide.errors import InputError, UsageError
+from lpguide.errors import InputError, LpguideError, UsageError
 from lpguide.io_utils import atomic_output_dir, to_jsonable
 from lpguide.mri.dicom_io import write_dicom_series
 from sim.mri_params import APPEARANCES, DEFAULT_CORTEX_MM, MRIParams
@@ -72,8 +73,17 @@ __all__ = [
 
 _DEF = MRIParams()  # voxel size, noise and bias defaults (one place: sim/mri_params.py)
 
-#: Bump when the synthesis changes its output, so cached series are rebuilt.
+#: The version of ``mri.json``'s layout (the cache's key follows the code itself,
+#: :data:`MRI_CODE`).
 MRI_CODE_VERSION = "mri-1"
+
+#: The modules whose code makes :func:`synthesize_mri`'s series (the cache's code version).
+MRI_CODE = ("sim.mri",)
+
+#: The study, series and content date of every synthetic series: fixed, so that a series is the
+#: same file for file wherever and whenever it is synthesized (the segmentation's cache keys on
+#: the files; concurrent sweep workers then share its entries).
+SERIES_DATETIME = datetime.datetime(2024, 1, 1, 9, 0, 0)
 
 #: T1-like class intensities (stored units).
 DEFAULT_INTENSITIES: dict[str, float] = {
@@ -458,7 +468,7 @@ def synthesize_mri(
             n_slices=shape[2], uid_seed=f"lpguide-mri:{phantom.name}:{seed}:{_key(phantom, params)}",
             window=((window_lo + window_hi) / 2.0, window_hi - window_lo),
             patient_name=f"Twin^{phantom.name}", patient_id=f"TWIN-{phantom.name}"[:64],
-            progress=progress,
+            progress=progress, content_datetime=SERIES_DATETIME,
         )
         info = _mri_info(phantom, params, ints, w, mri_T_voxel, shape, len(files), coef, bias_field,
                          noise_sigma, time.perf_counter() - t0, slices)
@@ -646,23 +656,47 @@ def _geometry_digest(phantom: Phantom) -> str:
 
 
 def _key(phantom: Phantom, params: dict) -> str:
+    """A digest of the phantom and the MRI parameters: the seed of the series' DICOM UIDs (the same
+    series gets the same UIDs wherever it is synthesized)."""
     blob = json.dumps({"name": phantom.name, "params": phantom.params, "mri": params,
                        "code": MRI_CODE_VERSION, "geometry": _geometry_digest(phantom)},
                       sort_keys=True, default=to_jsonable)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def mri_series_cached(phantom: Phantom, cache_root: str | Path, **mri_params) -> Path:
+def mri_series_cached(phantom: Phantom, cache_root: str | Path | None = None, *,
+                      scratch: str | Path | None = None, **mri_params) -> Path:
     """The DICOM series folder of ``synthesize_mri(phantom, ..., **mri_params)``, built once.
 
-    The cache entry ``cache_root / f"{phantom.name}-{key}"`` is keyed by a hash of the phantom's
-    name, params and mesh geometry, the (defaulted) MRI parameters and :data:`MRI_CODE_VERSION`.
-    Entries are written atomically (temporary folder, then rename), so an interrupted run never
-    leaves an entry that looks complete. ``progress`` is passed through and not part of the key.
+    An entry of the project's cache (:func:`lpguide.cache.cached`, kind ``mri-series``, in
+    ``cache_root`` or :func:`lpguide.cache.cache_dir`): keyed by the phantom's name, params and
+    mesh geometry, the (defaulted) MRI parameters and the synthesis' code, counted in the cache's
+    size limit and removed by ``lpguide cache clear``. Concurrent sweep workers asking for the same
+    series get one entry, the same files. The entry holds ``series/dicom/`` (returned) and
+    ``series/mri.json``; callers link or copy the files, never edit them. With the cache off
+    (``LPGUIDE_CACHE_MAX_GB=0``, or a cache folder that cannot be written) the series is
+    synthesized into ``scratch`` (the caller's folder, which must not exist yet; required then).
+    ``progress`` is passed through and not part of the key.
     """
+    from lpguide.cache import cached
+
     progress = mri_params.pop("progress", True)
     params = _normalise_params(**mri_params)
-    entry = Path(cache_root) / f"{phantom.name}-{_key(phantom, params)}"
-    if (entry / "mri.json").is_file() and (entry / "dicom").is_dir():
-        return entry / "dicom"
-    return synthesize_mri(phantom, entry, progress=progress, **mri_params)
+    key = {"name": phantom.name, "params": phantom.params, "mri": params,
+           "geometry": _geometry_digest(phantom)}
+
+    def build(folder: Path) -> None:
+        synthesize_mri(phantom, folder / "series", progress=progress, **mri_params)
+
+    def load(folder: Path) -> Path:
+        series = folder / "series"
+        if not (series / "mri.json").is_file() or not any((series / "dicom").glob("*.dcm")):
+            raise OSError(f"{series}: incomplete MRI series")
+        return series / "dicom"
+
+    got = cached("mri-series", key, build, load, code=MRI_CODE, root=cache_root)
+    if got is not None:
+        return got
+    if scratch is None:
+        raise LpguideError("the twin's MRI cache is off or cannot be written, and no scratch folder was given")
+    return synthesize_mri(phantom, Path(scratch), progress=progress, **mri_params)

@@ -16,6 +16,11 @@ import trimesh
 from lpguide import cache
 from lpguide.cache import cached, clear_cache, entries
 
+# the kinds these tests cache (``cached`` refuses a kind its table does not have); at import, so
+# that the spawned workers of the concurrency test have them too
+cache.KINDS.setdefault("thing", "a test's entries")
+cache.KINDS.setdefault("race", "a test's entries, built by concurrent workers")
+
 
 def FOLDER(folder: Path) -> Path:  # noqa: N802  (the load that returns the entry's folder)
     return folder
@@ -245,3 +250,22 @@ def test_leftovers_of_killed_builds_go_when_old_and_dead(tmp_path):
         os.utime(d, (1, 1))  # long ago
     cached("thing", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=tmp_path)
     assert not dead.exists() and alive.is_dir() and young.is_dir()
+
+
+def test_only_the_kinds_named_are_cached(tmp_path, monkeypatch):
+    """``$LPGUIDE_CACHE_KINDS``: the kinds it names are cached, the others computed and never
+    written; a kind it does not know is a one-line error, and so is a kind ``cached`` does not."""
+    from lpguide.errors import LpguideError
+
+    monkeypatch.setenv("LPGUIDE_CACHE_KINDS", " race , mri-series")
+    assert cache.cached_kinds() == {"race", "mri-series"}
+    assert cached("thing", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=tmp_path) is None
+    assert not (tmp_path / "thing").exists()
+    assert cached("race", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=tmp_path).is_dir()
+    monkeypatch.setenv("LPGUIDE_CACHE_KINDS", "race,mri-serie")
+    with pytest.raises(LpguideError, match="LPGUIDE_CACHE_KINDS: unknown kind 'mri-serie'"):
+        cache.cached_kinds()
+    monkeypatch.delenv("LPGUIDE_CACHE_KINDS")
+    assert cache.cached_kinds() >= set(cache.KINDS) >= {"phantom", "mri-series", "safe-regions"}
+    with pytest.raises(ValueError, match="not in lpguide.cache.KINDS"):
+        cached("no-such-kind", {}, _writer(1), FOLDER, code=["lpguide.cache"], root=tmp_path)

@@ -190,7 +190,29 @@ def test_cache_reuses_and_keys_on_parameters(phantom, tmp_path):
     assert (a.parent / "mri.json").stat().st_mtime_ns == stamp
     b = mri_series_cached(phantom, tmp_path, **{**kw, "noise_sigma": 6.0})
     assert b != a and (b.parent / "mri.json").is_file()
-    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+    assert not [p for p in tmp_path.rglob("*") if ".partial-" in p.name or ".building-" in p.name]
+    # entries of the project's cache: listed, in its size limit, removed by ``lpguide cache clear``
+    from lpguide import cache
+
+    assert sorted(e.kind for e in cache.entries(tmp_path)) == ["mri-series", "mri-series"]
+    assert cache.clear_cache(tmp_path) and not a.exists() and not b.exists()
+
+
+def test_cache_off_synthesizes_the_same_series_into_the_callers_scratch(phantom, tmp_path, monkeypatch):
+    """With the cache off the series is made in the caller's scratch folder, file for file the
+    cached one (the UIDs too); without a scratch folder, a one-line error."""
+    from lpguide.errors import LpguideError
+
+    kw = dict(spacing=(1.0, 1.0, 1.0), noise_sigma=5.0, progress=False)
+    cached_series = mri_series_cached(phantom, tmp_path / "cache", **kw)
+    monkeypatch.setenv("LPGUIDE_CACHE_MAX_GB", "0")
+    with pytest.raises(LpguideError, match="scratch"):
+        mri_series_cached(phantom, tmp_path / "off", **kw)
+    got = mri_series_cached(phantom, tmp_path / "off", scratch=tmp_path / "scratch", **kw)
+    assert got == tmp_path / "scratch" / "dicom" and not (tmp_path / "off").exists()
+    names = sorted(p.name for p in cached_series.iterdir())
+    assert names == sorted(p.name for p in got.iterdir()) and names
+    assert all((cached_series / n).read_bytes() == (got / n).read_bytes() for n in names)
 
 
 def test_surface_distances_of_concentric_spheres():

@@ -4,9 +4,10 @@
 Three runs of the same scenario, each in its own process, on a cache folder of their own:
 
 1. empty cache: the twin's MRI is synthesised and every cache entry is built (a first run);
-2. cache off (``LPGUIDE_CACHE_MAX_GB=0``), the MRI series already made: the baseline, what
-   every run of a sweep did before :mod:`lpguide.cache` (the phantom built, the MRI segmented,
-   the visible surface, the safe regions and the surface distances computed again);
+2. cache off but for the MRI series (``LPGUIDE_CACHE_KINDS=mri-series``, the series already
+   made): the baseline, what every run of a sweep did before :mod:`lpguide.cache` (the phantom
+   built, the MRI segmented, the visible surface, the safe regions and the surface distances
+   computed again);
 3. warm cache: what every later run of a sweep over the same phantom does.
 
 The three runs' metrics are compared (the timing keys aside): a cache that changed a result
@@ -44,7 +45,7 @@ def bench_run(ctx: Context) -> tuple[list[Row], dict]:
             scenario = work_p / "quick.yaml"
             scenario.write_text(yaml.safe_dump(QUICK))
         cache = str(work_p / "cache")
-        steps = {"empty": {"LPGUIDE_CACHE": cache}, "off": {"LPGUIDE_CACHE": cache, "LPGUIDE_CACHE_MAX_GB": "0"},
+        steps = {"empty": {"LPGUIDE_CACHE": cache}, "off": {"LPGUIDE_CACHE": cache, "LPGUIDE_CACHE_KINDS": "mri-series"},
                  "warm": {"LPGUIDE_CACHE": cache}}
         results: dict = {"scenario": str(scenario.relative_to(ROOT)) if not ctx.quick else QUICK}
         metrics = {}

@@ -8,7 +8,6 @@ import sys
 import time
 from pathlib import Path
 
-from lpguide.paths import cache_dir
 from sim.mri_params import THESIS_VOXEL_MM
 from sim.phantom.model import Phantom
 
@@ -39,10 +38,13 @@ def export_phantom(phantom: Phantom, out_dir: Path, *, voxel=THESIS_VOXEL_MM, mr
     if with_mri:
         t1 = time.perf_counter()
         print(f"writing synthetic MRI (voxel {voxel[0]} x {voxel[1]} x {voxel[2]} mm) ...", file=sys.stderr, flush=True)
-        series = mri_series_cached(phantom, cache_dir() / "mri", spacing=tuple(voxel), seed=mri_seed,
+        scratch = Path(out_dir) / ".mri-synthesized"  # only with the cache off; ours, removed below
+        series = mri_series_cached(phantom, spacing=tuple(voxel), seed=mri_seed, scratch=scratch,
                                    **(mri_params or {}))
         _link_or_copy_tree(series, out_dir / "mri")
         shutil.copy2(series.parent / "mri.json", out_dir / "mri.json")
+        if series.parent == scratch:
+            shutil.rmtree(scratch)
         info["mri_s"] = round(time.perf_counter() - t1, 2)
     return info
 
