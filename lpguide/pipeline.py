@@ -73,7 +73,7 @@ from lpguide.integrity.anatomy import (
 from lpguide.integrity.bound import (
     pooled_stretch,
     predicted_covariances,
-    quantile_norm,
+    quantile_norms,
     reference_covariance,
 )
 from lpguide.integrity.consistency import edge_consistency
@@ -574,7 +574,7 @@ class DynamicGuidance:
                 var_xy = 0.0
             C = C + np.diag([var_xy, var_xy, var_z])
         bounds = np.full(K, np.nan)
-        bounds[near] = [quantile_norm(c) for c in C[near]]
+        bounds[near] = quantile_norms(C[near])
         return bounds, C, k
 
     def drift_speed(self, t_s: float, n_now: np.ndarray) -> float:

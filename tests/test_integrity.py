@@ -178,6 +178,24 @@ def test_quantile_norm_matches_the_chi_distribution():
     assert quantile_norm(np.zeros((3, 3))) == 0.0
 
 
+def test_quantile_norms_are_each_quantile_norm():
+    """The frame's targets at once: each value exactly that of one matrix at a time, sampled,
+    eigendecomposed and quantiled on its own (singular matrices too)."""
+    from lpguide.integrity.bound import _Z, quantile_norms
+
+    def one(c):
+        w, V = np.linalg.eigh(0.5 * (c + c.T))
+        return float(np.quantile(np.linalg.norm(_Z @ (V * np.sqrt(np.clip(w, 0.0, None))).T, axis=1), 0.95))
+
+    rng = np.random.default_rng(4)
+    covs = [a @ a.T for a in rng.standard_normal((20, 3, 3)) * rng.uniform(0.01, 5.0, (20, 1, 1))]
+    covs += [np.diag([2.0, 0.0, 0.5]), np.zeros((3, 3))]
+    got = quantile_norms(np.array(covs))
+    assert got.shape == (22,) and np.array_equal(got, [one(c) for c in covs])
+    assert [quantile_norm(c) for c in covs] == list(got)
+    assert quantile_norms(np.zeros((0, 3, 3))).shape == (0,)
+
+
 def test_tracking_covariance_matches_monte_carlo():
     """Marker noise through the cuff and the calibration to an image point: linear propagation
     against 4000 noisy triads."""

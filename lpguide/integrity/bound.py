@@ -60,7 +60,7 @@ from lpguide.config import ErrorModel
 from lpguide.geometry.transforms import apply, invert
 
 __all__ = ["DEFAULT_CALIBRATION_SIGMA", "STRETCH_PLAUSIBLE", "ErrorModel", "calibration_covariance", "calibration_sigmas", "filter_covariance",
-           "pooled_stretch", "predicted_bound", "predicted_covariances", "quantile_norm", "reference_covariance",
+           "pooled_stretch", "predicted_bound", "predicted_covariances", "quantile_norm", "quantile_norms", "reference_covariance",
            "tracking_covariance"]
 
 _Z = np.random.default_rng(20261215).standard_normal((4000, 3))
@@ -68,10 +68,18 @@ _Z = np.random.default_rng(20261215).standard_normal((4000, 3))
 
 def quantile_norm(cov: np.ndarray, q: float = 0.95) -> float:
     """The ``q`` quantile of ``|e|`` for ``e ~ N(0, cov)`` (3-D), mm."""
-    cov = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
-    w, V = np.linalg.eigh(cov)
-    L = V * np.sqrt(np.clip(w, 0.0, None))
-    return float(np.quantile(np.linalg.norm(_Z @ L.T, axis=1), q))
+    return float(quantile_norms(np.asarray(cov, float).reshape(1, 3, 3), q)[0])
+
+
+def quantile_norms(covs: np.ndarray, q: float = 0.95) -> np.ndarray:
+    """:func:`quantile_norm` of each of (K, 3, 3) covariances, (K,): the same samples (``_Z``)
+    for all, one eigendecomposition and one quantile call for the frame's targets."""
+    covs = np.asarray(covs, float).reshape(-1, 3, 3)
+    if not len(covs):
+        return np.zeros(0)
+    w, V = np.linalg.eigh(0.5 * (covs + covs.transpose(0, 2, 1)))
+    L = V * np.sqrt(np.clip(w, 0.0, None))[:, None, :]
+    return np.quantile(np.stack([np.linalg.norm(_Z @ Lk.T, axis=1) for Lk in L]), q, axis=1)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
