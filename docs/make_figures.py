@@ -11,6 +11,7 @@ committed).
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,6 @@ import trimesh
 
 from lpguide.mri.dicom_io import read_dicom_series
 from lpguide.mri.segment import bone_surface_mesh
-from lpguide.paths import cache_dir
 from lpguide.viz.scene3d import render_meshes
 from sim.mri import mri_series_cached
 from sim.phantom.library import NAMED, build_phantom
@@ -56,7 +56,8 @@ def _contour_px(mesh: trimesh.Trimesh, origin, normal, to_px) -> list[np.ndarray
 def mri_figure(out: Path, name: str = "kyoto-lp2a") -> None:
     """Mid-sagittal and axial MRI slices with the true (green) and segmented (red) bone outlines."""
     p = build_phantom(name)
-    vol = read_dicom_series(mri_series_cached(p, cache_dir() / "mri", progress=False))
+    with tempfile.TemporaryDirectory() as scratch:  # used only with the cache off
+        vol = read_dicom_series(mri_series_cached(p, progress=False, scratch=Path(scratch) / "mri"))
     seg = bone_surface_mesh(vol)
     truth = p.bone_mesh()
     si, sj, sk = vol.spacing
