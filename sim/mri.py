@@ -656,8 +656,9 @@ def _geometry_digest(phantom: Phantom) -> str:
 
 
 def _key(phantom: Phantom, params: dict) -> str:
-    """A digest of the phantom and the MRI parameters: the seed of the series' DICOM UIDs (the same
-    series gets the same UIDs wherever it is synthesized)."""
+    """A digest of the phantom (name, parameters, mesh geometry) and the MRI parameters: the seed
+    of the series' DICOM UIDs (the same series gets the same UIDs wherever it is synthesized), and
+    what :func:`mri_series_cached` keys its entries on."""
     blob = json.dumps({"name": phantom.name, "params": phantom.params, "mri": params,
                        "code": MRI_CODE_VERSION, "geometry": _geometry_digest(phantom)},
                       sort_keys=True, default=to_jsonable)
@@ -682,8 +683,7 @@ def mri_series_cached(phantom: Phantom, cache_root: str | Path | None = None, *,
 
     progress = mri_params.pop("progress", True)
     params = _normalise_params(**mri_params)
-    key = {"name": phantom.name, "params": phantom.params, "mri": params,
-           "geometry": _geometry_digest(phantom)}
+    key = {"series": _key(phantom, params)}  # the phantom, its geometry and the MRI's parameters
 
     def build(folder: Path) -> None:
         synthesize_mri(phantom, folder / "series", progress=progress, **mri_params)
