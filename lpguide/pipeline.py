@@ -91,7 +91,7 @@ from lpguide.progress import progress
 from lpguide.registration import Local6DofTracker, local_update, posterior_visible_cloud, register
 from lpguide.registration.alternatives import registration_alternatives
 from lpguide.registration.icp import fit_quality, icp
-from lpguide.registration.in_plane import virtual_probe_rows
+from lpguide.registration.in_plane import depth_stretch, refine_in_plane, virtual_probe_rows
 from lpguide.registration.per_vertebra import register_per_vertebra
 from lpguide.registration.register import landmark_residuals_mm
 from lpguide.registration.repeatability import SplitSweep, split_sweep
@@ -302,6 +302,8 @@ class DynamicGuidance:
         self._T = np.asarray(world_T_mri, float).copy()  # the estimate when no tracker keeps it
         # load the compiled kernels now, so that the first live frame is not the slow one
         detect_edges(np.zeros((96, 48), np.uint8), calib.pixel_spacing_mm, method=config.edge_method)
+        line = np.stack([np.arange(12.0), np.zeros(12)], 1)
+        depth_stretch(line, line, refine_in_plane(line, line)[0])
         # the point the estimate turns about: the targets' centre
         self.pivot_mri = self.targets.mean(0) if len(self.targets) else np.asarray(bone.centroid, float)
         self.pivot_world = self._T[:3, :3] @ self.pivot_mri + self._T[:3, 3]

@@ -174,6 +174,30 @@ def test_shadow_compiled_equals_numpy(frames):
                                        shadow_numpy(Is, g, nb, na, nd), atol=2e-6)
 
 
+
+def test_max_below_and_row_pooling_compiled_equal_numpy(frames):
+    """The compiled running maximum below each pixel and the path's row pooling give the numpy
+    references' values exactly (windows past the bottom, groups past the last row included)."""
+    from lpguide.imaging.edges.common import smooth
+    from lpguide.imaging.edges.kernels import (
+        max_below_compiled,
+        max_below_numpy,
+        pool_rows_compiled,
+        pool_rows_numpy,
+    )
+
+    rng = np.random.default_rng(4)
+    images = [smooth(f.bmode, *f.pixel_spacing_mm, 0.4, 0.3) for f in frames]
+    images += [rng.uniform(0, 255, (int(rng.integers(2, 90)), int(rng.integers(1, 20)))).astype(np.float32)
+               for _ in range(40)]
+    images.append(np.round(images[-1] / 64).astype(np.float32))  # ties
+    for Is in images:
+        for g, nb in ((6, 55), (1, 2), (0, 3), (3, 7), (50, 200)):
+            np.testing.assert_array_equal(max_below_compiled(Is, g, nb), max_below_numpy(Is, g, nb))
+        for f in (1, 2, 3, 7):
+            for got, want in zip(pool_rows_compiled(Is, f), pool_rows_numpy(Is, f)):
+                np.testing.assert_array_equal(got, want)
+
 def test_onset_compiled_equals_numpy(frames):
     """The compiled onset map equals the numpy reference (also where the window meets the top)."""
     from lpguide.imaging.edges.common import smooth

@@ -194,6 +194,49 @@ def test_overlay_withheld_has_no_region_and_red_banner(phantom, regions):
     assert (green | _yellow(valid)[100:][inside]).mean() > 0.98
 
 
+
+def _fill_whole_image(bmode: np.ndarray, union: np.ndarray, alpha: float = 0.35) -> np.ndarray:
+    """The overlay's green fill and outline done over the whole image (the reference for the
+    bounding-box version in :func:`draw_overlay`)."""
+    import cv2
+
+    from lpguide.guidance.overlay import GREEN
+
+    out = cv2.cvtColor(bmode, cv2.COLOR_GRAY2BGR)
+    u8 = union.astype(np.uint8)
+    green = np.empty_like(out)
+    green[:] = GREEN
+    cv2.copyTo(cv2.addWeighted(out, 1 - alpha, green, alpha, 0.0), u8, out)
+    contours, _ = cv2.findContours(u8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, GREEN, 1, cv2.LINE_AA)
+    return out
+
+
+@pytest.mark.parametrize("where", ["middle", "top-left corner", "bottom-right corner", "whole width", "two blobs"])
+def test_overlay_fill_in_its_bounding_box_equals_the_whole_image(where):
+    """The region is blended and outlined inside its bounding box only: the same pixels as over
+    the whole image, regions on the borders included."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    bmode = rng.integers(0, 255, (300, 200), dtype=np.uint8)
+    m = np.zeros((300, 200), np.uint8)
+    centre, axes = {"middle": ((100, 150), (40, 60)), "top-left corner": ((0, 0), (50, 70)),
+                    "bottom-right corner": ((199, 299), (60, 40)), "whole width": ((100, 150), (150, 30)),
+                    "two blobs": ((50, 60), (20, 30))}[where]
+    cv2.ellipse(m, centre, axes, 15, 0, 360, 1, -1)
+    masks = {"L3/L4": m.astype(bool)}
+    if where == "two blobs":
+        m2 = np.zeros_like(m)
+        cv2.ellipse(m2, (150, 250), (30, 20), 0, 0, 360, 1, -1)
+        masks["L4/L5"] = m2.astype(bool)
+    union = np.logical_or.reduce(list(masks.values()))
+    got = draw_overlay(bmode, masks, {}, "valid")
+    # the text lines are drawn last, over both; compare below them
+    ref = _fill_whole_image(bmode, union)
+    top = 80
+    assert np.array_equal(got[top:], ref[top:])
+
 def _feed(gate, n, t0, dt=1 / 30, T=None, fitness=0.9, rmse=1.0, bone=True):
     out = None
     for i in range(n):

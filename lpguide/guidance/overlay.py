@@ -99,12 +99,19 @@ def draw_overlay(
     for m in masks.values():
         if m is not None and m.shape == (h, w):
             union |= m
-    if union.any():
-        u8 = union.astype(np.uint8)
-        green = np.empty_like(out)
-        green[:] = GREEN
-        cv2.copyTo(cv2.addWeighted(out, 1 - alpha, green, alpha, 0.0), u8, out)
-        contours, _ = cv2.findContours(u8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    rows = np.flatnonzero(union.any(axis=1))
+    if len(rows):
+        # blended and traced within the regions' bounding box: the same pixels as over the whole
+        # image (a test checks), several times faster
+        cols = np.flatnonzero(union.any(axis=0))
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        box = out[r0:r1, c0:c1]
+        u8 = union[r0:r1, c0:c1].astype(np.uint8)
+        green = np.empty_like(box)
+        for channel, value in enumerate(GREEN):  # (``green[:] = GREEN`` is 5x slower)
+            green[..., channel] = value
+        cv2.copyTo(cv2.addWeighted(box, 1 - alpha, green, alpha, 0.0), u8, box)  # into ``out``
+        contours, _ = cv2.findContours(u8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(int(c0), int(r0)))
         cv2.drawContours(out, contours, -1, GREEN, 1, cv2.LINE_AA)
     texts = []
     for level in sorted(set(masks) | set(entries)):

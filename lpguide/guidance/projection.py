@@ -123,17 +123,17 @@ def project_region(
         widest in-plane safe fan (``kind="in-plane"``), else None.
     """
     h, w = int(image_shape[0]), int(image_shape[1])
-    mask = np.zeros((h, w), np.uint8)
+    mask = np.zeros((h, w), np.uint8)  # 0 or 1 only: returned as a bool view of itself
     image_T_mri = invert(np.asarray(mri_T_image, float))
     R, t = image_T_mri[:3, :3], image_T_mri[:3, 3]
     tgt = R @ region.target + t
     region_safe = region.safe_with(spare_mm)
     if abs(tgt[2]) > slab_mm or not region_safe.any():
-        return ImageRegion(mask.astype(bool))
+        return ImageRegion(mask.view(bool))
     z = region.ends @ R[2] + t[2]
     band = np.flatnonzero(np.abs(z) <= slab_mm)
     if len(band) == 0:
-        return ImageRegion(mask.astype(bool))
+        return ImageRegion(mask.view(bool))
     xy = region.ends[band] @ R[:2].T + t[:2]  # image-frame mm
     theta = np.arctan2(xy[:, 1] - tgt[1], xy[:, 0] - tgt[0])
     order = np.argsort(theta)
@@ -158,7 +158,7 @@ def project_region(
     # the path to draw: only when something of the level shows in the image
     tgt_uv = tgt[:2] * scale
     if not mask.any() and not (0 <= tgt_uv[0] < w and 0 <= tgt_uv[1] < h):
-        return ImageRegion(mask.astype(bool), None, int(len(band)))
+        return ImageRegion(mask.view(bool), None, int(len(band)))
     ze = region.recommended_entry @ R[2] + t[2]
     path = None
     rec_ok = bool(region_safe[int(np.argmax(region.directions @ region.recommended_direction))])
@@ -172,7 +172,7 @@ def project_region(
         ceph, left = insertion_angles(-region.directions[band[k]])
         path = ImagePath(region.level, xy[k] * scale, tgt_uv, float(ceph), float(left),
                          float(np.linalg.norm(region.ends[band[k]] - region.target)), "in-plane")
-    return ImageRegion(mask.astype(bool), path, int(len(band)))
+    return ImageRegion(mask.view(bool), path, int(len(band)))
 
 
 def region_in_image(

@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from lpguide.geometry.raycast import MeshScene
 from lpguide.geometry.transforms import invert
+from lpguide.registration.kernels import icp_2d, nearest, stretch_fit
 
 
 @dataclass
@@ -93,7 +94,25 @@ def refine_in_plane(us_mm: np.ndarray, mri_mm: np.ndarray, *, max_iter: int = 30
     D : (3, 3) homogeneous 2-D transform (mri edges -> us edges), image-plane mm.
     msd_before, msd_after : mean squared distance (mm^2) of the kept pairs, before and after.
     n_pairs : number of pairs used at the end (0: not enough overlap; D is the identity).
+
+    The loop runs compiled (:func:`~lpguide.registration.kernels.icp_2d`, about 0.1 ms
+    a frame); :func:`refine_in_plane_numpy` is the same in numpy, kept as the readable reference.
     """
+    us = np.ascontiguousarray(us_mm, float).reshape(-1, 2)
+    mri = np.asarray(mri_mm, float).reshape(-1, 2)
+    if len(us) < min_pairs or len(mri) < min_pairs:
+        return np.eye(3), np.nan, np.nan, 0
+    order = np.argsort(mri[:, 0], kind="stable")  # the virtual probe's rows come sorted already
+    xs, ys = np.ascontiguousarray(mri[order, 0]), np.ascontiguousarray(mri[order, 1])
+    D, msd0, msd1, n = icp_2d(us, xs, ys, int(max_iter), float(max_corr_mm), float(trim), int(min_pairs))
+    return D, float(msd0), float(msd1), int(n)
+
+
+def refine_in_plane_numpy(us_mm: np.ndarray, mri_mm: np.ndarray, *, max_iter: int = 30,
+                          max_corr_mm: float = 6.0, trim: float = 0.9,
+                          min_pairs: int = 10) -> tuple[np.ndarray, float, float, int]:
+    """:func:`refine_in_plane` in numpy (the reference the compiled loop is tested against): a
+    k-d tree of the MRI points, each step a 2-D Kabsch fit by SVD."""
     D = np.eye(3)
     if len(us_mm) < min_pairs or len(mri_mm) < min_pairs:
         return D, np.nan, np.nan, 0
@@ -172,15 +191,30 @@ def depth_stretch(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, *, max_c
     Returns ``(s, sigma_s)``, relative: the fitted stretch and its standard error (a jackknife over
     stretches of the array; inf when one stretch holds all the depth spread). NaN, NaN with fewer
     than ``min_pairs`` pairs or no spread in depth.
+
+    The fit runs compiled (:func:`~lpguide.registration.kernels.stretch_fit`);
+    :func:`depth_stretch_numpy` is the same in numpy, kept as the readable reference.
     """
-    tree = cKDTree(mri_mm)
+    pairs = _stretch_pairs(us_mm, mri_mm, D, max_corr_mm, min_pairs)
+    if pairs is None:
+        return np.nan, np.nan
+    A, r, mx = pairs
+    s, sigma = stretch_fit(A, r, mx, float(trim), int(min_pairs), _STRETCH_BLOCKS)
+    return float(s), float(sigma)
+
+
+def _stretch_pairs(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, max_corr_mm: float,
+                   min_pairs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`depth_stretch`'s pairs: the rows ``A`` (n, 4) of the linearised model, the
+    residuals ``r`` (n,) along the normals and the moved MRI points' ``x`` (n,); None with fewer
+    than ``min_pairs``."""
     Di = np.linalg.inv(D)
-    dist, idx = tree.query(us_mm @ Di[:2, :2].T + Di[:2, 2], distance_upper_bound=max_corr_mm)
+    dist, idx = nearest(mri_mm, us_mm @ Di[:2, :2].T + Di[:2, 2], max_corr_mm)
     normals = _normals_2d(mri_mm)
     keep = np.flatnonzero(np.isfinite(dist))
     keep = keep[np.isfinite(normals[idx[keep], 0])]
     if len(keep) < min_pairs:
-        return np.nan, np.nan
+        return None
     m = mri_mm[idx[keep]] @ D[:2, :2].T + D[:2, 2]
     nrm = normals[idx[keep]] @ D[:2, :2].T
     c = m.mean(axis=0)
@@ -188,6 +222,16 @@ def depth_stretch(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, *, max_c
     # unknowns: w (rad), t_x, t_y (mm), s; one row per pair, along its normal
     A = np.stack([-nrm[:, 0] * dy + nrm[:, 1] * dx, nrm[:, 0], nrm[:, 1], nrm[:, 1] * dy], 1)
     r = np.sum(nrm * (us_mm[keep] - m), axis=1)
+    return A, r, m[:, 0]
+
+
+def depth_stretch_numpy(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, *, max_corr_mm: float = 6.0,
+                        trim: float = 0.9, min_pairs: int = 10, **_) -> tuple[float, float]:
+    """:func:`depth_stretch` in numpy (the reference the compiled fit is tested against)."""
+    pairs = _stretch_pairs(us_mm, mri_mm, D, max_corr_mm, min_pairs)
+    if pairs is None:
+        return np.nan, np.nan
+    A, r, mx = pairs
     # trimmed by this model's own residuals, not by the rigid fit's distances (which are largest
     # exactly where the stretch shows most): fit all, drop the worst ``1 - trim``, fit again
     use = np.ones(len(r), bool)
@@ -205,7 +249,7 @@ def depth_stretch(us_mm: np.ndarray, mri_mm: np.ndarray, D: np.ndarray, *, max_c
     # its standard error by a delete-a-block jackknife over stretches of the array: an edge's
     # errors run along the surface over a speckle's length, so the pairs are far from independent
     # and the residuals alone would claim a precision the frame does not have
-    blocks = np.array_split(np.flatnonzero(use)[np.argsort(m[use, 0])], _STRETCH_BLOCKS)
+    blocks = np.array_split(np.flatnonzero(use)[np.argsort(mx[use], kind="stable")], _STRETCH_BLOCKS)
     s_k = []
     for b in blocks:
         rest = use.copy()

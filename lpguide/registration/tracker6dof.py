@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 from lpguide.config import Local6DofConfig
 from lpguide.geometry.transforms import invert
 from lpguide.registration.in_plane import LocalResult
+from lpguide.registration.kernels import gauss_newton_step
 
 # -----------------------------------------------------------------------------------------------
 # 6 degrees of freedom from a window of recent frames, fused with the registration (a filter)
@@ -83,6 +84,9 @@ class Local6DofTracker:
         self.window: list[np.ndarray] = []
         self.t_last: float | None = t_registration_s
         self.rejections = 0
+        # load the compiled step now, not on the first frame
+        z = np.zeros((1, 3))
+        gauss_newton_step(z, z, z, self.T, self.pivot_world, 1.0, 1.0, 1, np.eye(6), np.eye(6), np.zeros(6))
 
     @staticmethod
     def prior_covariance(c: Local6DofConfig, registration_frames: int | None = None) -> np.ndarray:
@@ -156,24 +160,11 @@ class Local6DofTracker:
             n_used = int(ok.sum())
             if n_used < 10:
                 return LocalResult(self.T, np.eye(4), msd0, msd, n_used, False, "too few edge matches")
-            R = T[:3, :3]
-            q = self.q_mri[idx[ok]] @ R.T + T[:3, 3]
-            n = self.n_mri[idx[ok]] @ R.T
-            r = np.einsum("ij,ij->i", n, p[ok] - q)
-            msd = float(np.mean(r**2))
+            step, msd, H = gauss_newton_step(np.ascontiguousarray(p[ok]), self.q_mri[idx[ok]],
+                                             self.n_mri[idx[ok]], T, self.pivot_world, var, c.huber_mm,
+                                             K, C_pose, P_inv, total)
             if np.isnan(msd0):
                 msd0 = msd
-            J = np.hstack([np.cross(q - self.pivot_world, n), n])
-            a = np.abs(r)
-            w = np.where(a <= c.huber_mm, 1.0, c.huber_mm / np.maximum(a, 1e-12))
-            Jw = J * (w / var)[:, None]
-            H_data = Jw.T @ J + 1e-9 * np.eye(6)
-            delta_data = np.linalg.solve(H_data, Jw.T @ r)  # the points' own answer from here
-            # its covariance: reuse over the window, plus the tracking error common to a frame;
-            # poorly constrained directions get a huge variance and so no weight
-            H_eff = np.linalg.inv(K * np.linalg.inv(H_data) + C_pose)
-            H = P_inv + H_eff
-            step = np.linalg.solve(H, H_eff @ delta_data - P_inv @ total)
             total = total + step
             T = _motion_about(step, self.pivot_world) @ T
             if np.linalg.norm(step[3:]) < 1e-3 and np.linalg.norm(step[:3]) < 1e-5:  # 1 um, 0.6 mdeg

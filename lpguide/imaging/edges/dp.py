@@ -9,7 +9,14 @@ import cv2
 import numpy as np
 
 from lpguide.imaging.edges.common import EdgeResult, check_image, make_result, smooth
-from lpguide.imaging.edges.kernels import combine_compiled, onset_compiled, shadow_compiled, viterbi
+from lpguide.imaging.edges.kernels import (
+    combine_compiled,
+    max_below_compiled,
+    onset_compiled,
+    pool_rows_compiled,
+    shadow_compiled,
+    viterbi,
+)
 
 # -----------------------------------------------------------------------------------------------
 # dynamic programming
@@ -87,12 +94,8 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
     nd = max(0, int(round(deep_mm / sv)) - nb)
     shadow = shadow_compiled(np.ascontiguousarray(Is, np.float32), g, nb, na, nd)
     # max over the rows v + g .. v + g + nb - 1 (a forward-looking running maximum)
-    pad = np.concatenate([Is, np.zeros((g + nb, W), np.float32)], axis=0)
-    mx = cv2.dilate(pad, np.ones((nb, 1), np.uint8), anchor=(0, 0),
-                    borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    max_below = mx[g : g + H]
-    inten, last, score = combine_compiled(np.ascontiguousarray(Is, np.float32),
-                                           np.ascontiguousarray(max_below, np.float32), shadow,
+    max_below = max_below_compiled(np.ascontiguousarray(Is, np.float32), g, nb)
+    inten, last, score = combine_compiled(np.ascontiguousarray(Is, np.float32), max_below, shadow,
                                            float(bright_ref), float(shadow_pow))
     out = {"smooth": Is, "intensity": inten, "shadow": shadow, "last_bright": last,
            "score": score}
@@ -100,7 +103,7 @@ def bone_score(image: np.ndarray, spacing_mm: tuple[float, float], *, sigma_u_mm
         onset = onset_compiled(np.ascontiguousarray(Is, np.float32), g,
                                max(2, int(round(onset_mm / sv))), float(onset_lo), float(onset_hi))
         out["onset"] = onset
-        out["score"] = (out["score"] * onset).astype(np.float32)
+        out["score"] *= onset
     if contrast_lo > 0:
         region = img.max(axis=0) > 0
         cols = np.flatnonzero(region) if region.any() else np.arange(W)
@@ -281,16 +284,7 @@ def edges_dp(image: np.ndarray, spacing_mm: tuple[float, float], *, tau: float =
     # f rows), then placed on the best row of its group and refined on the echo at full resolution
     H = img.shape[0]
     f = max(1, int(round(dp_row_mm / sv)))
-    Hf = -(-H // f)
-    padded = np.zeros((Hf * f, img.shape[1]), np.float32)
-    padded[:H] = sc["score"]
-    best = padded[0::f].copy()
-    best_in_group = np.zeros(best.shape, np.int64)
-    for k in range(1, f):
-        row_k = padded[k::f]
-        better = row_k > best
-        best[better] = row_k[better]
-        best_in_group[better] = k
+    best, best_in_group = pool_rows_compiled(np.ascontiguousarray(sc["score"], np.float32), f)
     cost = (tau - best).astype(np.float64)
     K = max(1, int(round(max_step_mm / (sv * f))))
     step_cost = np.abs(np.arange(-K, K + 1)) * (sv * f) * smooth_cost_per_mm

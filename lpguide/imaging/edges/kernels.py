@@ -128,12 +128,34 @@ def shadow_compiled(Is: np.ndarray, g: int, nb: int, na: int,
 
 
 @numba.njit(cache=True)
+def _relax(Dp: np.ndarray, step_cost: np.ndarray, best: np.ndarray, prev: np.ndarray,
+           K: int) -> None:  # pragma: no cover - compiled
+    """The step into each row ``v`` from the rows ``v - K .. v + K`` of the last column
+    (``Dp``: its costs with ``K`` rows of inf on both sides): the offsets in order, for all rows
+    at once, each row keeping the first strict minimum. A loop over the rows for each offset is
+    one the compiler vectorises (the same sums and comparisons as a loop over the offsets for
+    each row, 2x faster)."""
+    H = len(best)
+    for j in range(2 * K + 1):
+        sc = step_cost[j]
+        off = j - K
+        for v in range(H):
+            c = Dp[v + j] + sc
+            b = best[v]
+            take = c < b
+            best[v] = c if take else b
+            prev[v] = (v + off) if take else prev[v]
+
+
+@numba.njit(cache=True)
 def viterbi_compiled(cost: np.ndarray, K: int, step_cost: np.ndarray, jump_cost: float,
                       switch_cost: float) -> np.ndarray:  # pragma: no cover - compiled
     """:func:`_viterbi_numpy` compiled (numba), the same recursion and the same tie-breaking."""
     H, W = cost.shape
     D = cost[:, 0] + switch_cost
-    new = np.empty(H)
+    Dp = np.full(H + 2 * K, np.inf)  # the last column's D, padded: a step out of the image never wins
+    best = np.empty(H)
+    prev = np.empty(H, np.int64)
     Dn = 0.0
     back = np.empty((H, W), np.int32)
     back_n = np.empty(W, np.int32)
@@ -146,28 +168,24 @@ def viterbi_compiled(cost: np.ndarray, K: int, step_cost: np.ndarray, jump_cost:
                 imin = v
         jump = D[imin] + jump_cost
         from_n = Dn + switch_cost
-        for v in range(H):
-            best = 1e300
-            prev = -1
-            for j in range(2 * K + 1):
-                vv = v + j - K
-                if 0 <= vv < H:
-                    c = D[vv] + step_cost[j]
-                    if c < best:
-                        best, prev = c, vv
-            if jump < best:
-                best, prev = jump, imin
-            if from_n < best:
-                best, prev = from_n, -1
-            back[v, u] = prev
-            new[v] = best + cost[v, u]
         leave_b = D[imin] + switch_cost
+        Dp[K : K + H] = D
+        best[:] = 1e300
+        prev[:] = -1
+        _relax(Dp, step_cost, best, prev, K)
+        for v in range(H):
+            b, pv = best[v], prev[v]
+            if jump < b:
+                b, pv = jump, imin
+            if from_n < b:
+                b, pv = from_n, -1
+            back[v, u] = pv
+            D[v] = b + cost[v, u]
         if Dn <= leave_b:
             back_n[u] = -1
         else:
             back_n[u] = imin
             Dn = leave_b
-        D[:] = new
     path = np.full(W, -1, np.int64)
     imin = 0
     for v in range(1, H):
@@ -242,3 +260,87 @@ def viterbi_numpy(cost: np.ndarray, K: int, step_cost: np.ndarray, jump_cost: fl
         path[u] = state
         state = int(back[state, u]) if state >= 0 else int(back_n[u])
     return path
+
+
+def max_below_numpy(Is: np.ndarray, g: int, nb: int) -> np.ndarray:
+    """The largest of ``Is`` over the rows ``v + g .. v + g + nb - 1`` of each pixel's column (0
+    past the bottom): :func:`~lpguide.imaging.edges.dp.bone_score`'s ``max_below`` (numpy and
+    OpenCV reference; a dilation by a column of ``nb`` anchored at its top)."""
+    H, W = Is.shape
+    pad = np.concatenate([Is, np.zeros((g + nb, W), np.float32)], axis=0)
+    mx = cv2.dilate(pad, np.ones((nb, 1), np.uint8), anchor=(0, 0),
+                    borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return mx[g : g + H]
+
+
+@numba.njit(cache=True)
+def max_below_compiled(Is: np.ndarray, g: int, nb: int) -> np.ndarray:  # pragma: no cover - compiled
+    """:func:`max_below_numpy` compiled, by van Herk's running maximum: the rows in blocks of
+    ``nb``, a block's maxima from its top down to each row (``down``) and from each row down to
+    its bottom (``up``); a window of ``nb`` rows spans at most two blocks, and its maximum is
+    ``max(up[first row], down[last row])``. Three passes whatever ``nb``; the maxima are exact."""
+    H, W = Is.shape
+    n = H + g + nb  # the rows with the zeros below, as the reference pads them
+    n = -(-n // nb) * nb
+    up = np.zeros((n, W), np.float32)
+    down = np.zeros((n, W), np.float32)
+    for r in range(min(H, n)):
+        for u in range(W):
+            down[r, u] = Is[r, u]
+            up[r, u] = Is[r, u]
+    for b0 in range(0, n, nb):
+        for r in range(b0 + 1, b0 + nb):
+            for u in range(W):
+                if down[r - 1, u] > down[r, u]:
+                    down[r, u] = down[r - 1, u]
+        for r in range(b0 + nb - 2, b0 - 1, -1):
+            for u in range(W):
+                if up[r + 1, u] > up[r, u]:
+                    up[r, u] = up[r + 1, u]
+    out = np.empty((H, W), np.float32)
+    for v in range(H):
+        a, b = v + g, v + g + nb - 1
+        for u in range(W):
+            out[v, u] = max(up[a, u], down[b, u])
+    return out
+
+
+def pool_rows_numpy(score: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
+    """The best of each group of ``f`` rows (the image zero-padded to a whole group) and its row
+    in the group (the first, on ties): ``(best (ceil(H / f), W) float32, row (same) int64)``, as
+    :func:`~lpguide.imaging.edges.dp.edges_dp` searches its path (numpy reference)."""
+    H, W = score.shape
+    Hf = -(-H // f)
+    padded = np.zeros((Hf * f, W), np.float32)
+    padded[:H] = score
+    best = padded[0::f].copy()
+    best_in_group = np.zeros(best.shape, np.int64)
+    for k in range(1, f):
+        row_k = padded[k::f]
+        better = row_k > best
+        best[better] = row_k[better]
+        best_in_group[better] = k
+    return best, best_in_group
+
+
+@numba.njit(cache=True)
+def pool_rows_compiled(score: np.ndarray, f: int):  # pragma: no cover - compiled
+    """:func:`pool_rows_numpy` compiled, in one pass."""
+    H, W = score.shape
+    Hf = -(-H // f)
+    best = np.zeros((Hf, W), np.float32)
+    row = np.zeros((Hf, W), np.int64)
+    for i in range(Hf):
+        for u in range(W):
+            best[i, u] = score[i * f, u]
+        for k in range(1, f):
+            r = i * f + k
+            if r >= H:  # the padding's zeros
+                for u in range(W):
+                    if np.float32(0.0) > best[i, u]:
+                        best[i, u], row[i, u] = 0.0, k
+                continue
+            for u in range(W):
+                if score[r, u] > best[i, u]:
+                    best[i, u], row[i, u] = score[r, u], k
+    return best, row
