@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,20 @@ import pytest
 from lpguide.paths import shared_data_dir
 
 os.environ.setdefault("LPGUIDE_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "tests"))
+
+
+def pytest_configure(config):
+    """Each test process (and what it starts) may map at most ``$LPGUIDE_TEST_MEMORY_GB`` of
+    address space (default 16; 0: no limit). A runaway allocation then fails the test it happens
+    in with a ``MemoryError`` and its traceback; without the limit the kernel's OOM killer takes
+    the whole worker, and with it the test it ran, with no word of where (seen once: a worker
+    grew to 22.7 GB during a shipped-scenario test that runs in 0.6 GB alone). Only the soft limit
+    is set, so a program that reserves more than it uses (Chromium) can be started without it."""
+    gb = float(os.environ.get("LPGUIDE_TEST_MEMORY_GB", "16"))
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    limit = int(gb * 2**30)
+    if gb > 0 and (soft == resource.RLIM_INFINITY or soft > limit) and (hard == resource.RLIM_INFINITY or hard >= limit):
+        resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
 
 
 def pytest_collection_modifyitems(config, items):

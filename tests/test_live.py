@@ -307,7 +307,16 @@ def _chromium():
               "--disable-background-networking", "--disable-component-update", "--disable-sync",
               "--disable-dev-shm-usage", "--window-size=1400,1000"):
         opts.add_argument(a)
-    return webdriver.Chrome(service=Service(driver), options=opts)
+    import resource
+
+    # Chromium reserves far more address space than it uses: started without the suite's soft
+    # limit (conftest.py), which its processes would inherit
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    resource.setrlimit(resource.RLIMIT_AS, (hard, hard))
+    try:
+        return webdriver.Chrome(service=Service(driver), options=opts)
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
 def test_browser_view_updates_and_its_controls_change_the_state(live_dataset, tmp_path):

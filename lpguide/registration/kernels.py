@@ -26,37 +26,33 @@ import numpy as np
 
 
 @numba.njit(cache=True)
+def _scan(xs, ys, x, y, j, step, best, arg):  # pragma: no cover - compiled
+    """:func:`nearest_sorted`'s walk from ``j`` by ``step`` (-1 or 1) while the ``x`` gap alone is
+    shorter than the best distance so far: returns the best ``(squared distance, index)``."""
+    while 0 <= j < len(xs):
+        dx = x - xs[j]
+        if dx * dx >= best:
+            break
+        dy = y - ys[j]
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best, arg = d2, j
+        j += step
+    return best, arg
+
+
+@numba.njit(cache=True)
 def nearest_sorted(xs: np.ndarray, ys: np.ndarray, qx: np.ndarray, qy: np.ndarray,
                    max_dist: float, dist: np.ndarray, idx: np.ndarray) -> None:  # pragma: no cover - compiled
     """Nearest of the points ``(xs, ys)`` (sorted by ``xs``) to each query ``(qx, qy)``, within
     ``max_dist`` (strictly): writes ``dist`` (inf when none) and ``idx`` (``len(xs)`` when none),
     as :meth:`scipy.spatial.cKDTree.query` with ``distance_upper_bound``."""
     M = len(xs)
-    ub = max_dist * max_dist
     for i in range(len(qx)):
         x, y = qx[i], qy[i]
-        best, arg = ub, M
         hi = np.searchsorted(xs, x)
-        j = hi - 1  # to the left
-        while j >= 0:
-            dx = x - xs[j]
-            if dx * dx >= best:
-                break
-            dy = y - ys[j]
-            d2 = dx * dx + dy * dy
-            if d2 < best:
-                best, arg = d2, j
-            j -= 1
-        j = hi  # to the right
-        while j < M:
-            dx = x - xs[j]
-            if dx * dx >= best:
-                break
-            dy = y - ys[j]
-            d2 = dx * dx + dy * dy
-            if d2 < best:
-                best, arg = d2, j
-            j += 1
+        best, arg = _scan(xs, ys, x, y, hi - 1, -1, max_dist * max_dist, M)  # to the left
+        best, arg = _scan(xs, ys, x, y, hi, 1, best, arg)  # to the right
         if arg < M:
             dist[i], idx[i] = np.sqrt(best), arg
         else:
