@@ -25,8 +25,8 @@ Size limit
     ``$LPGUIDE_CACHE_MAX_GB`` (default 10 GB; 0 disables the cache: every result is computed
     and nothing is written; ``$LPGUIDE_CACHE_KINDS`` keeps only the kinds it names). After a
     new entry is written, the least recently used entries of this module (folders holding its
-    ``entry.json``; nothing else is ever removed) go until the cache is under the limit. ``lpguide cache`` shows what is there; ``lpguide cache clear``
-    removes this module's entries.
+    ``entry.json``; nothing else is ever removed) go until the cache is under the limit.
+    ``lpguide cache`` shows what is there; ``lpguide cache clear`` removes this module's entries.
 """
 
 from __future__ import annotations

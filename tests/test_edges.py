@@ -174,7 +174,6 @@ def test_shadow_compiled_equals_numpy(frames):
                                        shadow_numpy(Is, g, nb, na, nd), atol=2e-6)
 
 
-
 def test_max_below_and_row_pooling_compiled_equal_numpy(frames):
     """The compiled running maximum below each pixel and the path's row pooling give the numpy
     references' values exactly (windows past the bottom, groups past the last row included)."""
@@ -197,6 +196,7 @@ def test_max_below_and_row_pooling_compiled_equal_numpy(frames):
         for f in (1, 2, 3, 7):
             for got, want in zip(pool_rows_compiled(Is, f), pool_rows_numpy(Is, f)):
                 np.testing.assert_array_equal(got, want)
+
 
 def test_onset_compiled_equals_numpy(frames):
     """The compiled onset map equals the numpy reference (also where the window meets the top)."""

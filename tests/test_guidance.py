@@ -194,7 +194,6 @@ def test_overlay_withheld_has_no_region_and_red_banner(phantom, regions):
     assert (green | _yellow(valid)[100:][inside]).mean() > 0.98
 
 
-
 def _fill_whole_image(bmode: np.ndarray, union: np.ndarray, alpha: float = 0.35) -> np.ndarray:
     """The overlay's green fill and outline done over the whole image (the reference for the
     bounding-box version in :func:`draw_overlay`)."""
@@ -236,6 +235,7 @@ def test_overlay_fill_in_its_bounding_box_equals_the_whole_image(where):
     ref = _fill_whole_image(bmode, union)
     top = 80
     assert np.array_equal(got[top:], ref[top:])
+
 
 def _feed(gate, n, t0, dt=1 / 30, T=None, fitness=0.9, rmse=1.0, bone=True):
     out = None
